@@ -1,0 +1,28 @@
+# TrajDiffuser -- the README's two set-up commands are `make demo` and `make test`.
+PYTHON ?= python3
+VENV   := .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed
+PIP_FLAGS := --disable-pip-version-check -q
+
+.PHONY: install demo test bench clean
+
+install: $(STAMP)
+
+# Re-installs when the dependency list or the pinned versions change.
+$(STAMP): pyproject.toml constraints.txt
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install $(PIP_FLAGS) -c constraints.txt -e '.[test]'
+	@touch $(STAMP)
+
+demo: install
+	$(VENV)/bin/trajdiffuser demo --out out/demo
+
+test: install
+	$(PY) -m pytest -q
+
+bench: install
+	$(VENV)/bin/trajdiffuser bench solve --n 50 --seed 0
+
+clean:
+	rm -rf $(VENV) out .pytest_cache

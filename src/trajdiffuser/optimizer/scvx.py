@@ -1,0 +1,206 @@
+"""Successive convexification (SCvx) for the free-final-time 6-DoF landing problem.
+
+`solve(problem, warm_start=None, settings=...)` returns a `SolveResult` with the status, the
+trajectory, the per-iteration history and the time split. A result only says `converged` if it
+passed the independent nonlinear check of `check.py`.
+
+Stopping rule (all three at once, after a subproblem solve):
+  * virtual control   max |nu| (and STC slack)            <= settings.nu_tol
+  * step size         max_k |z_k - z_ref,k|_inf, |dt_f|   <= settings.step_tol
+  * nonlinear defect  max |x_k propagated - x_{k+1}|      <= settings.defect_tol
+The defect is computed by the discretization about the new iterate, which the next iteration
+needs anyway, so the test costs nothing extra.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import time
+from dataclasses import asdict, dataclass, field, replace
+
+import numpy as np
+
+from ..dynamics import Vehicle
+from ..errors import GuessError, UserError
+from ..layout import CONTROL, STATE, Trajectory, join
+from ..problem import Problem
+from .check import CheckReport, check_solution
+from .discretize import DEFAULT_SUBSTEPS, discretize
+from .subproblem import SOLVERS, Structure, Subproblem
+
+STATUSES = ("converged", "infeasible", "max_iterations", "solver_error")
+
+
+@dataclass(frozen=True)
+class Settings:
+    """SCvx settings; the defaults are the tuned ones reported in docs/benchmarks.md."""
+
+    solver: str = "clarabel"  # clarabel | ecos | qoco
+    max_iterations: int = 50
+    w_nu: float = 1e3  # virtual-control (and STC-slack) L1 weight
+    w_tr: float = 0.003  # trust-region (proximal) weight on |dz_k|^2 at the first iteration
+    w_tr_warm: float = 1.0  # ... when warm-started (the guess is trusted to be near a solution)
+    w_tr_growth: float = 1.6  # w_tr is multiplied by this every iteration (the paper's w_Delta^i)
+    w_tr_max: float = 1e4
+    w_sigma_ratio: float = 1.0  # proximal weight on (t_f - t_f,ref)^2, relative to w_tr
+    w_reg: float = 0.0  # optional regularization weight on |omega|^2 + |T_lateral|^2
+    nu_tol: float = 1e-6
+    step_tol: float = 1e-4
+    defect_tol: float = 1e-6
+    substeps: int = DEFAULT_SUBSTEPS  # RK4 steps per interval in the discretization
+    check: bool = True  # run the independent nonlinear check on convergence
+
+    def __post_init__(self) -> None:
+        if self.solver not in SOLVERS:
+            raise UserError(f"solver '{self.solver}' is not known (allowed: {', '.join(SOLVERS)})")
+        if self.max_iterations < 1:
+            raise UserError(f"max_iterations must be >= 1, got {self.max_iterations}")
+
+
+@dataclass(frozen=True)
+class Iteration:
+    iteration: int
+    t_f: float  # sigma after this iteration
+    cost: float  # subproblem objective
+    nu_norm: float  # max |nu| (and STC slack)
+    step: float  # max |z - z_ref| and |dt_f|
+    defect: float  # nonlinear defect of the new iterate
+    w_tr: float  # trust-region weight used
+    solver_s: float  # time inside the conic solver
+    subproblem_s: float  # time in CVXPY's solve() (parameter mapping + solver + unpacking)
+    discretize_s: float
+
+
+@dataclass
+class SolveResult:
+    status: str
+    converged: bool
+    iterations: int
+    t_f: float
+    trajectory: Trajectory | None
+    reason: str = ""
+    history: list[Iteration] = field(default_factory=list)
+    time_discretize_s: float = 0.0
+    time_solve_s: float = 0.0  # CVXPY + conic solver
+    time_check_s: float = 0.0
+    time_other_s: float = 0.0
+    wall_s: float = 0.0
+    check: CheckReport | None = None
+    solver: str = "clarabel"
+    warm_start: bool = False
+
+    @property
+    def m_final(self) -> float:
+        return float(self.trajectory.z[13, -1]) if self.trajectory is not None else math.nan
+
+    def summary(self) -> dict:
+        """A JSON-friendly summary (no arrays)."""
+        return {
+            "status": self.status, "converged": self.converged, "iterations": self.iterations,
+            "t_f": _num(self.t_f), "m_final": _num(self.m_final), "wall_s": self.wall_s,
+            "reason": self.reason, "solver": self.solver, "warm_start": self.warm_start,
+            "time_split_s": {"discretize": self.time_discretize_s, "solve": self.time_solve_s,
+                             "check": self.time_check_s, "other": self.time_other_s},
+            "check": self.check.to_dict() if self.check else None,
+            "history": [asdict(h) for h in self.history],
+        }
+
+
+def _num(x: float) -> float | None:
+    return None if x is None or not math.isfinite(x) else float(x)
+
+
+@functools.lru_cache(maxsize=8)
+def get_subproblem(structure: Structure) -> Subproblem:
+    """The compiled SOCP for a structure, built once per process and reused."""
+    return Subproblem(structure)
+
+
+def cold_start(problem: Problem) -> Trajectory:
+    """Szmuk & Acikmese's initialization: straight lines in r, v, m; identity attitude; zero
+    rate; thrust balancing gravity (T = -m g along body e1); t_f = t_f_guess."""
+    K = problem.K
+    a = np.linspace(0.0, 1.0, K)  # 0 at start, 1 at end
+    X = np.zeros((14, K))
+    X[0:3] = np.outer(np.asarray(problem.r0), 1 - a)
+    X[3:6] = np.outer(np.asarray(problem.v0), 1 - a) + np.outer(np.asarray(problem.v_f), a)
+    X[6] = 1.0
+    X[13] = (1 - a) * problem.m_wet + a * problem.m_dry
+    U = np.zeros((3, K))
+    U[0] = X[13] * float(np.linalg.norm(problem.g))
+    return Trajectory(join(X, U), problem.t_f_guess)
+
+
+def solve(problem: Problem, warm_start: Trajectory | None = None, settings: Settings = Settings()) -> SolveResult:
+    """Solve the landing problem by SCvx from a cold start or from `warm_start`."""
+    t_start = time.perf_counter()
+    reason = problem.infeasibility_reason()
+    if reason is not None:
+        return SolveResult("infeasible", False, 0, math.nan, None, reason=reason, solver=settings.solver,
+                           wall_s=time.perf_counter() - t_start, warm_start=warm_start is not None)
+    guess = cold_start(problem) if warm_start is None else _fit_guess(problem, warm_start)
+    veh = Vehicle.from_problem(problem)
+    sub = get_subproblem(Structure(problem.K, problem.stc_aoa is not None))
+    sub.set_problem(problem)
+
+    X, U, sigma = np.array(guess.x), np.array(guess.u), guess.t_f
+    t_disc = t_solve = 0.0
+    t0 = time.perf_counter()
+    disc = discretize(X, U, sigma, veh, settings.substeps)
+    t_disc += time.perf_counter() - t0
+    history: list[Iteration] = []
+    w_tr = settings.w_tr_warm if warm_start is not None else settings.w_tr
+    status, why = "max_iterations", f"not converged in {settings.max_iterations} iterations"
+    for it in range(1, settings.max_iterations + 1):
+        sub.set_weights(settings.w_nu, w_tr, w_tr * settings.w_sigma_ratio, settings.w_reg)
+        sub.set_iterate(X, U, sigma, disc)
+        t0 = time.perf_counter()
+        cvx_status, Xn, Un, sn, nu = sub.solve(settings.solver)
+        dt_solve = time.perf_counter() - t0
+        t_solve += dt_solve
+        if Xn is None:
+            status, why = "solver_error", f"subproblem {it}: {cvx_status}"
+            break
+        slack = np.abs(nu).max()
+        if problem.stc_aoa is not None:
+            slack = max(slack, np.abs(sub.s.value).max())
+        step = float(max(np.abs(Xn - X).max(), np.abs(Un - U).max() / problem.T_max, abs(sn - sigma)))
+        X, U, sigma = Xn, Un, sn
+        t0 = time.perf_counter()
+        disc = discretize(X, U, sigma, veh, settings.substeps)
+        dt_disc = time.perf_counter() - t0
+        t_disc += dt_disc
+        defect = float(np.abs(disc.defect).max())
+        stats = sub.problem.solver_stats
+        history.append(Iteration(it, sigma, float(sub.problem.value), float(slack), step, defect, w_tr,
+                                 float(stats.solve_time or 0.0), dt_solve, dt_disc))
+        if slack <= settings.nu_tol and step <= settings.step_tol and defect <= settings.defect_tol:
+            status, why = "converged", ""
+            break
+        w_tr = min(w_tr * settings.w_tr_growth, settings.w_tr_max)
+
+    traj = Trajectory(join(X, U), sigma) if np.all(np.isfinite(X)) and sigma > 0 else None
+    report, t_check = None, 0.0
+    if status == "converged" and settings.check:
+        t0 = time.perf_counter()
+        report = check_solution(problem, traj.z, traj.t_f)
+        t_check = time.perf_counter() - t0
+        if not report.passed:
+            status = "max_iterations"
+            why = (f"converged iterate failed the nonlinear check (terminal position error "
+                   f"{report.terminal_position_error:.2e}, velocity {report.terminal_velocity_error:.2e}, "
+                   f"constraint violation {report.max_constraint_violation:.2e})")
+    wall = time.perf_counter() - t_start
+    return SolveResult(
+        status=status, converged=status == "converged", iterations=len(history),
+        t_f=sigma if traj is not None else math.nan, trajectory=traj, reason=why, history=history,
+        time_discretize_s=t_disc, time_solve_s=t_solve, time_check_s=t_check,
+        time_other_s=max(wall - t_disc - t_solve - t_check, 0.0), wall_s=wall, check=report,
+        solver=settings.solver, warm_start=warm_start is not None)
+
+
+def _fit_guess(problem: Problem, guess: Trajectory) -> Trajectory:
+    if guess.K != problem.K:
+        raise GuessError(f"initial guess has K = {guess.K} nodes but the problem has K = {problem.K}")
+    return guess
