@@ -4,10 +4,17 @@
 trajectory, the per-iteration history and the time split. A result only says `converged` if it
 passed the independent nonlinear check of `check.py`.
 
+Each iteration linearizes about the current iterate, solves the convex subproblem and takes
+its solution (the paper's penalized trust region: no accept/reject test). The proximal
+trust-region weight starts small (w_tr, large steps) and grows by w_tr_growth every iteration
+(the paper's iteration-dependent w_Delta^i), so the steps shrink geometrically and the
+sequence settles even along the long, nearly flat valleys of this problem family (fast
+attitude dynamics make many attitude profiles almost equally good).
+
 Stopping rule (all three at once, after a subproblem solve):
-  * virtual control   max |nu| (and STC slack)            <= settings.nu_tol
-  * step size         max_k |z_k - z_ref,k|_inf, |dt_f|   <= settings.step_tol
-  * nonlinear defect  max |x_k propagated - x_{k+1}|      <= settings.defect_tol
+  * virtual control   max |nu| (and STC slack)                 <= nu_tol     (1e-6)
+  * step size         max(|dx|_inf, |du|_inf / T_max, |dt_f|)  <= step_tol   (1e-4)
+  * nonlinear defect  max |x_k propagated - x_{k+1}|           <= defect_tol (1e-6)
 The defect is computed by the discretization about the new iterate, which the next iteration
 needs anyway, so the test costs nothing extra.
 """
@@ -17,13 +24,13 @@ from __future__ import annotations
 import functools
 import math
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
 from ..dynamics import Vehicle
 from ..errors import GuessError, UserError
-from ..layout import CONTROL, STATE, Trajectory, join
+from ..layout import Trajectory, join
 from ..problem import Problem
 from .check import CheckReport, check_solution
 from .discretize import DEFAULT_SUBSTEPS, discretize
@@ -44,7 +51,7 @@ class Settings:
     w_tr_growth: float = 1.6  # w_tr is multiplied by this every iteration (the paper's w_Delta^i)
     w_tr_max: float = 1e4
     w_sigma_ratio: float = 1.0  # proximal weight on (t_f - t_f,ref)^2, relative to w_tr
-    w_reg: float = 0.0  # optional regularization weight on |omega|^2 + |T_lateral|^2
+    w_reg: float = 0.0  # optional regularization weight on |T_lateral|^2 (smoother thrust)
     nu_tol: float = 1e-6
     step_tol: float = 1e-4
     defect_tol: float = 1e-6

@@ -16,11 +16,13 @@ of K second-order cones.
 
 Objective (paper Eq. cost_function, with squared / proximal trust-region terms):
     sigma + w_nu (|nu|_1 + |s|_1) + w_tr sum_k (|dx_k|^2 + |du_k|^2) + w_sigma dsigma^2
+          [+ w_reg |T_lateral|^2, off by default]
 """
 
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass
 
 import cvxpy as cp
@@ -154,7 +156,9 @@ class Subproblem:
     # --- solve ------------------------------------------------------------------------
     def _solve_once(self, solver: str, options: dict) -> str:
         try:
-            self.problem.solve(solver=SOLVERS[solver], **options)
+            with warnings.catch_warnings():  # "may be inaccurate": the status says it, and we act on it
+                warnings.simplefilter("ignore", UserWarning)
+                self.problem.solve(solver=SOLVERS[solver], **options)
         except cp.error.SolverError as exc:
             return f"solver_error: {exc}"
         return self.problem.status
@@ -162,7 +166,7 @@ class Subproblem:
     def solve(self, solver: str) -> tuple[str, np.ndarray, np.ndarray, float, np.ndarray]:
         """Solve; returns (cvxpy status, X, U, sigma, nu)."""
         status = self._solve_once(solver, SOLVER_OPTIONS.get(solver, {}))
-        if status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) and SOLVER_OPTIONS.get(solver):
+        if status != cp.OPTIMAL and SOLVER_OPTIONS.get(solver):
             status = self._solve_once(solver, {})  # the solver's own, more careful defaults
         if status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE):
             return status, None, None, math.nan, None

@@ -1,0 +1,40 @@
+"""Files a solve produces: the solution .npz (the trajectory layout plus its status) and the
+problem JSON beside it.
+
+Solution .npz arrays:
+    z           (17, K) float   the trajectory, rows r(3) v(3) q(4) omega(3) m T(3) (layout.py)
+    t_f         ()      float   final time [-]
+    converged   ()      bool
+    iterations  ()      int     SCvx iterations run
+    status      ()      str     converged | infeasible | max_iterations | solver_error
+    solver      ()      str     conic solver used
+    problem     ()      str     the problem as JSON (present when the problem was given)
+`Trajectory.load_npz` reads z and t_f of such a file, so a solution is also a warm start.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from .optimizer import SolveResult
+from .problem import Problem
+
+
+def save_solution(result: SolveResult, path: str | Path, problem: Problem | None = None) -> Path | None:
+    """Write `result` as a solution .npz; returns the path, or None when there is no trajectory."""
+    if result.trajectory is None:
+        return None
+    path = Path(path)
+    extra = {"converged": result.converged, "iterations": result.iterations,
+             "status": result.status, "solver": result.solver}
+    if problem is not None:
+        extra["problem"] = problem.to_json()
+    result.trajectory.save_npz(path, **extra)
+    return path
+
+
+def write_problem(problem: Problem, path: str | Path) -> Path:
+    """Write the problem JSON (the format `Problem.load` reads)."""
+    path = Path(path)
+    path.write_text(problem.to_json() + "\n")
+    return path

@@ -1,0 +1,92 @@
+"""Benchmarks that a user can rerun: `trajdiffuser bench solve --n 50 --seed 0 [--json]`."""
+
+from __future__ import annotations
+
+import os
+import platform
+import time
+from datetime import datetime, timezone
+
+import numpy as np
+
+from . import __version__
+from .optimizer import Settings, solve
+from .problem import Problem, sample_problem
+
+TW_TARGET = 1.05  # the convergence-rate target is over problems with T/W >= this
+
+
+def machine_info() -> dict:
+    return {"machine": platform.machine(), "processor": platform.processor() or platform.machine(),
+            "cpus": os.cpu_count(), "python": platform.python_version(), "platform": platform.platform()}
+
+
+def _stats(values: list[float]) -> dict:
+    if not values:
+        return {"median": None, "p90": None, "max": None}
+    a = np.asarray(values, dtype=float)
+    return {"median": float(np.median(a)), "p90": float(np.percentile(a, 90)), "max": float(a.max())}
+
+
+def bench_solve(n: int = 50, seed: int = 0, solver: str = "clarabel", progress=None) -> dict:
+    """Cold-start SCvx over problems 0..n-1 of `seed`: convergence, iterations, wall time, split.
+
+    The first solve of a process also compiles the CVXPY problem; that one-time cost is
+    measured separately (`compile_s`) and not counted in the per-solve times.
+    """
+    if n < 1:
+        raise ValueError("n must be >= 1")
+    settings = Settings(solver=solver)
+    t0 = time.perf_counter()
+    solve(_warmup_problem(), settings=settings)
+    compile_s = time.perf_counter() - t0
+
+    rows = []
+    for i in range(n):
+        problem = sample_problem(seed, i)
+        r = solve(problem, settings=settings)
+        rows.append({"index": i, "tw": problem.thrust_to_weight, "status": r.status, "iterations": r.iterations,
+                     "wall_s": r.wall_s, "t_f": r.t_f, "split": (r.time_discretize_s, r.time_solve_s,
+                                                                 r.time_check_s, r.time_other_s)})
+        if progress is not None:
+            progress(i + 1, n, r)
+    return summarize(rows, n=n, seed=seed, solver=solver, compile_s=compile_s)
+
+
+def summarize(rows: list[dict], **meta) -> dict:
+    feasible = [r for r in rows if r["tw"] >= 1.0]
+    target = [r for r in rows if r["tw"] >= TW_TARGET]
+    conv = [r for r in rows if r["status"] == "converged"]
+    infeasible = [r for r in rows if r["status"] == "infeasible"]
+    split = np.array([r["split"] for r in conv]) if conv else np.zeros((0, 4))
+    statuses: dict[str, int] = {}
+    for r in rows:
+        statuses[r["status"]] = statuses.get(r["status"], 0) + 1
+    return {
+        **meta,
+        "n_problems": len(rows),
+        "statuses": statuses,
+        "n_tw_ge_1": len(feasible),
+        "converged_rate_tw_ge_1": _rate(feasible),
+        "n_tw_ge_1_05": len(target),
+        "converged_rate_tw_ge_1_05": _rate(target),
+        "iterations_converged": _stats([r["iterations"] for r in conv]),
+        "wall_s_converged": _stats([r["wall_s"] for r in conv]),
+        "time_split_median_s": dict(zip(("discretize", "solve", "check", "other"),
+                                        (float(v) for v in np.median(split, axis=0)))) if conv else None,
+        "infeasible_wall_s_max": max((r["wall_s"] for r in infeasible), default=None),
+        "failures": [{"index": r["index"], "tw": round(r["tw"], 3), "status": r["status"]}
+                     for r in rows if r["status"] not in ("converged", "infeasible")],
+        "machine": machine_info(),
+        "version": __version__,
+        "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+    }
+
+
+def _rate(rows: list[dict]) -> float | None:
+    return sum(r["status"] == "converged" for r in rows) / len(rows) if rows else None
+
+
+def _warmup_problem() -> Problem:
+    return Problem(r0=(2.0, 0.5, -0.5), v0=(-0.7, -0.3, -0.3), q0=(1.0, 0.0, 0.0, 0.0), omega0=(0.0, 0.0, 0.0),
+                   m_wet=3.0, m_dry=1.0, T_min=0.3, T_max=6.0, delta_max_deg=30.0)

@@ -1,0 +1,173 @@
+"""Figures of a trajectory: the 3-D flight path with thrust plumes, and time histories.
+
+Uses matplotlib's object API (`matplotlib.figure.Figure`, rendered by Agg): no pyplot state,
+no window, safe in worker processes and without a display.
+
+Plot axes: the inertial frame's first axis is up, so it is drawn as the plot's vertical z;
+inertial axes 2 and 3 are the plot's horizontal x and y.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING, Sequence
+
+import numpy as np
+from matplotlib.figure import Figure
+
+from .dynamics import dcm_inertial_from_body
+from .layout import OMEGA, Q, R, T, V, Trajectory
+
+if TYPE_CHECKING:
+    from .problem import Problem
+
+PLUME_FRACTION = 0.12  # length of the longest plume line, as a fraction of the path's extent
+_UNIT = "[non-dimensional]"
+_T_LABEL = "time t " + _UNIT
+
+
+def plot_trajectory(traj: Trajectory, path: str | Path, problem: "Problem | None" = None,
+                    title: str | None = None) -> Path:
+    """Write a PNG of `traj` to `path`: 3-D path with plumes plus six time histories.
+
+    With `problem`, the bounds (m_dry, T_min, T_max, delta_max) are drawn as dashed lines.
+    Returns the path written.
+    """
+    path = Path(path)
+    fig = Figure(figsize=(17, 9.5), dpi=110, layout="constrained")
+    grid = fig.add_gridspec(3, 3, width_ratios=[1.7, 1, 1])
+    _path_panel(fig.add_subplot(grid[:, 0], projection="3d"), traj, problem)
+    panels = [_mass_panel, _velocity_panel, _quaternion_panel, _rate_panel, _thrust_panel, _angle_panel]
+    for i, draw in enumerate(panels):
+        ax = fig.add_subplot(grid[i // 2, 1 + i % 2])
+        draw(ax, traj, problem)
+        ax.set_xlabel(_T_LABEL)
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=8, loc="best")
+    fig.suptitle(title or _default_title(traj), fontsize=13)
+    fig.savefig(path, format="png")
+    return path
+
+
+def _default_title(traj: Trajectory) -> str:
+    m = traj.group("m")[0]
+    return (f"Powered descent: t_f = {traj.t_f:.4g}, m(0) = {m[0]:.4g}, m(t_f) = {m[-1]:.4g}, "
+            f"K = {traj.K} nodes")
+
+
+# ---------------------------------------------------------------------------------------
+# 3-D path
+# ---------------------------------------------------------------------------------------
+
+def _plot_xyz(v: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Inertial (up, 2, 3) rows -> plot (x, y, z) = (axis 2, axis 3, up)."""
+    return v[1], v[2], v[0]
+
+
+def plume_vectors(traj: Trajectory) -> np.ndarray:
+    """The plume direction -C_{I<-B}(q_k) T_k at every node, inertial (3 x K), unscaled."""
+    C = dcm_inertial_from_body(traj.z[Q].T)  # (K, 3, 3)
+    thrust_inertial = np.einsum("kij,kj->ik", C, traj.z[T].T)
+    return -thrust_inertial
+
+
+def _path_panel(ax, traj: Trajectory, problem: "Problem | None") -> None:
+    r = traj.z[R]
+    extent = max(float(np.ptp(r, axis=1).max()), 1e-6)
+    plume = plume_vectors(traj)
+    t_ref = problem.T_max if problem is not None else float(np.linalg.norm(plume, axis=0).max())
+    plume = plume * (PLUME_FRACTION * extent / max(t_ref, 1e-12))
+    x, y, z = _plot_xyz(r)
+    ax.plot(x, y, np.zeros_like(z), color="0.6", ls="--", lw=1, label="ground track")
+    ax.plot(x, y, z, color="tab:blue", lw=2, marker="o", ms=3, label="path (nodes)")
+    ax.quiver(x, y, z, *_plot_xyz(plume), color="tab:red", arrow_length_ratio=0.0, lw=1.5,
+              label="plume, -thrust (scaled)")
+    ax.scatter([x[0]], [y[0]], [z[0]], color="tab:green", s=50, depthshade=False, label="start")
+    ax.scatter([0], [0], [0], color="k", marker="x", s=60, depthshade=False, label="landing site")
+    _equal_box(ax, np.hstack([r, r + plume, np.zeros((3, 1))]))
+    ax.set_xlabel("r, axis 2 " + _UNIT)
+    ax.set_ylabel("r, axis 3 " + _UNIT)
+    ax.set_zlabel("r, axis 1 = up " + _UNIT)
+    ax.set_title("Flight path (inertial frame), thrust plumes at the nodes")
+    ax.legend(fontsize=8, loc="upper left")
+
+
+def _equal_box(ax, pts: np.ndarray) -> None:
+    """Limits and box aspect so one unit has the same length on all three plot axes."""
+    lo, hi = pts.min(axis=1), pts.max(axis=1)
+    pad = 0.05 * float((hi - lo).max())
+    lo, hi = lo - pad, hi + pad
+    (x0, y0, z0), (x1, y1, z1) = _plot_xyz(lo), _plot_xyz(hi)
+    ax.set_xlim(x0, x1)
+    ax.set_ylim(y0, y1)
+    ax.set_zlim(z0, z1)
+    ax.set_box_aspect((x1 - x0, y1 - y0, z1 - z0))
+
+
+# ---------------------------------------------------------------------------------------
+# time histories
+# ---------------------------------------------------------------------------------------
+
+def _series(ax, t: np.ndarray, rows: np.ndarray, labels: Sequence[str], norm_label: str | None = None) -> None:
+    for row, label in zip(rows, labels):
+        ax.plot(t, row, marker=".", ms=4, lw=1.2, label=label)
+    if norm_label is not None:
+        ax.plot(t, np.linalg.norm(rows, axis=0), color="k", lw=1.8, label=norm_label)
+
+
+def _bound(ax, value: float, label: str, color: str = "tab:gray") -> None:
+    ax.axhline(value, color=color, ls="--", lw=1.2, label=label)
+
+
+def _mass_panel(ax, traj: Trajectory, problem: "Problem | None") -> None:
+    _series(ax, traj.times, traj.group("m"), ["m"])
+    if problem is not None:
+        _bound(ax, problem.m_dry, f"m_dry = {problem.m_dry:.3g}")
+    ax.set_ylabel("mass m " + _UNIT)
+    ax.set_title("Mass")
+
+
+def _velocity_panel(ax, traj: Trajectory, problem: "Problem | None") -> None:
+    _series(ax, traj.times, traj.z[V], ["v_1 (up)", "v_2", "v_3"], norm_label="|v|")
+    ax.set_ylabel("velocity, inertial " + _UNIT)
+    ax.set_title("Velocity")
+
+
+def _quaternion_panel(ax, traj: Trajectory, problem: "Problem | None") -> None:
+    _series(ax, traj.times, traj.z[Q], ["q_0 (scalar)", "q_1", "q_2", "q_3"])
+    ax.set_ylabel("attitude q_{B<-I} [-]")
+    ax.set_title("Attitude quaternion")
+
+
+def _rate_panel(ax, traj: Trajectory, problem: "Problem | None") -> None:
+    _series(ax, traj.times, np.rad2deg(traj.z[OMEGA]), ["ω_1", "ω_2", "ω_3"])
+    ax.set_ylabel("angular rate, body [deg / unit time]")
+    ax.set_title("Angular rate")
+
+
+def _thrust_panel(ax, traj: Trajectory, problem: "Problem | None") -> None:
+    _series(ax, traj.times, traj.z[T], ["T_1 (body axis)", "T_2", "T_3"], norm_label="|T|")
+    if problem is not None:
+        _bound(ax, problem.T_min, f"T_min = {problem.T_min:.3g}", "tab:purple")
+        _bound(ax, problem.T_max, f"T_max = {problem.T_max:.3g}", "tab:red")
+    ax.set_ylabel("thrust, body frame " + _UNIT)
+    ax.set_title("Thrust (first-order hold between nodes)")
+
+
+def thrust_angles_deg(traj: Trajectory) -> tuple[np.ndarray, np.ndarray]:
+    """Gimbal angle (thrust vs body e1) and tilt (body e1 vs up) at each node [deg]."""
+    thrust = traj.z[T]
+    gimbal = np.degrees(np.arccos(np.clip(thrust[0] / np.maximum(np.linalg.norm(thrust, axis=0), 1e-12), -1, 1)))
+    body_axis_up = dcm_inertial_from_body(traj.z[Q].T)[:, 0, 0]  # up component of body e1
+    tilt = np.degrees(np.arccos(np.clip(body_axis_up, -1, 1)))
+    return gimbal, tilt
+
+
+def _angle_panel(ax, traj: Trajectory, problem: "Problem | None") -> None:
+    gimbal, tilt = thrust_angles_deg(traj)
+    ax.plot(traj.times, gimbal, marker=".", ms=4, lw=1.2, label="gimbal δ (thrust vs body e1)")
+    ax.plot(traj.times, tilt, marker=".", ms=4, lw=1.2, label="tilt (body e1 vs up)")
+    if problem is not None:
+        _bound(ax, problem.delta_max_deg, f"δ_max = {problem.delta_max_deg:.3g} deg", "tab:red")
+    ax.set_ylabel("angle [deg]")
+    ax.set_title("Gimbal and tilt angles")
