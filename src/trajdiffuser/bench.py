@@ -90,3 +90,34 @@ def _rate(rows: list[dict]) -> float | None:
 def _warmup_problem() -> Problem:
     return Problem(r0=(2.0, 0.5, -0.5), v0=(-0.7, -0.3, -0.3), q0=(1.0, 0.0, 0.0, 0.0), omega0=(0.0, 0.0, 0.0),
                    m_wet=3.0, m_dry=1.0, T_min=0.3, T_max=6.0, delta_max_deg=30.0)
+
+
+def bench_solvers(n: int = 10, seed: int = 0, solvers: tuple[str, ...] = ("clarabel", "ecos", "qoco")) -> dict:
+    """The same cold-start problems solved with each conic solver: t_f agreement and time."""
+    per_solver: dict[str, list] = {s: [] for s in solvers}
+    for s in solvers:
+        solve(_warmup_problem(), settings=Settings(solver=s))
+    for i in range(n):
+        problem = sample_problem(seed, i)
+        if problem.infeasibility_reason() is not None:
+            continue
+        for s in solvers:
+            r = solve(problem, settings=Settings(solver=s))
+            per_solver[s].append((i, r.status, r.t_f, r.iterations, r.wall_s))
+    ref = solvers[0]
+    gaps = {}
+    for s in solvers[1:]:
+        pairs = [(a[2], b[2]) for a, b in zip(per_solver[ref], per_solver[s])
+                 if a[1] == "converged" and b[1] == "converged"]
+        gaps[f"{s}_vs_{ref}"] = {"n_both_converged": len(pairs),
+                                 "max_abs_dt_f": max((abs(x - y) for x, y in pairs), default=None)}
+    return {
+        "n": n, "seed": seed, "t_f_gaps": gaps,
+        "solvers": {s: {"converged": sum(r[1] == "converged" for r in rows),
+                        "n": len(rows),
+                        "iterations_median": _stats([r[3] for r in rows if r[1] == "converged"])["median"],
+                        "wall_s_median": _stats([r[4] for r in rows if r[1] == "converged"])["median"]}
+                    for s, rows in per_solver.items()},
+        "machine": machine_info(), "version": __version__,
+        "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+    }

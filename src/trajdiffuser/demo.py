@@ -44,5 +44,4 @@ def run_demo(out_dir: str | Path, settings: Settings = Settings(),
 
 
 def _title(result: SolveResult) -> str:
-    return (f"TrajDiffuser demo: {result.status} in {result.iterations} SCvx iterations, "
-            f"t_f = {result.t_f:.4g}, m(t_f) = {result.m_final:.4g}")
+    return f"TrajDiffuser demo: {result.status} in {result.iterations} SCvx iterations ({result.solver})"

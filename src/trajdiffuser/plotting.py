@@ -21,7 +21,8 @@ from .layout import OMEGA, Q, R, T, V, Trajectory
 if TYPE_CHECKING:
     from .problem import Problem
 
-PLUME_FRACTION = 0.12  # length of the longest plume line, as a fraction of the path's extent
+PLUME_FRACTION = 0.12  # length of a T_max plume line, as a fraction of the path's extent
+MIN_BOX_FRACTION = 0.6  # each 3-D axis spans at least this fraction of the longest (same scale)
 _UNIT = "[non-dimensional]"
 _T_LABEL = "time t " + _UNIT
 
@@ -43,16 +44,16 @@ def plot_trajectory(traj: Trajectory, path: str | Path, problem: "Problem | None
         draw(ax, traj, problem)
         ax.set_xlabel(_T_LABEL)
         ax.grid(True, alpha=0.3)
-        ax.legend(fontsize=8, loc="best")
-    fig.suptitle(title or _default_title(traj), fontsize=13)
+        ax.legend(fontsize=8, loc="best", ncol=2 if len(ax.get_lines()) > 4 else 1, framealpha=0.8)
+    stats = _stats_line(traj)
+    fig.suptitle(f"{title}\n{stats}" if title else stats, fontsize=13)
     fig.savefig(path, format="png")
     return path
 
 
-def _default_title(traj: Trajectory) -> str:
+def _stats_line(traj: Trajectory) -> str:
     m = traj.group("m")[0]
-    return (f"Powered descent: t_f = {traj.t_f:.4g}, m(0) = {m[0]:.4g}, m(t_f) = {m[-1]:.4g}, "
-            f"K = {traj.K} nodes")
+    return f"t_f = {traj.t_f:.4g},  m(0) = {m[0]:.4g},  m(t_f) = {m[-1]:.4g},  K = {traj.K} nodes"
 
 
 # ---------------------------------------------------------------------------------------
@@ -85,6 +86,7 @@ def _path_panel(ax, traj: Trajectory, problem: "Problem | None") -> None:
     ax.scatter([x[0]], [y[0]], [z[0]], color="tab:green", s=50, depthshade=False, label="start")
     ax.scatter([0], [0], [0], color="k", marker="x", s=60, depthshade=False, label="landing site")
     _equal_box(ax, np.hstack([r, r + plume, np.zeros((3, 1))]))
+    _ground(ax)
     ax.set_xlabel("r, axis 2 " + _UNIT)
     ax.set_ylabel("r, axis 3 " + _UNIT)
     ax.set_zlabel("r, axis 1 = up " + _UNIT)
@@ -93,15 +95,25 @@ def _path_panel(ax, traj: Trajectory, problem: "Problem | None") -> None:
 
 
 def _equal_box(ax, pts: np.ndarray) -> None:
-    """Limits and box aspect so one unit has the same length on all three plot axes."""
+    """Limits and box aspect so one unit has the same length on all three plot axes; a thin
+    axis is widened (about its centre) to MIN_BOX_FRACTION of the longest so it stays legible."""
     lo, hi = pts.min(axis=1), pts.max(axis=1)
-    pad = 0.05 * float((hi - lo).max())
-    lo, hi = lo - pad, hi + pad
+    span = 1.1 * max(float((hi - lo).max()), 1e-6)
+    half = np.maximum(1.1 * (hi - lo), MIN_BOX_FRACTION * span) / 2
+    lo, hi = (lo + hi) / 2 - half, (lo + hi) / 2 + half
     (x0, y0, z0), (x1, y1, z1) = _plot_xyz(lo), _plot_xyz(hi)
     ax.set_xlim(x0, x1)
     ax.set_ylim(y0, y1)
     ax.set_zlim(z0, z1)
     ax.set_box_aspect((x1 - x0, y1 - y0, z1 - z0))
+    ax.locator_params(nbins=5)
+
+
+def _ground(ax) -> None:
+    """The ground plane, up = 0 (the problem has no altitude constraint: a path may dip below)."""
+    (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
+    gx, gy = np.meshgrid([x0, x1], [y0, y1])
+    ax.plot_surface(gx, gy, np.zeros_like(gx), color="tab:brown", alpha=0.12, shade=False)
 
 
 # ---------------------------------------------------------------------------------------
@@ -135,7 +147,7 @@ def _velocity_panel(ax, traj: Trajectory, problem: "Problem | None") -> None:
 
 def _quaternion_panel(ax, traj: Trajectory, problem: "Problem | None") -> None:
     _series(ax, traj.times, traj.z[Q], ["q_0 (scalar)", "q_1", "q_2", "q_3"])
-    ax.set_ylabel("attitude q_{B<-I} [-]")
+    ax.set_ylabel(r"attitude $q_{B\leftarrow I}$ [-]")
     ax.set_title("Attitude quaternion")
 
 

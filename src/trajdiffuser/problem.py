@@ -26,7 +26,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from .errors import ProblemError
+from .errors import ProblemError, UserError
 
 Vec3 = tuple[float, float, float]
 Quat = tuple[float, float, float, float]
@@ -179,7 +179,7 @@ class Problem:
         try:
             data = json.loads(text)
         except json.JSONDecodeError as exc:
-            raise ProblemError("<file>", None, f"is not valid JSON: {exc}") from None
+            raise UserError(f"problem file is not valid JSON: {exc}") from None
         return cls.from_dict(data)
 
     @classmethod
@@ -188,7 +188,7 @@ class Problem:
         try:
             text = path.read_text()
         except OSError as exc:
-            raise ProblemError("<file>", str(path), f"cannot be read: {exc.strerror}") from None
+            raise UserError(f"cannot read problem file '{path}': {exc.strerror}") from None
         return cls.from_json(text)
 
 

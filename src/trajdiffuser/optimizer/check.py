@@ -98,6 +98,7 @@ def node_violations(problem: Problem, z: np.ndarray) -> dict[str, float]:
         "final_rate": np.abs(X[10:13, -1]).max(),
         "final_thrust_lateral": np.abs(U[1:3, -1]).max(),
         "m_dry": max(0.0, (problem.m_dry - X[13]).max()),
+        "altitude": max(0.0, (-X[0]).max()),
         "T_min": max(0.0, (problem.T_min - thrust).max()),
         "T_max": max(0.0, (thrust - problem.T_max).max()),
         "gimbal": max(0.0, (cos_d * thrust - U[0]).max()),

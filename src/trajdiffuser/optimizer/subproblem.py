@@ -95,6 +95,9 @@ class Subproblem:
             U[1:3, -1] == 0,
             # state and control constraints (Eqs. state_constraints2, control_constraints2)
             X[13, :] >= p["m_dry"],
+            # not in the paper: the vehicle stays above the ground (r_up >= 0) at the nodes;
+            # without it a few minimum-time solutions dip below the pad before landing
+            X[0, :] >= 0,
             cp.sum(cp.multiply(p["thrust_dir"], U), axis=0) >= p["T_min"],
             cp.norm(U, 2, axis=0) <= p["T_max"],
             p["cos_delta"] * cp.norm(U, 2, axis=0) <= U[0, :],
