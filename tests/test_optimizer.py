@@ -1,0 +1,390 @@
+"""End-to-end SCvx tests in the style of cvxgrp/cvxpygen's test_E2E_*: parametrized over
+sampled problems x conic solvers, each result checked against an independent reference
+(an adaptive integrator of independently written dynamics, the other solver, the mirrored
+problem, a warm restart) within a stated tolerance.
+
+Every (problem, solver) pair is solved once per module (fixture `solved`) and shared.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+
+import numpy as np
+import pytest
+
+from trajdiffuser.errors import GuessError, UserError
+from trajdiffuser.layout import Trajectory
+from trajdiffuser.optimizer import STATUSES, Settings, check_solution, cold_start, solve
+from trajdiffuser.optimizer.check import CONSTRAINT_TOL, TERMINAL_TOL, node_violations
+from trajdiffuser.optimizer.subproblem import stc_value
+from trajdiffuser.problem import StcAoa, sample_problem
+
+from _reference import MIRROR_ROWS, angle_of_attack_deg, mirror_problem, propagate_foh
+
+SEED = 0
+# The first four problems of root seed 0 with T/W >= 1.05 (test_problem_choice checks it).
+INDICES = (0, 1, 2, 3)
+SOLVERS = ("clarabel", "ecos")
+T_F_TOL = 1e-4  # agreement of t_f between independent routes to the same optimum
+MIRROR_Z_TOL = 1e-3  # agreement of the mirrored trajectory
+
+# ---------------------------------------------------------------------------------------
+# Known bug (see the report in test_default_result_is_stationary): with the default Settings,
+# SCvx stops on a point that is not stationary. w_tr grows 1.6x per iteration, which shrinks
+# the step geometrically, so the stopping rule (step <= 1e-4) fires while t_f is still
+# decreasing; the returned t_f then depends on the solver's round-off, and a warm restart
+# keeps moving it. These cases fail for that reason (numbers measured at the time of writing).
+# ---------------------------------------------------------------------------------------
+NOT_STATIONARY = ("SCvx default settings stop at a non-stationary point (geometric w_tr growth "
+                  "freezes the iterate): t_f depends on the solver path")
+
+
+def xfail_not_stationary(measured: str):
+    return pytest.mark.xfail(strict=True, reason=f"{NOT_STATIONARY}; measured {measured}")
+
+
+def cases(values, known: dict):
+    """pytest.params of `values`, with the xfail marks of `known` (value -> measured text)."""
+    return [pytest.param(*(v if isinstance(v, tuple) else (v,)),
+                         marks=[xfail_not_stationary(known[v])] if v in known else [])
+            for v in values]
+
+
+PROBLEM_SOLVER = [(i, s) for i in INDICES for s in SOLVERS]
+
+
+@pytest.fixture(scope="module")
+def solved():
+    cache: dict = {}
+
+    def get(index: int, solver: str = "clarabel", mirrored: bool = False):
+        key = (index, solver, mirrored)
+        if key not in cache:
+            p = sample_problem(SEED, index)
+            if mirrored:
+                p = mirror_problem(p)
+            cache[key] = (p, solve(p, settings=Settings(solver=solver)))
+        return cache[key]
+
+    return get
+
+
+def test_problem_choice():
+    tw = [sample_problem(SEED, i).thrust_to_weight for i in range(max(INDICES) + 1)]
+    assert [i for i, r in enumerate(tw) if r >= 1.05][:len(INDICES)] == list(INDICES)
+
+
+# ---------------------------------------------------------------------------------------
+# convergence and the independent checks
+# ---------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("index,solver", PROBLEM_SOLVER)
+def test_converges_and_passes_check(solved, index, solver):
+    p, r = solved(index, solver)
+    assert r.status == "converged", r.reason
+    assert r.converged is True and r.status in STATUSES
+    assert r.solver == solver and r.warm_start is False
+    assert 1 <= r.iterations <= Settings().max_iterations
+    assert r.trajectory is not None and r.trajectory.K == p.K
+    assert r.t_f == r.trajectory.t_f and 0 < r.t_f < 20
+    assert r.m_final == r.trajectory.z[13, -1]
+    c = r.check
+    assert c is not None and c.passed
+    assert c.terminal_position_error <= TERMINAL_TOL
+    assert c.terminal_velocity_error <= TERMINAL_TOL
+    assert c.max_constraint_violation <= CONSTRAINT_TOL
+
+
+@pytest.mark.parametrize("index,solver", PROBLEM_SOLVER)
+def test_recheck_with_check_solution(solved, index, solver):
+    p, r = solved(index, solver)
+    c = check_solution(p, r.trajectory.z, r.trajectory.t_f)
+    assert c.passed
+    assert c.to_dict() == r.check.to_dict()  # deterministic and the same as solve's own check
+
+
+@pytest.mark.parametrize("index,solver", PROBLEM_SOLVER)
+def test_independent_propagation(solved, index, solver):
+    """Integrate independently written dynamics under the solution's FOH controls."""
+    p, r = solved(index, solver)
+    z = r.trajectory.z
+    Xp = propagate_foh(p, z, r.t_f)
+    assert np.linalg.norm(Xp[0:3, -1]) <= TERMINAL_TOL
+    assert np.linalg.norm(Xp[3:6, -1] - np.array(p.v_f)) <= TERMINAL_TOL
+    assert np.abs(Xp - z[:14]).max() <= TERMINAL_TOL
+    assert abs(np.linalg.norm(Xp[6:10, -1]) - 1.0) <= 1e-8
+
+
+@pytest.mark.parametrize("index,solver", PROBLEM_SOLVER)
+def test_node_constraints(solved, index, solver):
+    p, r = solved(index, solver)
+    z = r.trajectory.z
+    tol = CONSTRAINT_TOL
+    T = z[14:17]
+    thrust = np.linalg.norm(T, axis=0)
+    assert thrust.min() >= p.T_min - tol
+    assert thrust.max() <= p.T_max + tol
+    gimbal_deg = np.degrees(np.arccos(np.clip(T[0] / thrust, -1, 1)))
+    assert np.all(T[0] >= math.cos(math.radians(p.delta_max_deg)) * thrust - tol), gimbal_deg.max()
+    assert z[13].min() >= p.m_dry - tol
+    assert np.all(np.diff(z[13]) <= tol)  # mass only decreases
+    # boundary conditions
+    assert z[:14, 0] == pytest.approx(p.x0, abs=tol)
+    assert z[0:3, -1] == pytest.approx([0, 0, 0], abs=tol)
+    assert z[3:6, -1] == pytest.approx(p.v_f, abs=tol)
+    assert z[6:10, -1] == pytest.approx([1, 0, 0, 0], abs=tol)
+    assert z[10:13, -1] == pytest.approx([0, 0, 0], abs=tol)
+    assert z[15:17, -1] == pytest.approx([0, 0], abs=tol)
+    assert max(node_violations(p, z).values()) <= tol
+
+
+# ---------------------------------------------------------------------------------------
+# independent routes to the same t_f
+# ---------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("index", cases(INDICES, {
+    0: "t_f(ecos) - t_f(clarabel) = -6.0e-4",
+    1: "t_f(ecos) - t_f(clarabel) = -4.3e-4",
+    2: "t_f(ecos) - t_f(clarabel) = +6.8e-4",
+    3: "t_f(ecos) - t_f(clarabel) = -1.7e-4",
+}))
+def test_solvers_agree_on_t_f(solved, index):
+    _, rc = solved(index, "clarabel")
+    _, re = solved(index, "ecos")
+    assert rc.converged and re.converged
+    assert abs(re.t_f - rc.t_f) <= T_F_TOL, f"t_f clarabel {rc.t_f:.7f}, ecos {re.t_f:.7f}"
+
+
+@pytest.mark.parametrize("index,solver", cases(PROBLEM_SOLVER, {}))
+def test_mirrored_problem(solved, index, solver):
+    """Mirroring across the lateral axis 3 maps the solution to the mirrored solution."""
+    p, r = solved(index, solver)
+    pm, rm = solved(index, solver, mirrored=True)
+    assert rm.converged, rm.reason
+    assert abs(rm.t_f - r.t_f) <= T_F_TOL, f"t_f {r.t_f:.7f} vs mirrored {rm.t_f:.7f}"
+    dz = np.abs(MIRROR_ROWS[:, None] * r.trajectory.z - rm.trajectory.z).max()
+    assert dz <= MIRROR_Z_TOL, f"mirrored trajectory differs by {dz:.2e}"
+
+
+def test_mirror_map_is_a_symmetry_of_the_check(solved):
+    """The mirror of a solution passes the mirrored problem's check: the map itself is right."""
+    p, r = solved(INDICES[0], "clarabel")
+    pm = mirror_problem(p)
+    zm = MIRROR_ROWS[:, None] * r.trajectory.z
+    cm = check_solution(pm, zm, r.t_f)
+    assert cm.passed
+    assert cm.terminal_position_error == pytest.approx(r.check.terminal_position_error, rel=1e-6, abs=1e-12)
+
+
+@pytest.mark.parametrize("index,solver", cases(PROBLEM_SOLVER, {
+    (0, "clarabel"): "6 iterations, t_f moved by -1.3e-3",
+    (0, "ecos"): "6 iterations, t_f moved by -1.3e-3",
+    (1, "clarabel"): "7 iterations, t_f moved by -2.0e-3",
+    (1, "ecos"): "7 iterations, t_f moved by -2.0e-3",
+    (2, "clarabel"): "6 iterations, t_f moved by -1.5e-3",
+    (2, "ecos"): "6 iterations, t_f moved by -1.5e-3",
+    (3, "clarabel"): "8 iterations, t_f moved by -1.6e-3",
+    (3, "ecos"): "8 iterations, t_f moved by -1.6e-3",
+}))
+def test_warm_start_from_solution(solved, index, solver):
+    p, r = solved(index, solver)
+    w = solve(p, warm_start=r.trajectory, settings=Settings(solver=solver))
+    assert w.converged and w.warm_start is True
+    assert w.iterations <= 2, f"{w.iterations} iterations, t_f {r.t_f:.7f} -> {w.t_f:.7f}"
+    assert abs(w.t_f - r.t_f) <= T_F_TOL, f"t_f {r.t_f:.7f} -> {w.t_f:.7f}"
+
+
+# ---------------------------------------------------------------------------------------
+# the known bug, shown against a reference stationary point
+# ---------------------------------------------------------------------------------------
+
+REF_INDEX = 1
+# A constant trust-region weight (no growth) lets SCvx run on until the step is small
+# because the point is stationary, not because the trust region froze it.
+REF_SETTINGS = Settings(w_tr_warm=0.003, w_tr_growth=1.0, max_iterations=400)
+
+
+@pytest.fixture(scope="module")
+def reference(solved):
+    p, r = solved(REF_INDEX, "clarabel")
+    ref = solve(p, warm_start=r.trajectory, settings=REF_SETTINGS)
+    assert ref.converged, ref.reason
+    return p, r, ref
+
+
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_reference_point_is_stationary(reference, solver):
+    """At a stationary point the criteria above hold: a warm restart converges at once, to the
+    same t_f, for either solver."""
+    p, _, ref = reference
+    assert ref.check.passed
+    w = solve(p, warm_start=ref.trajectory, settings=Settings(solver=solver))
+    assert w.converged and w.iterations <= 2
+    assert abs(w.t_f - ref.t_f) <= T_F_TOL
+
+
+@pytest.mark.xfail(strict=True, reason=f"{NOT_STATIONARY}; measured on seed 0 index 1: default t_f 3.6854 "
+                                       "vs stationary t_f 3.3895 (+8.7 %)")
+def test_default_result_is_stationary(reference):
+    """Default Settings should return a point at least as good as the reference stationary
+    point reached from it (to T_F_TOL)."""
+    _, r, ref = reference
+    assert r.t_f <= ref.t_f + T_F_TOL, f"default t_f {r.t_f:.6f}, stationary t_f {ref.t_f:.6f}"
+
+
+# ---------------------------------------------------------------------------------------
+# other solvers, guesses, settings, results
+# ---------------------------------------------------------------------------------------
+
+QOCO_INDEX = 2
+
+
+def test_qoco(solved):
+    p, rc = solved(QOCO_INDEX, "clarabel")
+    _, r = solved(QOCO_INDEX, "qoco")
+    assert r.converged, r.reason
+    assert r.check.passed and r.solver == "qoco"
+    assert max(node_violations(p, r.trajectory.z).values()) <= CONSTRAINT_TOL
+    assert abs(r.t_f - rc.t_f) <= 0.05 * rc.t_f  # same basin; the tight comparison is the xfail above
+
+
+def test_warm_start_with_wrong_K_raises(solved):
+    p, r = solved(INDICES[0], "clarabel")
+    z = r.trajectory.z[:, ::2]  # 10 nodes instead of 20
+    with pytest.raises(GuessError, match="K"):
+        solve(p, warm_start=Trajectory(z, r.t_f))
+    assert issubclass(GuessError, UserError)
+
+
+@pytest.mark.parametrize("bad", [np.zeros((16, 20)), np.zeros((17, 2)), np.zeros(17)])
+def test_trajectory_shape_is_checked(bad):
+    with pytest.raises(GuessError):
+        Trajectory(bad, 3.0)
+
+
+@pytest.mark.parametrize("t_f", [0.0, -1.0, math.nan, math.inf])
+def test_trajectory_t_f_is_checked(t_f):
+    with pytest.raises(GuessError):
+        Trajectory(np.ones((17, 20)), t_f)
+
+
+def test_trajectory_rejects_non_finite():
+    z = np.ones((17, 20))
+    z[3, 4] = math.nan
+    with pytest.raises(GuessError):
+        Trajectory(z, 3.0)
+
+
+def test_trajectory_npz_round_trip(solved, tmp_path):
+    _, r = solved(INDICES[0], "clarabel")
+    path = tmp_path / "guess.npz"
+    r.trajectory.save_npz(path)
+    back = Trajectory.load_npz(path)
+    assert np.array_equal(back.z, r.trajectory.z) and back.t_f == r.t_f
+    assert not back.z.flags.writeable
+    np.savez(tmp_path / "bad.npz", x=np.zeros(3))
+    with pytest.raises(GuessError):
+        Trajectory.load_npz(tmp_path / "bad.npz")
+    (tmp_path / "junk.npz").write_text("not a zip")
+    with pytest.raises(GuessError):
+        Trajectory.load_npz(tmp_path / "junk.npz")
+
+
+@pytest.mark.parametrize("name", ["mosek", "CLARABEL", "", "scs"])
+def test_unknown_solver_raises(name):
+    with pytest.raises(UserError) as info:
+        Settings(solver=name)
+    assert "clarabel" in str(info.value)
+
+
+def test_bad_max_iterations():
+    with pytest.raises(UserError):
+        Settings(max_iterations=0)
+
+
+@pytest.mark.parametrize("index,solver", PROBLEM_SOLVER[:2])
+def test_history_and_time_split(solved, index, solver):
+    p, r = solved(index, solver)
+    assert len(r.history) == r.iterations
+    assert [h.iteration for h in r.history] == list(range(1, r.iterations + 1))
+    for h in r.history:
+        for f in dataclasses.fields(h):
+            v = getattr(h, f.name)
+            assert math.isfinite(v), f.name
+            if f.name != "cost":
+                assert v >= 0, f"{f.name} = {v}"
+    assert r.history[-1].t_f == r.t_f
+    last = r.history[-1]
+    s = Settings()
+    assert last.nu_norm <= s.nu_tol and last.step <= s.step_tol and last.defect <= s.defect_tol
+    assert all(b.w_tr >= a.w_tr for a, b in zip(r.history, r.history[1:]))
+    split = [r.time_discretize_s, r.time_solve_s, r.time_check_s, r.time_other_s]
+    assert all(t >= 0 for t in split) and r.time_discretize_s > 0 and r.time_solve_s > 0 and r.time_check_s > 0
+    assert sum(split) == pytest.approx(r.wall_s, rel=1e-6, abs=1e-6)
+    assert r.time_solve_s >= sum(h.subproblem_s for h in r.history) - 1e-9
+    assert all(h.subproblem_s >= h.solver_s for h in r.history)
+    summary = json.loads(json.dumps(r.summary()))
+    assert {"status", "converged", "iterations", "t_f", "m_final", "wall_s"} <= set(summary)
+    assert len(summary["history"]) == r.iterations
+
+
+def test_cold_start_fits_the_boundary():
+    p = sample_problem(SEED, INDICES[0])
+    g = cold_start(p)
+    assert g.K == p.K and g.t_f == p.t_f_guess
+    assert g.z[:14, 0] == pytest.approx(np.concatenate([p.r0, p.v0, [1, 0, 0, 0], [0, 0, 0], [p.m_wet]]))
+    assert g.z[0:3, -1] == pytest.approx([0, 0, 0]) and g.z[3:6, -1] == pytest.approx(p.v_f)
+
+
+def test_infeasible_result_fields():
+    p = sample_problem(SEED, INDICES[0])
+    p = p.replace(T_max=0.9 * p.m_wet, T_min=min(p.T_min, 0.5))
+    r = solve(p, settings=Settings(solver="ecos"))
+    assert r.status == "infeasible" and not r.converged and r.iterations == 0
+    assert r.history == [] and r.check is None and math.isnan(r.m_final)
+    json.dumps(r.summary(), allow_nan=True)
+
+
+# ---------------------------------------------------------------------------------------
+# the angle-of-attack state-triggered constraint
+# ---------------------------------------------------------------------------------------
+
+STC_INDEX = 2  # its unconstrained optimum reaches |v| ~ 2.95 > V_alpha with a large angle of attack
+
+
+@pytest.fixture(scope="module")
+def stc_case(solved):
+    p, r = solved(STC_INDEX, "clarabel")
+    ps = p.replace(stc_aoa=StcAoa())
+    return p, r, ps, solve(ps)
+
+
+def test_stc_is_active_on_the_unconstrained_optimum(stc_case):
+    p, r, ps, _ = stc_case
+    stc = ps.stc_aoa
+    z = r.trajectory.z
+    speed = np.linalg.norm(z[3:6], axis=0)
+    aoa = angle_of_attack_deg(z)
+    violating = (speed > stc.V_alpha) & (aoa > stc.alpha_max_deg)
+    assert violating.any(), "pick another problem: the STC would be inactive"
+    h = stc_value(z[:14], stc.V_alpha, math.radians(stc.alpha_max_deg))
+    assert h.max() > 1e-3
+
+
+def test_stc_solution_satisfies_the_constraint(stc_case):
+    p, r, ps, rs = stc_case
+    assert rs.converged, rs.reason
+    assert rs.check.passed and "stc_aoa" in rs.check.violations
+    stc = ps.stc_aoa
+    z = rs.trajectory.z
+    h = stc_value(z[:14], stc.V_alpha, math.radians(stc.alpha_max_deg))
+    assert h.max() <= 1e-6
+    speed = np.linalg.norm(z[3:6], axis=0)
+    aoa = angle_of_attack_deg(z)
+    triggered = speed > stc.V_alpha + 1e-6
+    assert np.all(aoa[triggered] <= stc.alpha_max_deg + 1e-3), (speed, aoa)
+    # the other constraints still hold
+    assert max(v for k, v in node_violations(ps, z).items()) <= CONSTRAINT_TOL
