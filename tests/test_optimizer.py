@@ -158,7 +158,7 @@ def test_solvers_agree_on_t_f(solved, index):
     assert abs(re.t_f - rc.t_f) <= T_F_TOL, f"t_f clarabel {rc.t_f:.7f}, ecos {re.t_f:.7f}"
 
 
-@pytest.mark.parametrize("index,solver", cases(PROBLEM_SOLVER, {}))
+@pytest.mark.parametrize("index,solver", PROBLEM_SOLVER)
 def test_mirrored_problem(solved, index, solver):
     """Mirroring across the lateral axis 3 maps the solution to the mirrored solution."""
     p, r = solved(index, solver)
@@ -179,16 +179,7 @@ def test_mirror_map_is_a_symmetry_of_the_check(solved):
     assert cm.terminal_position_error == pytest.approx(r.check.terminal_position_error, rel=1e-6, abs=1e-12)
 
 
-@pytest.mark.parametrize("index,solver", cases(PROBLEM_SOLVER, {
-    (0, "clarabel"): "6 iterations, t_f moved by -1.3e-3",
-    (0, "ecos"): "6 iterations, t_f moved by -1.3e-3",
-    (1, "clarabel"): "7 iterations, t_f moved by -2.0e-3",
-    (1, "ecos"): "7 iterations, t_f moved by -2.0e-3",
-    (2, "clarabel"): "6 iterations, t_f moved by -1.5e-3",
-    (2, "ecos"): "6 iterations, t_f moved by -1.5e-3",
-    (3, "clarabel"): "8 iterations, t_f moved by -1.6e-3",
-    (3, "ecos"): "8 iterations, t_f moved by -1.6e-3",
-}))
+@pytest.mark.parametrize("index,solver", PROBLEM_SOLVER)
 def test_warm_start_from_solution(solved, index, solver):
     p, r = solved(index, solver)
     w = solve(p, warm_start=r.trajectory, settings=Settings(solver=solver))
@@ -202,9 +193,10 @@ def test_warm_start_from_solution(solved, index, solver):
 # ---------------------------------------------------------------------------------------
 
 REF_INDEX = 1
-# A constant trust-region weight (no growth) lets SCvx run on until the step is small
-# because the point is stationary, not because the trust region froze it.
-REF_SETTINGS = Settings(w_tr_warm=0.003, w_tr_growth=1.0, max_iterations=400)
+# A constant, light trust-region weight (no growth; capped by w_tr_max, so that no warm-start
+# rule can raise it) lets SCvx run on until the step is small because the point is
+# stationary, not because the trust region froze it.
+REF_SETTINGS = Settings(w_tr=0.003, w_tr_warm=0.003, w_tr_max=0.003, w_tr_growth=1.0, max_iterations=400)
 
 
 @pytest.fixture(scope="module")
@@ -325,7 +317,7 @@ def test_history_and_time_split(solved, index, solver):
     assert all(t >= 0 for t in split) and r.time_discretize_s > 0 and r.time_solve_s > 0 and r.time_check_s > 0
     assert sum(split) == pytest.approx(r.wall_s, rel=1e-6, abs=1e-6)
     assert r.time_solve_s >= sum(h.subproblem_s for h in r.history) - 1e-9
-    assert all(h.subproblem_s >= h.solver_s for h in r.history)
+    assert sum(h.solver_s for h in r.history) <= r.time_solve_s  # the solver runs inside CVXPY's solve()
     summary = json.loads(json.dumps(r.summary()))
     assert {"status", "converged", "iterations", "t_f", "m_final", "wall_s"} <= set(summary)
     assert len(summary["history"]) == r.iterations

@@ -50,6 +50,8 @@ class Settings:
     w_tr_warm: float = 1.0  # ... when warm-started (the guess is trusted to be near a solution)
     w_tr_growth: float = 1.6  # w_tr is multiplied by this every iteration (the paper's w_Delta^i)
     w_tr_max: float = 1e4
+    polish_defect: float = 1e-5  # a warm start with defects below this is only polished ...
+    w_tr_polish: float = 100.0  # ... at this weight (about where cold solves end)
     w_sigma_ratio: float = 1.0  # proximal weight on (t_f - t_f,ref)^2, relative to w_tr
     w_reg: float = 0.0  # optional regularization weight on |T_lateral|^2 (smoother thrust)
     nu_tol: float = 1e-6
@@ -157,7 +159,7 @@ def solve(problem: Problem, warm_start: Trajectory | None = None, settings: Sett
     disc = discretize(X, U, sigma, veh, settings.substeps)
     t_disc += time.perf_counter() - t0
     history: list[Iteration] = []
-    w_tr = settings.w_tr_warm if warm_start is not None else settings.w_tr
+    w_tr = _initial_weight(warm_start is not None, float(np.abs(disc.defect).max()), settings)
     status, why = "max_iterations", f"not converged in {settings.max_iterations} iterations"
     for it in range(1, settings.max_iterations + 1):
         sub.set_weights(settings.w_nu, w_tr, w_tr * settings.w_sigma_ratio, settings.w_reg)
@@ -187,6 +189,8 @@ def solve(problem: Problem, warm_start: Trajectory | None = None, settings: Sett
             break
         w_tr = min(w_tr * settings.w_tr_growth, settings.w_tr_max)
 
+    if status == "converged":
+        U = _clip_thrust(U, problem)
     traj = Trajectory(join(X, U), sigma) if np.all(np.isfinite(X)) and sigma > 0 else None
     report, t_check = None, 0.0
     if status == "converged" and settings.check:
@@ -205,6 +209,24 @@ def solve(problem: Problem, warm_start: Trajectory | None = None, settings: Sett
         time_discretize_s=t_disc, time_solve_s=t_solve, time_check_s=t_check,
         time_other_s=max(wall - t_disc - t_solve - t_check, 0.0), wall_s=wall, check=report,
         solver=settings.solver, warm_start=warm_start is not None)
+
+
+def _clip_thrust(U: np.ndarray, problem: Problem) -> np.ndarray:
+    """Scale each node's thrust into [T_min, T_max]. Interior-point solvers meet the cones only
+    to their tolerance (ECOS: ~3e-6 over T_max here); the nonlinear check that follows
+    verifies the dynamics with the clipped thrust."""
+    norm = np.maximum(np.linalg.norm(U, axis=0), 1e-12)
+    return U * (np.clip(norm, problem.T_min, problem.T_max) / norm)
+
+
+def _initial_weight(warm: bool, defect: float, settings: Settings) -> float:
+    """Cold starts begin with large steps. A warm start that already satisfies the dynamics
+    (e.g. a converged solution) is only polished, at a large weight, so that SCvx does not
+    wander along the nearly flat valleys of t_f; other warm starts begin at w_tr_warm."""
+    if not warm:
+        return settings.w_tr
+    w = settings.w_tr_polish if defect <= settings.polish_defect else settings.w_tr_warm
+    return min(w, settings.w_tr_max)
 
 
 def _fit_guess(problem: Problem, guess: Trajectory) -> Trajectory:

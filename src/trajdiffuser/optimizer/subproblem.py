@@ -37,7 +37,10 @@ SOLVERS = {"clarabel": cp.CLARABEL, "ecos": cp.ECOS, "qoco": "QOCO"}
 # Clarabel spends ~40 % of its time in iterative refinement, which this (deviation-form, well
 # scaled) subproblem does not need: off by default (13.2 -> 8.4 ms per solve, same iterates on
 # the tuning set). A solve that fails without it is retried with Clarabel's defaults.
-SOLVER_OPTIONS: dict[str, dict] = {"clarabel": {"iterative_refinement_enable": False}}
+# ECOS's default tolerances (1e-8, relative) leave node constraint violations ~1e-6, at the
+# nonlinear check's limit; tighter ones cost about one interior-point iteration.
+SOLVER_OPTIONS: dict[str, dict] = {"clarabel": {"iterative_refinement_enable": False},
+                                   "ecos": {"feastol": 1e-10, "abstol": 1e-10, "reltol": 1e-10}}
 
 
 @dataclass(frozen=True)
