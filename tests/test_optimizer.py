@@ -35,8 +35,10 @@ MIRROR_Z_TOL = 1e-3  # agreement of the mirrored trajectory
 # Known bug (see the report in test_default_result_is_stationary): with the default Settings,
 # SCvx stops on a point that is not stationary. w_tr grows 1.6x per iteration, which shrinks
 # the step geometrically, so the stopping rule (step <= 1e-4) fires while t_f is still
-# decreasing; the returned t_f then depends on the solver's round-off, and a warm restart
-# keeps moving it. These cases fail for that reason (numbers measured at the time of writing).
+# decreasing; the returned t_f then depends on the solver path (ECOS vs Clarabel), and a
+# restart with a light trust region keeps lowering it (a warm start from a converged solution
+# is polished at Settings.w_tr_polish, which hides this). These cases fail for that reason
+# (numbers measured at the time of writing; strict: a fix makes them XPASS, then drop the mark).
 # ---------------------------------------------------------------------------------------
 NOT_STATIONARY = ("SCvx default settings stop at a non-stationary point (geometric w_tr growth "
                   "freezes the iterate): t_f depends on the solver path")
@@ -147,9 +149,9 @@ def test_node_constraints(solved, index, solver):
 
 @pytest.mark.parametrize("index", cases(INDICES, {
     0: "t_f(ecos) - t_f(clarabel) = -6.0e-4",
-    1: "t_f(ecos) - t_f(clarabel) = -4.3e-4",
-    2: "t_f(ecos) - t_f(clarabel) = +6.8e-4",
-    3: "t_f(ecos) - t_f(clarabel) = -1.7e-4",
+    1: "t_f(ecos) - t_f(clarabel) = -5.0e-4",
+    2: "t_f(ecos) - t_f(clarabel) = +9.5e-4",
+    3: "t_f(ecos) - t_f(clarabel) = -1.3e-3",
 }))
 def test_solvers_agree_on_t_f(solved, index):
     _, rc = solved(index, "clarabel")
