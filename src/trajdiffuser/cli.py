@@ -229,19 +229,22 @@ def _add_bench(sub, fmt) -> None:
                          help="cold-start SCvx over sampled problems",
                          description="Cold-start SCvx over problems 0..N-1 of root seed SEED: convergence "
                                      "rate, iterations, wall time and its split. Progress goes to stderr.")
-    s.add_argument("--n", type=_positive_int, default=50, help="number of problems (default 50)")
-    s.add_argument("--seed", type=int, default=0, help="root seed (default 0)")
+    _add_sample_args(s, n_default=50)
     s.add_argument("--solver", choices=SOLVER_CHOICES, default="clarabel", help="conic solver (default clarabel)")
-    s.add_argument("--json", action="store_true", help="print the results as one JSON object")
     s.set_defaults(func=cmd_bench_solve)
     c = kinds.add_parser("solvers", formatter_class=fmt, epilog=EXIT_CODES_EPILOG,
                          help="the same problems with Clarabel, ECOS and QOCO: t_f agreement",
                          description="Cold-start SCvx on problems 0..N-1 of SEED with each conic solver; "
                                      "reports the largest t_f difference to Clarabel and each solver's time.")
-    c.add_argument("--n", type=_positive_int, default=10, help="number of problems (default 10)")
-    c.add_argument("--seed", type=int, default=0, help="root seed (default 0)")
-    c.add_argument("--json", action="store_true", help="print the results as one JSON object")
+    _add_sample_args(c, n_default=10)
     c.set_defaults(func=cmd_bench_solvers)
+
+
+def _add_sample_args(p: argparse.ArgumentParser, n_default: int) -> None:
+    """--n, --seed and --json, shared by the benchmarks over sampled problems."""
+    p.add_argument("--n", type=_positive_int, default=n_default, help=f"number of problems (default {n_default})")
+    p.add_argument("--seed", type=int, default=0, help="root seed (default 0)")
+    p.add_argument("--json", action="store_true", help="print the results as one JSON object")
 
 
 def cmd_bench_solvers(args: argparse.Namespace) -> int:
