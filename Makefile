@@ -12,7 +12,9 @@ install: $(STAMP)
 # Re-installs when the dependency list or the pinned versions change.
 $(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install $(PIP_FLAGS) -c constraints.txt -e '.[test]'
+	$(PY) -m pip install $(PIP_FLAGS) -c constraints.txt -e '.[test,cluster]'
+	@# compile the numba discretization kernels once (cached beside the source, ~10 s)
+	$(PY) -c "from trajdiffuser.demo import DEFAULT_PROBLEM as p; from trajdiffuser.optimizer import solve; solve(p)" >/dev/null
 	@touch $(STAMP)
 
 demo: install

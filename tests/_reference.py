@@ -1,7 +1,9 @@
 """Independent references shared by the tests (not collected: no test_ prefix).
 
 Written from the textbook equations in matrix form, without trajdiffuser.dynamics or the
-optimizer's own check, so that an error there cannot hide itself.
+optimizer's own check, so that an error there cannot hide itself. The one exception is
+`discretize_numpy` at the end: the former vectorized discretization, built on the (separately
+tested) trajdiffuser.dynamics, kept as the regression reference of the compiled kernel.
 """
 
 from __future__ import annotations
@@ -73,3 +75,71 @@ def angle_of_attack_deg(z: np.ndarray) -> np.ndarray:
         s = np.linalg.norm(v)
         out.append(0.0 if s == 0 else math.degrees(math.acos(np.clip(-(a @ v) / (s * np.linalg.norm(a)), -1, 1))))
     return np.array(out)
+
+
+# ---------------------------------------------------------------------------------------
+# the former numpy discretization (all intervals batched, RK4 on x and [Phi, P_B, P_C, P_S])
+# ---------------------------------------------------------------------------------------
+
+def discretize_numpy(X: np.ndarray, U: np.ndarray, sigma: float, veh, substeps: int = 6) -> dict:
+    """A, B, C, S, z, x_end of the first-order-hold discretization, as trajdiffuser computed
+    them before the compiled kernel (same algorithm, numpy over a batch of intervals)."""
+    from trajdiffuser.dynamics import jacobians
+
+    n_x = 14
+    n = X.shape[1] - 1
+    dtau = 1.0 / n
+    h = dtau / substeps
+    u0, u1 = U[:, :-1].T, U[:, 1:].T
+    x = X[:, :-1].T.copy()
+    M = np.zeros((n, n_x, n_x + 7))
+    M[:, :, :n_x] = np.eye(n_x)
+
+    def rhs(s, x, M):
+        lp = s / dtau
+        fx, A, B = jacobians(x, (1.0 - lp) * u0 + lp * u1, veh)
+        dM = sigma * (A @ M)
+        dM[:, :, n_x:n_x + 3] += sigma * (1.0 - lp) * B
+        dM[:, :, n_x + 3:n_x + 6] += sigma * lp * B
+        dM[:, :, -1] += fx
+        return sigma * fx, dM
+
+    s = 0.0
+    for _ in range(substeps):
+        k1x, k1M = rhs(s, x, M)
+        k2x, k2M = rhs(s + h / 2, x + h / 2 * k1x, M + h / 2 * k1M)
+        k3x, k3M = rhs(s + h / 2, x + h / 2 * k2x, M + h / 2 * k2M)
+        k4x, k4M = rhs(s + h, x + h * k3x, M + h * k3M)
+        x = x + h / 6 * (k1x + 2 * k2x + 2 * k3x + k4x)
+        M = M + h / 6 * (k1M + 2 * k2M + 2 * k3M + k4M)
+        s += h
+
+    A, B, C, S = M[:, :, :n_x], M[:, :, n_x:n_x + 3], M[:, :, n_x + 3:n_x + 6], M[:, :, -1]
+    z = (x - np.einsum("nij,nj->ni", A, X[:, :-1].T) - np.einsum("nij,nj->ni", B, u0)
+         - np.einsum("nij,nj->ni", C, u1) - S * sigma)
+    return {"A": A, "B": B, "C": C, "S": S, "z": z, "x_end": x}
+
+
+def propagate_numpy(X: np.ndarray, U: np.ndarray, sigma: float, veh, substeps: int = 6) -> np.ndarray:
+    """The former numpy propagate_intervals: each node alone to the end of its interval."""
+    from trajdiffuser.dynamics import f
+
+    n = X.shape[1] - 1
+    dtau = 1.0 / n
+    h = dtau / substeps
+    u0, u1 = U[:, :-1].T, U[:, 1:].T
+    x = X[:, :-1].T.copy()
+
+    def rhs(s, x):
+        lp = s / dtau
+        return sigma * f(x, (1.0 - lp) * u0 + lp * u1, veh)
+
+    s = 0.0
+    for _ in range(substeps):
+        k1 = rhs(s, x)
+        k2 = rhs(s + h / 2, x + h / 2 * k1)
+        k3 = rhs(s + h / 2, x + h / 2 * k2)
+        k4 = rhs(s + h, x + h * k3)
+        x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        s += h
+    return x

@@ -6,7 +6,7 @@ Solution .npz arrays:
     t_f         ()      float   final time [-]
     converged   ()      bool
     iterations  ()      int     SCvx iterations run
-    status      ()      str     converged | infeasible | max_iterations | solver_error
+    status      ()      str     converged | infeasible | max_iterations | solver_error | time_limit
     solver      ()      str     conic solver used
     problem     ()      str     the problem as JSON (present when the problem was given)
 `Trajectory.load_npz` reads z and t_f of such a file, so a solution is also a warm start.

@@ -121,3 +121,38 @@ def bench_solvers(n: int = 10, seed: int = 0, solvers: tuple[str, ...] = ("clara
         "machine": machine_info(), "version": __version__,
         "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
     }
+
+
+def bench_generate(n: int = 200, seed: int = 0, solver: str = "clarabel", workers: tuple[int, ...] = (1, 2),
+                   progress_factory=None) -> dict:
+    """Converged trajectories per second of `generate` with 1 and 2 local workers.
+
+    Each run writes a fresh temporary store and is timed end to end: worker start-up (spawn,
+    imports, first subproblem build), solving, and writing the store.
+    """
+    import tempfile
+    from pathlib import Path
+
+    from .dataset import GenerateConfig, generate
+
+    runs = {}
+    with tempfile.TemporaryDirectory(prefix="trajdiffuser-bench-") as tmp:
+        for w in workers:
+            config = GenerateConfig(n=n, seed=seed, out=Path(tmp) / f"w{w}", workers=w, solver=solver)
+            progress = progress_factory(f"{w} worker(s)") if progress_factory else None
+            if progress is not None:
+                with progress:
+                    summary = generate(config, progress)
+            else:
+                summary = generate(config)
+            runs[w] = summary
+    report = {"n": n, "seed": seed, "solver": solver, "version": __version__, "machine": machine_info(),
+              "date": datetime.now(timezone.utc).isoformat(timespec="seconds")}
+    for w, s in runs.items():
+        key = "rate_1_worker" if w == 1 else f"rate_{w}_workers"
+        report[key] = s.rate_converged
+        report[f"run_{w}"] = {"wall_s": s.wall_s, "converged": s.counts.get("converged", 0),
+                              "counts": {k: v for k, v in s.counts.items() if v}}
+    if 1 in runs and 2 in runs and report["rate_1_worker"] > 0:
+        report["speedup_2_vs_1"] = report["rate_2_workers"] / report["rate_1_worker"]
+    return report

@@ -26,8 +26,10 @@ SOLVER_CHOICES = ("clarabel", "ecos", "qoco")
 EXIT_CODES_EPILOG = """\
 exit codes:
   0  success (for solve and demo: the solve converged and passed the nonlinear check)
-  1  the solve ran but did not converge (status infeasible, max_iterations or solver_error)
-  2  user error: bad arguments, unreadable or invalid problem / guess file, unwritable output
+  1  the solve ran but did not converge (status infeasible, max_iterations, solver_error or time_limit)
+  2  user error: bad arguments, unreadable or invalid problem / guess file, unwritable output,
+     a dataset path that is not a store of this tool, is corrupt, or was made with other arguments
+ 130 interrupted (Ctrl-C); generate commits what finished first, rerun it to resume
 """
 
 
@@ -74,6 +76,10 @@ def build_parser() -> argparse.ArgumentParser:
     _add_problem(sub, fmt)
     _add_solve(sub, fmt)
     _add_demo(sub, fmt)
+    _add_generate(sub, fmt)
+    _add_data(sub, fmt)
+    _add_train(sub, fmt)
+    _add_sample(sub, fmt)
     _add_bench(sub, fmt)
     return parser
 
@@ -218,6 +224,180 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 
 # ---------------------------------------------------------------------------------------
+# trajdiffuser generate / data
+# ---------------------------------------------------------------------------------------
+
+def _add_generate(sub, fmt) -> None:
+    p = sub.add_parser("generate", formatter_class=fmt, epilog=EXIT_CODES_EPILOG,
+                       help="solve sampled problems into a dataset store (parallel, resumable)",
+                       description="Solve problems 0..N-1 of root seed SEED (the paper's distribution) into the "
+                                   "Zarr store DATA. Rerunning the same command resumes; other arguments are "
+                                   "refused. Failed and infeasible problems are kept as records.")
+    p.add_argument("--n", type=_positive_int, required=True, help="number of problems")
+    p.add_argument("--seed", type=int, required=True, help="root seed")
+    p.add_argument("--out", metavar="DATA", required=True, help="store directory (created, or resumed)")
+    p.add_argument("--workers", type=_positive_int, default=2, help="worker processes (default 2)")
+    p.add_argument("--executor", choices=("local", "ray"), default="local", help="local process pool or Ray")
+    p.add_argument("--ray-address", metavar="ADDR", help="Ray cluster address (default: a local Ray instance)")
+    p.add_argument("--solver", choices=SOLVER_CHOICES, default="clarabel", help="conic solver (default clarabel)")
+    p.add_argument("--stc-aoa", action="store_true", help="add the angle-of-attack cSTC (V_alpha 2, 10 deg)")
+    p.add_argument("--time-limit", type=float, default=20.0, metavar="S",
+                   help="per-problem time limit in seconds (default 20); a worker hung past 2x+10 s is replaced")
+    p.add_argument("--json", action="store_true", help="print the run summary as one JSON object")
+    p.set_defaults(func=cmd_generate)
+
+
+def cmd_generate(args: argparse.Namespace) -> int:
+    from .dataset import GenerateConfig, Interrupted, generate
+    from .progress import CountsProgress
+
+    if not args.time_limit > 0:
+        raise UserError(f"--time-limit must be > 0 seconds, got {args.time_limit}")
+    config = GenerateConfig(n=args.n, seed=args.seed, out=args.out, workers=args.workers, executor=args.executor,
+                            ray_address=args.ray_address, solver=args.solver, stc_aoa=args.stc_aoa,
+                            time_limit_s=args.time_limit)
+    try:
+        with CountsProgress("generate") as progress:
+            summary = generate(config, progress)
+    except Interrupted as exc:
+        s = exc.summary
+        print(f"{PROG}: interrupted; {s.n_skipped + s.n_solved} of {s.n_requested} records are in {s.path}. "
+              f"Run the same command to resume.", file=sys.stderr)
+        return 130
+    if args.json:
+        print(_dumps(summary.to_dict()))
+    else:
+        counts = ", ".join(f"{k} {v}" for k, v in summary.counts.items() if v) or "nothing to do"
+        print(f"{summary.path}: solved {summary.n_solved} ({counts}), {summary.n_skipped} already stored; "
+              f"{summary.wall_s:.1f} s, {summary.rate_converged:.2f} converged/s")
+    return EXIT_OK
+
+
+def _add_data(sub, fmt) -> None:
+    p = sub.add_parser("data", formatter_class=fmt, help="inspect a dataset store (info, plot)",
+                       description="Inspect a dataset store made by `trajdiffuser generate`.")
+    kinds = p.add_subparsers(dest="data", required=True, metavar="ACTION")
+    i = kinds.add_parser("info", formatter_class=fmt, epilog=EXIT_CODES_EPILOG,
+                         help="counts, t_f and iteration statistics, fingerprint",
+                         description="Counts per status, t_f / iteration / wall statistics of converged "
+                                     "records, and a fingerprint (SHA-256 over the records in index order).")
+    i.add_argument("data", metavar="DATA", help="store directory")
+    i.add_argument("--json", action="store_true", help="print one JSON object")
+    i.set_defaults(func=cmd_data_info)
+    pl = kinds.add_parser("plot", formatter_class=fmt, epilog=EXIT_CODES_EPILOG,
+                          help="the paper's 'numerical optimizer' panels for the first N converged trajectories",
+                          description="3-D positions, mass, velocity, quaternion, angular velocity and thrust "
+                                      "over time for the first N converged trajectories (index order).")
+    pl.add_argument("data", metavar="DATA", help="store directory")
+    pl.add_argument("--out", metavar="FILE.png", required=True, help="PNG to write")
+    pl.add_argument("--n", type=_positive_int, default=50, help="number of trajectories (default 50)")
+    pl.set_defaults(func=cmd_data_plot)
+
+
+def cmd_data_info(args: argparse.Namespace) -> int:
+    from .dataset import TrajectoryStore
+
+    info = TrajectoryStore.open(args.data).info()
+    print(_dumps(info) if args.json else _table(list(_flatten(info))))
+    return EXIT_OK
+
+
+def cmd_data_plot(args: argparse.Namespace) -> int:
+    from .dataset import TrajectoryStore
+    from .layout import Trajectory
+    from .plotting import plot_trajectories
+
+    _check_writable(args.out)
+    data = TrajectoryStore.open(args.data).read("converged", fields=["z", "t_f"])
+    if len(data["t_f"]) == 0:
+        raise UserError(f"{args.data}: no converged trajectories to plot")
+    trajs = [Trajectory(z, t) for z, t in zip(data["z"][: args.n], data["t_f"][: args.n])]
+    print(f"wrote {plot_trajectories(trajs, args.out, title='numerical optimizer')}")
+    return EXIT_OK
+
+
+# ---------------------------------------------------------------------------------------
+# trajdiffuser train / sample
+# ---------------------------------------------------------------------------------------
+
+def _add_train(sub, fmt) -> None:
+    p = sub.add_parser("train", formatter_class=fmt, epilog=EXIT_CODES_EPILOG,
+                       help="train TrajDiffuser on a dataset store (checkpoints, exact resume)",
+                       description="Train the energy-parameterized diffusion model on the converged trajectories "
+                                   "of DATA. Writes MODEL_DIR/model.{json,safetensors} (EMA weights), the training "
+                                   "state for --resume, and MODEL_DIR/loss.png.")
+    p.add_argument("--data", metavar="DATA", required=True, help="dataset store (trajdiffuser generate)")
+    p.add_argument("--out", metavar="MODEL_DIR", required=True, help="model directory")
+    p.add_argument("--arch", choices=("unet1d", "unet2d"), default="unet1d", help="backbone (default unet1d)")
+    p.add_argument("--steps", type=_positive_int, default=20000, help="total optimizer steps (default 20000)")
+    p.add_argument("--batch", type=_positive_int, default=50, help="batch size (default 50)")
+    p.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (default 1e-3)")
+    p.add_argument("--seed", type=int, default=0, help="training seed (default 0)")
+    p.add_argument("--resume", action="store_true", help="continue the run in MODEL_DIR exactly where it stopped")
+    p.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="device (default cpu)")
+    p.add_argument("--json", action="store_true", help="print the final summary as one JSON object")
+    p.set_defaults(func=cmd_train)
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from .diffusion.train import TrainConfig, Trainer, TrainInterrupted
+    from .progress import LossProgress
+
+    if not args.lr > 0:
+        raise UserError(f"--lr must be > 0, got {args.lr}")
+    config = TrainConfig(data=args.data, out=args.out, arch=args.arch, steps=args.steps, batch=args.batch,
+                         lr=args.lr, seed=args.seed, device=args.device)
+    trainer = Trainer(config, resume=args.resume)
+    try:
+        with LossProgress("train", start=trainer.step, total=config.steps) as progress:
+            summary = trainer.run(progress)
+    except TrainInterrupted as exc:
+        print(f"{PROG}: interrupted at step {exc.step}; checkpoint saved in {args.out}. "
+              f"Resume with the same command plus --resume.", file=sys.stderr)
+        return 130
+    print(_dumps(summary) if args.json else _table(list(_flatten(summary))))
+    return EXIT_OK
+
+
+def _add_sample(sub, fmt) -> None:
+    p = sub.add_parser("sample", formatter_class=fmt, epilog=EXIT_CODES_EPILOG,
+                       help="sample trajectories from TrajDiffuser (conditioned on a problem, or not)",
+                       description="Draw N trajectories. With --problem they satisfy its boundary conditions "
+                                   "(inpainting) and are conditioned on its vehicle limits; without, they are "
+                                   "unconditional, as in the paper. SAMPLES.npz holds z (N x 17 x K) and t_f (N), "
+                                   "in physical (non-dimensional problem) units.")
+    p.add_argument("--model", metavar="MODEL_DIR", help="model directory (default: the shipped model)")
+    p.add_argument("--problem", metavar="P.json", help="problem to condition on")
+    p.add_argument("--n", type=_positive_int, default=16, help="number of samples (default 16)")
+    p.add_argument("--steps", type=_positive_int, help="reverse steps (default: ddim 20, ddpm 1000)")
+    p.add_argument("--sampler", choices=("ddim", "ddpm"), default="ddim", help="sampler (default ddim)")
+    p.add_argument("--seed", type=int, default=0, help="sampling seed (default 0)")
+    p.add_argument("--out", metavar="SAMPLES.npz", required=True, help="where to write the samples")
+    p.add_argument("--json", action="store_true", help="print one JSON object (n, wall_s, ...)")
+    p.set_defaults(func=cmd_sample)
+
+
+def cmd_sample(args: argparse.Namespace) -> int:
+    from .diffusion import TrajDiffuser
+
+    _check_writable(args.out)
+    problem = _load_problem(args.problem) if args.problem else None
+    model = TrajDiffuser.load(args.model)
+    if args.sampler == "ddpm" and args.steps not in (None, model.schedule.T):
+        raise UserError(f"--sampler ddpm runs all {model.schedule.T} steps; use --sampler ddim for --steps {args.steps}")
+    try:
+        result = model.sample(problem, n=args.n, steps=args.steps, sampler=args.sampler, seed=args.seed)
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
+    np.savez(args.out, z=result.z, t_f=result.t_f)
+    report = {"n": args.n, "wall_s": result.wall_s, "sampler": result.sampler, "steps": result.steps,
+              "conditional": result.conditional, "out": args.out,
+              "t_f_median": float(np.median(result.t_f))}
+    print(_dumps(report) if args.json else _table(list(_flatten(report))))
+    return EXIT_OK
+
+
+# ---------------------------------------------------------------------------------------
 # trajdiffuser bench
 # ---------------------------------------------------------------------------------------
 
@@ -238,6 +418,13 @@ def _add_bench(sub, fmt) -> None:
                                      "reports the largest t_f difference to Clarabel and each solver's time.")
     _add_sample_args(c, n_default=10)
     c.set_defaults(func=cmd_bench_solvers)
+    g = kinds.add_parser("generate", formatter_class=fmt, epilog=EXIT_CODES_EPILOG,
+                         help="dataset generation rate with 1 and 2 workers",
+                         description="Generate problems 0..N-1 of SEED into temporary stores with 1 and then 2 "
+                                     "local workers; converged trajectories per second of each, end to end.")
+    _add_sample_args(g, n_default=200)
+    g.add_argument("--solver", choices=SOLVER_CHOICES, default="clarabel", help="conic solver (default clarabel)")
+    g.set_defaults(func=cmd_bench_generate)
 
 
 def _add_sample_args(p: argparse.ArgumentParser, n_default: int) -> None:
@@ -259,6 +446,15 @@ def cmd_bench_solve(args: argparse.Namespace) -> int:
     from .bench import bench_solve
 
     report = bench_solve(n=args.n, seed=args.seed, solver=args.solver, progress=_Progress("bench solve"))
+    print(_dumps(report) if args.json else _table(list(_flatten(report))))
+    return EXIT_OK
+
+
+def cmd_bench_generate(args: argparse.Namespace) -> int:
+    from .bench import bench_generate
+    from .progress import CountsProgress
+
+    report = bench_generate(n=args.n, seed=args.seed, solver=args.solver, progress_factory=CountsProgress)
     print(_dumps(report) if args.json else _table(list(_flatten(report))))
     return EXIT_OK
 

@@ -110,7 +110,7 @@ def _equal_box(ax, pts: np.ndarray) -> None:
 
 
 def _ground(ax) -> None:
-    """The ground plane, up = 0 (the problem has no altitude constraint: a path may dip below)."""
+    """The ground plane, up = 0 (the optimizer keeps the nodes at or above it)."""
     (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
     gx, gy = np.meshgrid([x0, x1], [y0, y1])
     ax.plot_surface(gx, gy, np.zeros_like(gx), color="tab:brown", alpha=0.12, shade=False)
@@ -183,3 +183,57 @@ def _angle_panel(ax, traj: Trajectory, problem: "Problem | None") -> None:
         _bound(ax, problem.delta_max_deg, f"δ_max = {problem.delta_max_deg:.3g} deg", "tab:red")
     ax.set_ylabel("angle [deg]")
     ax.set_title("Gimbal and tilt angles")
+
+
+# ---------------------------------------------------------------------------------------
+# many trajectories at once (the paper's "numerical optimizer" panels)
+# ---------------------------------------------------------------------------------------
+
+_COMPONENT_PANELS: tuple[tuple[str, int, str], ...] = (
+    ("m", 13, "mass m"), ("v", 3, "v_up"), ("v", 4, "v_2"), ("v", 5, "v_3"),
+    ("q", 6, "q_0"), ("q", 7, "q_1"), ("q", 8, "q_2"), ("q", 9, "q_3"),
+    ("omega", 10, "omega_1 [rad/s]"), ("omega", 11, "omega_2 [rad/s]"), ("omega", 12, "omega_3 [rad/s]"),
+    ("T", -1, "|T|"), ("T", 14, "T_1 (body)"), ("T", 15, "T_2 (body)"), ("T", 16, "T_3 (body)"))
+
+
+def plot_trajectories(trajs: Sequence[Trajectory], path: str | Path, title: str | None = None) -> Path:
+    """Overlay many trajectories: 3-D positions, and mass, velocity, quaternion, angular
+    velocity and thrust components over time, one colour per trajectory."""
+    path = Path(path)
+    fig = Figure(figsize=(19, 10), dpi=100, layout="constrained")
+    grid = fig.add_gridspec(4, 6, width_ratios=[1.2, 1.2, 1, 1, 1, 1])
+    ax3 = fig.add_subplot(grid[:, 0:2], projection="3d")
+    axes = [fig.add_subplot(grid[i // 4, 2 + i % 4]) for i in range(len(_COMPONENT_PANELS))]
+    colors = _colormap(len(trajs))
+    points = []
+    for traj, color in zip(trajs, colors):
+        z, t = traj.z, traj.times
+        x, y, up = _plot_xyz(z[R])
+        ax3.plot(x, y, up, color=color, lw=0.9, alpha=0.8)
+        ax3.scatter(x[0], y[0], up[0], color=color, s=8)
+        points.append(z[R])
+        for ax, (_, row, _) in zip(axes, _COMPONENT_PANELS):
+            values = np.linalg.norm(z[T], axis=0) if row < 0 else z[row]
+            ax.plot(t, values, color=color, lw=0.8, alpha=0.75)
+    if points:
+        _equal_box(ax3, np.hstack(points + [np.zeros((3, 1))]))
+    _ground(ax3)
+    ax3.set_xlabel("r_2"), ax3.set_ylabel("r_3"), ax3.set_zlabel("r_up")
+    ax3.set_title("position")
+    for ax, (_, _, label) in zip(axes, _COMPONENT_PANELS):
+        ax.set_title(label, fontsize=10)
+        ax.grid(True, alpha=0.3)
+        ax.tick_params(labelsize=8)
+    for ax in axes[-4:]:
+        ax.set_xlabel(_T_LABEL, fontsize=8)
+    heading = f"{len(trajs)} trajectories"
+    fig.suptitle(f"{title}: {heading}" if title else heading, fontsize=13)
+    fig.savefig(path, format="png")
+    return path
+
+
+def _colormap(n: int):
+    from matplotlib import colormaps
+
+    cmap = colormaps["viridis"]
+    return [cmap(i / max(n - 1, 1)) for i in range(n)]

@@ -6,7 +6,8 @@ reference gives, per interval k,
 
     x_{k+1} = A_k x_k + B_k u_k + C_k u_{k+1} + S_k sigma + z_k
 
-All K-1 intervals are integrated at once (a batch axis) with fixed-step RK4. Instead of the
+Each of the K-1 intervals is integrated with fixed-step RK4 by the compiled kernels of
+kernels.py (numba; same equations of motion as trajdiffuser.dynamics). Instead of the
 inverse-STM formulation we integrate the sensitivities directly,
 
     Phi' = A Phi,   P_B' = A P_B + B lam_minus,   P_C' = A P_C + B lam_plus,   P_S' = A P_S + f,
@@ -20,8 +21,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..dynamics import Vehicle, f, jacobians
+from ..dynamics import Vehicle
 from ..layout import N_CONTROL, N_STATE
+from . import kernels
 
 DEFAULT_SUBSTEPS = 6  # RK4 steps per interval; see tests/test_discretize.py for the accuracy check
 
@@ -37,70 +39,29 @@ class Discretization:
     defect: np.ndarray  # (K-1, 14): x_end - x_{k+1}, the nonlinear dynamics error of the reference
 
 
-_N_SENS = N_STATE + 2 * N_CONTROL + 1  # columns of [Phi, P_B, P_C, P_S]
+def _f64(a) -> np.ndarray:
+    """C-contiguous float64, the one layout the kernels are compiled (and cached) for."""
+    return np.ascontiguousarray(a, dtype=np.float64)
+
+
+def _vehicle_args(veh: Vehicle) -> tuple:
+    """The vehicle constants as the kernels take them."""
+    return _f64(veh.g), float(veh.alpha_m), _f64(veh.r_T), _f64(veh.J), _f64(veh.J_inv)
 
 
 def discretize(X: np.ndarray, U: np.ndarray, sigma: float, veh: Vehicle,
                substeps: int = DEFAULT_SUBSTEPS) -> Discretization:
     """Linearize and discretize about the reference X (14 x K), U (3 x K), sigma."""
-    K = X.shape[1]
-    n = K - 1
-    dtau = 1.0 / n
-    h = dtau / substeps
-    u0, u1 = U[:, :-1].T, U[:, 1:].T  # (n, 3)
-    x = X[:, :-1].T.copy()
-    M = np.zeros((n, N_STATE, _N_SENS))
-    M[:, :, :N_STATE] = np.eye(N_STATE)
-
-    def rhs(s: float, x: np.ndarray, M: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        lp = s / dtau  # lam_plus
-        u = (1.0 - lp) * u0 + lp * u1
-        fx, A, B = jacobians(x, u, veh)
-        dM = sigma * (A @ M)
-        dM[:, :, N_STATE:N_STATE + 3] += sigma * (1.0 - lp) * B
-        dM[:, :, N_STATE + 3:N_STATE + 6] += sigma * lp * B
-        dM[:, :, -1] += fx
-        return sigma * fx, dM
-
-    s = 0.0
-    for _ in range(substeps):
-        k1x, k1M = rhs(s, x, M)
-        k2x, k2M = rhs(s + h / 2, x + h / 2 * k1x, M + h / 2 * k1M)
-        k3x, k3M = rhs(s + h / 2, x + h / 2 * k2x, M + h / 2 * k2M)
-        k4x, k4M = rhs(s + h, x + h * k3x, M + h * k3M)
-        x = x + h / 6 * (k1x + 2 * k2x + 2 * k3x + k4x)
-        M = M + h / 6 * (k1M + 2 * k2M + 2 * k3M + k4M)
-        s += h
-
-    A_d = M[:, :, :N_STATE]
-    B_d = M[:, :, N_STATE:N_STATE + 3]
-    C_d = M[:, :, N_STATE + 3:N_STATE + 6]
-    S_d = M[:, :, -1]
-    z_d = (x - np.einsum("nij,nj->ni", A_d, X[:, :-1].T) - np.einsum("nij,nj->ni", B_d, u0)
-           - np.einsum("nij,nj->ni", C_d, u1) - S_d * sigma)
-    return Discretization(A=A_d, B=B_d, C=C_d, S=S_d, z=z_d, x_end=x, defect=x - X[:, 1:].T)
+    X, U = _f64(X), _f64(U)
+    M, x_end, z = kernels.foh_discretize(X, U, float(sigma), int(substeps), *_vehicle_args(veh))
+    # views of M = [Phi, P_B, P_C, P_S] (K-1, 14, 21), as before
+    B0, C0 = kernels.COL_B, kernels.COL_C
+    return Discretization(A=M[:, :, :N_STATE], B=M[:, :, B0:B0 + N_CONTROL], C=M[:, :, C0:C0 + N_CONTROL],
+                          S=M[:, :, kernels.COL_S], z=z, x_end=x_end, defect=x_end - X[:, 1:].T)
 
 
 def propagate_intervals(X: np.ndarray, U: np.ndarray, sigma: float, veh: Vehicle,
                         substeps: int = DEFAULT_SUBSTEPS) -> np.ndarray:
     """Each node state propagated alone to the end of its interval (K-1, 14); no sensitivities."""
-    K = X.shape[1]
-    n = K - 1
-    dtau = 1.0 / n
-    h = dtau / substeps
-    u0, u1 = U[:, :-1].T, U[:, 1:].T
-    x = X[:, :-1].T.copy()
-
-    def rhs(s: float, x: np.ndarray) -> np.ndarray:
-        lp = s / dtau
-        return sigma * f(x, (1.0 - lp) * u0 + lp * u1, veh)
-
-    s = 0.0
-    for _ in range(substeps):
-        k1 = rhs(s, x)
-        k2 = rhs(s + h / 2, x + h / 2 * k1)
-        k3 = rhs(s + h / 2, x + h / 2 * k2)
-        k4 = rhs(s + h, x + h * k3)
-        x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-        s += h
-    return x
+    X, U = _f64(X), _f64(U)
+    return kernels.foh_propagate(X, U, float(sigma), int(substeps), *_vehicle_args(veh))

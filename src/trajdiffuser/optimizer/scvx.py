@@ -36,7 +36,7 @@ from .check import CheckReport, check_solution
 from .discretize import DEFAULT_SUBSTEPS, discretize
 from .subproblem import SOLVERS, Structure, Subproblem
 
-STATUSES = ("converged", "infeasible", "max_iterations", "solver_error")
+STATUSES = ("converged", "infeasible", "max_iterations", "solver_error", "time_limit")
 
 
 @dataclass(frozen=True)
@@ -59,12 +59,16 @@ class Settings:
     defect_tol: float = 1e-6
     substeps: int = DEFAULT_SUBSTEPS  # RK4 steps per interval in the discretization
     check: bool = True  # run the independent nonlinear check on convergence
+    time_limit_s: float | None = None  # stop with status time_limit once a solve has run this long
+
 
     def __post_init__(self) -> None:
         if self.solver not in SOLVERS:
             raise UserError(f"solver '{self.solver}' is not known (allowed: {', '.join(SOLVERS)})")
         if self.max_iterations < 1:
             raise UserError(f"max_iterations must be >= 1, got {self.max_iterations}")
+        if self.time_limit_s is not None and not self.time_limit_s > 0:
+            raise UserError(f"time_limit_s must be > 0 seconds or None, got {self.time_limit_s}")
 
 
 @dataclass(frozen=True)
@@ -186,6 +190,9 @@ def solve(problem: Problem, warm_start: Trajectory | None = None, settings: Sett
                                  float(stats.solve_time or 0.0), dt_solve, dt_disc))
         if slack <= settings.nu_tol and step <= settings.step_tol and defect <= settings.defect_tol:
             status, why = "converged", ""
+            break
+        if settings.time_limit_s is not None and time.perf_counter() - t_start > settings.time_limit_s:
+            status, why = "time_limit", f"stopped after {it} iterations: time limit {settings.time_limit_s:g} s"
             break
         w_tr = min(w_tr * settings.w_tr_growth, settings.w_tr_max)
 

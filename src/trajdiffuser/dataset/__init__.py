@@ -1,0 +1,8 @@
+"""The dataset of solved problems: generation (local pool or Ray), the Zarr store, readers."""
+
+from .generate import GenerateConfig, GenerateSummary, Interrupted, generate
+from .records import PROBLEM_COLUMNS, STATUS_CODES
+from .store import StoreError, TrajectoryStore
+
+__all__ = ["generate", "GenerateConfig", "GenerateSummary", "Interrupted", "TrajectoryStore", "StoreError",
+           "PROBLEM_COLUMNS", "STATUS_CODES"]

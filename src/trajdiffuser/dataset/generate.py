@@ -1,0 +1,171 @@
+"""`generate`: solve problems 0 .. n-1 of a root seed into a store, resuming where it stopped.
+
+One process (this one) writes; executors only compute. Finished records are buffered and
+committed in batches (every `flush_every` records or `flush_interval_s` seconds), so a kill
+loses at most one batch of work and never the store's consistency (see store.py).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+from .. import __version__
+from ..optimizer import Settings
+from ..problem import PAPER_DISTRIBUTION, Problem, StcAoa
+from .executors import make_executor
+from .records import PROBLEM_VECTOR_FIELDS, STATUS_CODES, Task
+from .store import StoreError, TrajectoryStore
+
+ProgressFn = Callable[[int, int, dict[str, int]], None]
+
+
+@dataclass(frozen=True)
+class GenerateConfig:
+    n: int
+    seed: int
+    out: str | Path
+    workers: int = 2
+    executor: str = "local"  # local | ray
+    ray_address: str | None = None
+    solver: str = "clarabel"
+    stc_aoa: bool = False  # add the paper's angle-of-attack cSTC (V_alpha = 2, 10 deg) to every problem
+    K: int = 20
+    time_limit_s: float = 20.0  # per problem; a worker past 2x this (+10 s) is killed
+    flush_every: int = 64
+    flush_interval_s: float = 5.0
+    hard_limit_s: float | None = None  # default 2 * time_limit_s + 10
+
+
+@dataclass
+class GenerateSummary:
+    path: str
+    n_requested: int
+    n_skipped: int  # already in the store (resume)
+    n_solved: int  # solved by this run
+    counts: dict[str, int] = field(default_factory=dict)  # this run's records by status
+    wall_s: float = 0.0
+    interrupted: bool = False
+
+    @property
+    def rate_converged(self) -> float:
+        return self.counts.get("converged", 0) / self.wall_s if self.wall_s > 0 else 0.0
+
+    def to_dict(self) -> dict[str, Any]:
+        return {**dataclasses.asdict(self), "rate_converged_per_s": self.rate_converged}
+
+
+class Interrupted(Exception):
+    """Ctrl-C during generation; everything finished before it was committed."""
+
+    def __init__(self, summary: GenerateSummary) -> None:
+        super().__init__("interrupted")
+        self.summary = summary
+
+
+def store_identity(config: GenerateConfig) -> dict[str, Any]:
+    """What a store records about how its records were made (see store.IDENTITY_KEYS)."""
+    settings = dataclasses.asdict(Settings(solver=config.solver))
+    settings.pop("time_limit_s")  # how long we wait is not part of what a record is
+    template = Problem(r0=(1.0, 0.0, 0.0), v0=(0.0, 0.0, 0.0), q0=(1.0, 0.0, 0.0, 0.0), omega0=(0.0, 0.0, 0.0),
+                       m_wet=2.0, m_dry=1.0, T_min=0.5, T_max=5.0, delta_max_deg=20.0, K=config.K,
+                       stc_aoa=StcAoa() if config.stc_aoa else None).to_dict()
+    for name, _ in PROBLEM_VECTOR_FIELDS:  # per-record fields are not part of the template
+        template.pop(name)
+    return {"root_seed": int(config.seed), "distribution": PAPER_DISTRIBUTION.to_dict(),
+            "problem_template": template, "settings": settings, "K": int(config.K)}
+
+
+def open_or_create(config: GenerateConfig) -> TrajectoryStore:
+    """The store at config.out: created if absent or an empty directory, else opened and
+    checked to be ours, intact and made with the same arguments. Nothing is written to a
+    path that fails these checks."""
+    out = Path(config.out)
+    identity = store_identity(config)
+    if out.exists() and not out.is_dir():
+        raise StoreError(f"{out}: exists and is a file, not a dataset store")
+    if out.is_dir() and any(out.iterdir()):
+        store = TrajectoryStore.open(out, mode="r+")
+        store.check_identity(identity)
+        if config.n > int(store.meta.get("n_requested") or 0):
+            store.update_meta(n_requested=int(config.n))
+        return store
+    return TrajectoryStore.create(out, {**identity, "n_requested": int(config.n), "code_version": __version__})
+
+
+def pending_tasks(store: TrajectoryStore, config: GenerateConfig) -> list[Task]:
+    done = set(store.done_indices().tolist())
+    identity = store_identity(config)
+    settings = {**identity["settings"], "time_limit_s": config.time_limit_s}
+    stc = identity["problem_template"]["stc_aoa"]
+    return [Task(config.seed, i, identity["distribution"], settings, stc, config.K)
+            for i in range(config.n) if i not in done]
+
+
+def generate(config: GenerateConfig, progress: ProgressFn | None = None, task_fn=None) -> GenerateSummary:
+    """Run (or resume) a generation; raises Interrupted on Ctrl-C after committing.
+    `task_fn` replaces the per-problem work of the local executor (tests inject failures)."""
+    if config.n < 1:
+        raise StoreError(f"--n must be >= 1, got {config.n}")
+    t0 = time.perf_counter()
+    store = open_or_create(config)
+    tasks = pending_tasks(store, config)
+    summary = GenerateSummary(str(store.path), config.n, n_skipped=config.n - len(tasks), n_solved=0,
+                              counts={name: 0 for name in STATUS_CODES})
+    hard_limit = config.hard_limit_s or 2 * config.time_limit_s + 10.0
+    executor = make_executor(config.executor, config.workers, hard_limit, config.ray_address,
+                             **({"task_fn": task_fn} if task_fn else {}))
+    writer = _BatchWriter(store, config)
+    if progress:
+        progress(0, len(tasks), summary.counts)
+    try:
+        for record in (executor.run(tasks) if tasks else ()):
+            writer.add(record)
+            summary.n_solved += 1
+            name = _status_name(int(record["status"]))
+            summary.counts[name] = summary.counts.get(name, 0) + 1
+            if progress:
+                progress(summary.n_solved, len(tasks), summary.counts)
+    except KeyboardInterrupt:
+        summary.interrupted = True
+    finally:
+        writer.flush()
+        summary.wall_s = time.perf_counter() - t0
+        store.update_meta(generation=_generation_meta(config, executor.name, summary))
+    if summary.interrupted:
+        raise Interrupted(summary)
+    return summary
+
+
+class _BatchWriter:
+    def __init__(self, store: TrajectoryStore, config: GenerateConfig) -> None:
+        self.store, self.config = store, config
+        self.buffer: list[dict[str, Any]] = []
+        self.last_flush = time.perf_counter()
+
+    def add(self, record: dict[str, Any]) -> None:
+        self.buffer.append(record)
+        if (len(self.buffer) >= self.config.flush_every
+                or time.perf_counter() - self.last_flush >= self.config.flush_interval_s):
+            self.flush()
+
+    def flush(self) -> None:
+        if self.buffer:
+            self.store.append(self.buffer)
+            self.buffer = []
+        self.last_flush = time.perf_counter()
+
+
+def _generation_meta(config: GenerateConfig, executor: str, summary: GenerateSummary) -> dict[str, Any]:
+    return {"last_run": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "executor": executor,
+            "workers": config.workers, "solved": summary.n_solved, "wall_s": round(summary.wall_s, 3),
+            "interrupted": summary.interrupted, "code_version": __version__,
+            "time_limit_s": config.time_limit_s}
+
+
+def _status_name(code: int) -> str:
+    return {v: k for k, v in STATUS_CODES.items()}[code]
+

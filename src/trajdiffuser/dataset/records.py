@@ -1,0 +1,109 @@
+"""One dataset record: a sampled problem, how its solve went, and (if converged) its trajectory.
+
+A record is a plain dict of numpy values so that it crosses process (and Ray) boundaries
+cheaply. `solve_task` is the unit of work every executor runs: it rebuilds problem `index` of
+the root seed from the sampler, so the same task gives the same record wherever it runs.
+
+Per-record problem fields are the sampled ones (PROBLEM_FIELDS, 22 numbers); everything that
+is constant across a store (K, the constants of Table algorithm_settings, the STC option) is
+kept once, in the store's metadata, as the "problem template".
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from ..layout import N_ROWS
+from ..problem import Distribution, Problem, StcAoa, sample_problem
+
+# sampled fields of a problem, in column order of the store's `problem` array
+PROBLEM_VECTOR_FIELDS: tuple[tuple[str, int], ...] = (
+    ("r0", 3), ("v0", 3), ("q0", 4), ("omega0", 3), ("m_wet", 1), ("m_dry", 1),
+    ("T_min", 1), ("T_max", 1), ("delta_max_deg", 1), ("v_f", 3))
+PROBLEM_COLUMNS: tuple[str, ...] = tuple(
+    name if size == 1 else f"{name}[{i}]" for name, size in PROBLEM_VECTOR_FIELDS for i in range(size))
+N_PROBLEM = len(PROBLEM_COLUMNS)  # 22
+
+# status codes of the store's `status` array; the first four are the optimizer's own
+STATUS_CODES: dict[str, int] = {"converged": 0, "infeasible": 1, "max_iterations": 2, "solver_error": 3,
+                                "time_limit": 4, "crashed": 5}
+STATUS_NAMES: dict[int, str] = {v: k for k, v in STATUS_CODES.items()}
+
+
+@dataclass(frozen=True)
+class Task:
+    """Solve problem `index` of `root_seed` drawn from `distribution`."""
+
+    root_seed: int
+    index: int
+    distribution: dict  # Distribution fields
+    settings: dict  # optimizer Settings fields
+    stc_aoa: dict | None  # StcAoa fields, or None
+    K: int
+
+
+def problem_to_vector(problem: Problem) -> np.ndarray:
+    d = problem.to_dict()
+    return np.concatenate([np.atleast_1d(np.asarray(d[name], dtype=float)) for name, _ in PROBLEM_VECTOR_FIELDS])
+
+
+def problem_from_vector(vector: np.ndarray, template: dict[str, Any]) -> Problem:
+    """Rebuild a Problem from a stored row and the store's problem template."""
+    d = dict(template)
+    col = 0
+    for name, size in PROBLEM_VECTOR_FIELDS:
+        values = [float(x) for x in vector[col:col + size]]
+        d[name] = values[0] if size == 1 else values
+        col += size
+    return Problem.from_dict(d)
+
+
+def task_problem(task: Task) -> Problem:
+    problem = sample_problem(task.root_seed, task.index, Distribution(**_tuples(task.distribution)))
+    changes: dict[str, Any] = {"K": task.K}
+    if task.stc_aoa is not None:
+        changes["stc_aoa"] = StcAoa(**task.stc_aoa)
+    return problem.replace(**changes)
+
+
+def empty_record(index: int, K: int, problem: Problem | None = None, status: str = "crashed",
+                 wall_s: float = math.nan) -> dict[str, Any]:
+    """A record with no trajectory (used for failures the solver itself could not report)."""
+    return {
+        "index": np.int64(index),
+        "problem": problem_to_vector(problem) if problem is not None else np.full(N_PROBLEM, np.nan),
+        "status": np.int8(STATUS_CODES[status]),
+        "iterations": np.int16(0),
+        "t_f": np.float64(np.nan),
+        "wall_s": np.float64(wall_s),
+        "z": np.full((N_ROWS, K), np.nan),
+    }
+
+
+def solve_task(task: Task) -> dict[str, Any]:
+    """Sample, solve and package one record (runs in a worker)."""
+    from ..optimizer import Settings, solve  # imported here: workers pay the import, not the parent
+
+    t0 = time.perf_counter()
+    problem = task_problem(task)
+    result = solve(problem, settings=Settings(**task.settings))
+    record = empty_record(task.index, task.K, problem, result.status, wall_s=time.perf_counter() - t0)
+    record["iterations"] = np.int16(result.iterations)
+    if result.converged:
+        record["t_f"] = np.float64(result.t_f)
+        record["z"] = np.asarray(result.trajectory.z, dtype=np.float64)
+    return record
+
+
+def settings_dict(settings) -> dict[str, Any]:
+    return dataclasses.asdict(settings)
+
+
+def _tuples(d: dict) -> dict:
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}

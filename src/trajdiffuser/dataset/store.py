@@ -1,0 +1,269 @@
+"""The dataset store: a Zarr v3 group of record arrays, appended in batches, crash-safe.
+
+Layout (leading axis = record, in the order records were committed, not index order):
+
+    index       (n,)          int64    problem index within the root seed
+    problem     (n, 22)       float64  sampled problem fields (records.PROBLEM_COLUMNS)
+    status      (n,)          int8     records.STATUS_CODES
+    iterations  (n,)          int16    SCvx iterations
+    t_f         (n,)          float64  final time (NaN unless converged)
+    wall_s      (n,)          float64  solve wall time in its worker [s]
+    z           (n, 17, K)    float64  trajectory (layout.py rows; NaN unless converged)
+
+Group attributes under "trajdiffuser": format and version, root seed, the distribution, the
+problem template, solver settings, code version, creation time, and `n_committed`.
+
+Why it survives SIGKILL: Zarr's local store writes every chunk and metadata document to a
+temporary file and renames it into place, so each file is always either the old or the new
+version. A batch is written to the arrays first; only then is `n_committed` raised. Rows past
+`n_committed` (a batch cut off by a kill) are ignored by readers and overwritten by the next
+batch, so a resumed run neither duplicates nor loses an index.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import hashlib
+import json
+from pathlib import Path
+from typing import Any, Iterable
+
+import numpy as np
+
+from ..errors import UserError
+from ..layout import N_ROWS
+from .records import N_PROBLEM, PROBLEM_COLUMNS, STATUS_CODES, STATUS_NAMES, problem_from_vector
+
+FORMAT = "trajdiffuser.dataset"
+FORMAT_VERSION = 1
+ATTR_KEY = "trajdiffuser"
+RECORDS_PER_CHUNK = 1024
+
+# name -> (dtype, per-record shape given K, fill value)
+_ARRAYS: dict[str, tuple[str, Any, Any]] = {
+    "index": ("int64", lambda K: (), -1),
+    "problem": ("float64", lambda K: (N_PROBLEM,), np.nan),
+    "status": ("int8", lambda K: (), -1),
+    "iterations": ("int16", lambda K: (), 0),
+    "t_f": ("float64", lambda K: (), np.nan),
+    "wall_s": ("float64", lambda K: (), np.nan),
+    "z": ("float64", lambda K: (N_ROWS, K), np.nan),
+}
+# the parameters a resumed run must share with the store (n may grow, workers may change)
+IDENTITY_KEYS = ("root_seed", "distribution", "problem_template", "settings", "K")
+
+
+class StoreError(UserError):
+    """A path that is not a usable store of this tool (foreign, corrupt or mismatched)."""
+
+
+def _zarr():
+    import zarr  # imported lazily: the optimizer alone does not need it
+
+    return zarr
+
+
+class TrajectoryStore:
+    """Open with `TrajectoryStore.open(path)` (read) or `TrajectoryStore.create(path, meta)`."""
+
+    def __init__(self, path: Path, group, meta: dict[str, Any]) -> None:
+        self.path = path
+        self._group = group
+        self.meta = meta
+
+    # --- opening ------------------------------------------------------------------------
+    @classmethod
+    def create(cls, path: str | Path, meta: dict[str, Any]) -> "TrajectoryStore":
+        """A new, empty store at `path` (which must not exist, or be an empty directory)."""
+        path = Path(path)
+        if path.exists() and (not path.is_dir() or any(path.iterdir())):
+            raise StoreError(f"{path}: exists and is not an empty directory; refusing to write into it")
+        zarr = _zarr()
+        group = zarr.open_group(str(path), mode="w-", zarr_format=3)
+        K = int(meta["K"])
+        for name, (dtype, shape, fill) in _ARRAYS.items():
+            rec_shape = shape(K)
+            group.create_array(name, shape=(0, *rec_shape), chunks=(RECORDS_PER_CHUNK, *rec_shape),
+                               dtype=dtype, fill_value=fill)
+        full = {"format": FORMAT, "format_version": FORMAT_VERSION,
+                "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+                "problem_columns": list(PROBLEM_COLUMNS), "status_codes": STATUS_CODES,
+                **meta, "n_committed": 0}
+        group.attrs[ATTR_KEY] = full
+        return cls(path, group, full)
+
+    @classmethod
+    def open(cls, path: str | Path, mode: str = "r") -> "TrajectoryStore":
+        """Open an existing store, checking that it is one of ours and intact."""
+        path = Path(path)
+        if not path.exists():
+            raise StoreError(f"{path}: no such dataset store")
+        if not (path / "zarr.json").is_file():
+            raise StoreError(f"{path}: not a trajdiffuser dataset store (no zarr.json)")
+        zarr = _zarr()
+        try:
+            group = zarr.open_group(str(path), mode=mode)
+            meta = dict(group.attrs.get(ATTR_KEY) or {})
+        except Exception as exc:  # zarr raises several types for unreadable metadata
+            raise StoreError(f"{path}: corrupt store metadata ({type(exc).__name__}: {exc})") from None
+        if meta.get("format") != FORMAT:
+            raise StoreError(f"{path}: not a trajdiffuser dataset store (it is a Zarr group without our metadata)")
+        if meta.get("format_version") != FORMAT_VERSION:
+            raise StoreError(f"{path}: store format version {meta.get('format_version')} is not supported "
+                             f"(this trajdiffuser reads version {FORMAT_VERSION})")
+        store = cls(path, group, meta)
+        store._validate()
+        return store
+
+    def _validate(self) -> None:
+        n = self.n_committed
+        K = int(self.meta.get("K", 0))
+        for name, (dtype, shape, _) in _ARRAYS.items():
+            try:
+                arr = self._group[name]
+            except KeyError:
+                raise StoreError(f"{self.path}: corrupt store: array '{name}' is missing") from None
+            expected = shape(K)
+            if arr.shape[1:] != expected or str(arr.dtype) != dtype:
+                raise StoreError(f"{self.path}: corrupt store: array '{name}' has shape {arr.shape} and dtype "
+                                 f"{arr.dtype}, expected (n, {', '.join(map(str, expected))}) {dtype}")
+            if arr.shape[0] < n:
+                raise StoreError(f"{self.path}: corrupt store: array '{name}' holds {arr.shape[0]} records "
+                                 f"but {n} are committed")
+
+    # --- metadata -----------------------------------------------------------------------
+    @property
+    def n_committed(self) -> int:
+        return int(self.meta.get("n_committed", 0))
+
+    def check_identity(self, meta: dict[str, Any]) -> None:
+        """Refuse to resume with other arguments than the store was made with."""
+        for key in IDENTITY_KEYS:
+            if _canonical(self.meta.get(key)) != _canonical(meta.get(key)):
+                raise StoreError(
+                    f"{self.path}: was generated with a different {key} ({_short(self.meta.get(key))}; "
+                    f"this run: {_short(meta.get(key))}). Resume with the original arguments or choose "
+                    f"another --out")
+
+    # --- writing ------------------------------------------------------------------------
+    def append(self, records: list[dict[str, Any]], extra_meta: dict[str, Any] | None = None) -> None:
+        """Commit a batch: arrays first, then n_committed (see the module docstring)."""
+        if not records:
+            return
+        start = self.n_committed
+        stop = start + len(records)
+        for name in _ARRAYS:
+            arr = self._group[name]
+            batch = np.stack([np.asarray(r[name], dtype=arr.dtype) for r in records])
+            arr.resize((stop, *arr.shape[1:]))
+            arr[start:stop] = batch
+        self.meta = {**self.meta, **(extra_meta or {}), "n_committed": stop}
+        self._group.attrs[ATTR_KEY] = self.meta
+
+    def update_meta(self, **changes: Any) -> None:
+        self.meta = {**self.meta, **changes}
+        self._group.attrs[ATTR_KEY] = self.meta
+
+    # --- reading ------------------------------------------------------------------------
+    def read(self, status: str | Iterable[str] | None = "converged", fields: Iterable[str] | None = None
+             ) -> dict[str, np.ndarray]:
+        """Committed records sorted by index, filtered by status ("converged" by default; None =
+        all records). Returns numpy arrays keyed by field name."""
+        n = self.n_committed
+        names = list(fields) if fields is not None else list(_ARRAYS)
+        for name in names:
+            if name not in _ARRAYS:
+                raise UserError(f"unknown dataset field '{name}' (allowed: {', '.join(_ARRAYS)})")
+        index = self._group["index"][:n]
+        order = np.argsort(index, kind="stable")
+        keep = order
+        if status is not None:
+            codes = self._status_codes(status)
+            status_arr = self._group["status"][:n]
+            keep = order[np.isin(status_arr[order], codes)]
+        out = {}
+        for name in names:
+            arr = self._group[name]
+            # read the committed block once, then select (Zarr fancy indexing is slower)
+            out[name] = arr[:n][keep] if n else np.empty((0, *arr.shape[1:]), dtype=arr.dtype)
+        return out
+
+    def problems(self, status: str | Iterable[str] | None = "converged"):
+        """The stored problems (as Problem objects), sorted by index."""
+        rows = self.read(status, fields=["problem"])["problem"]
+        return [problem_from_vector(row, self.meta["problem_template"]) for row in rows]
+
+    def done_indices(self) -> np.ndarray:
+        return np.asarray(self._group["index"][: self.n_committed])
+
+    @staticmethod
+    def _status_codes(status: str | Iterable[str]) -> list[int]:
+        names = [status] if isinstance(status, str) else list(status)
+        for s in names:
+            if s not in STATUS_CODES:
+                raise UserError(f"unknown status '{s}' (allowed: {', '.join(STATUS_CODES)})")
+        return [STATUS_CODES[s] for s in names]
+
+    # --- summaries ----------------------------------------------------------------------
+    def fingerprint(self) -> str:
+        """SHA-256 over the committed records in index order: index, problem, status, t_f and z
+        bytes of each (not wall time, which differs between runs)."""
+        rec = self.read(status=None, fields=["index", "problem", "status", "t_f", "z"])
+        n = len(rec["index"])
+        h = hashlib.sha256()
+        h.update(f"{FORMAT}/{FORMAT_VERSION}/K={self.meta.get('K')}".encode())
+        if n:  # one row of bytes per record: index | problem | status | t_f | z
+            rows = np.hstack([np.ascontiguousarray(rec[k]).view(np.uint8).reshape(n, -1)
+                              for k in ("index", "problem", "status", "t_f", "z")])
+            h.update(rows.tobytes())
+        return h.hexdigest()
+
+    def info(self) -> dict[str, Any]:
+        rec = self.read(status=None, fields=["index", "status", "iterations", "t_f", "wall_s"])
+        status = rec["status"]
+        counts = {name: int(np.sum(status == code)) for name, code in STATUS_CODES.items()}
+        conv = status == STATUS_CODES["converged"]
+        index = rec["index"]
+        duplicates = int(len(index) - len(np.unique(index)))
+        return {
+            "path": str(self.path),
+            "n_total": int(len(status)),
+            "n_converged": counts["converged"],
+            "status_counts": counts,
+            "n_requested": self.meta.get("n_requested"),
+            "complete": bool(len(index) == self.meta.get("n_requested") and duplicates == 0),
+            "duplicate_indices": duplicates,
+            "t_f": _stats(rec["t_f"][conv]),
+            "iterations": _stats(rec["iterations"][conv].astype(float)),
+            "solve_wall_s": _stats(rec["wall_s"][conv]),
+            "fingerprint": self.fingerprint(),
+            "root_seed": self.meta.get("root_seed"),
+            "K": self.meta.get("K"),
+            "solver": (self.meta.get("settings") or {}).get("solver"),
+            "stc_aoa": (self.meta.get("problem_template") or {}).get("stc_aoa"),
+            "code_version": self.meta.get("code_version"),
+            "created": self.meta.get("created"),
+            "generation": self.meta.get("generation"),
+        }
+
+
+def _stats(values: np.ndarray) -> dict[str, float | None]:
+    values = np.asarray(values, dtype=float)
+    if values.size == 0:
+        return {"mean": None, "std": None, "min": None, "median": None, "p90": None, "max": None}
+    return {"mean": float(values.mean()), "std": float(values.std()), "min": float(values.min()),
+            "median": float(np.median(values)), "p90": float(np.percentile(values, 90)),
+            "max": float(values.max())}
+
+
+def _canonical(value: Any) -> str:
+    return json.dumps(value, sort_keys=True, default=str)
+
+
+def _short(value: Any, limit: int = 80) -> str:
+    text = _canonical(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def status_name(code: int) -> str:
+    return STATUS_NAMES.get(int(code), f"unknown({code})")

@@ -1,0 +1,117 @@
+"""Model checkpoints: safetensors weights plus a JSON document, no pickles.
+
+MODEL_DIR/
+    model.json          format, network config, schedule, dataset fingerprint, code version,
+                        training summary
+    model.safetensors   EMA network weights ("net.*") and the scaler's arrays ("scaler.*")
+    train_state.*       (training only) raw weights, EMA, Adam moments and the step, for resume
+
+The shipped model lives in the package (trajdiffuser/models/default) and is what
+`load_model(None)` returns.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from .. import __version__
+from ..errors import UserError
+from .model import TrajDiffuser
+from .networks import EnergyModel, NetConfig
+from .representation import TrajectoryScaler
+from .schedule import cosine_schedule
+
+FORMAT = "trajdiffuser.model"
+FORMAT_VERSION = 1
+MODEL_JSON, MODEL_WEIGHTS = "model.json", "model.safetensors"
+SHIPPED_MODEL = Path(__file__).resolve().parent.parent / "models" / "default"
+
+
+class ModelError(UserError):
+    """A model directory that is missing, foreign or corrupt."""
+
+
+def save_model(model_dir: str | Path, net: EnergyModel, scaler: TrajectoryScaler, meta: dict[str, Any]) -> Path:
+    """Write model.json and model.safetensors (each atomically: temp file, then rename)."""
+    from safetensors.torch import save_file
+
+    model_dir = Path(model_dir)
+    model_dir.mkdir(parents=True, exist_ok=True)
+    tensors = {f"net.{k}": v.detach().cpu().contiguous() for k, v in net.state_dict().items()}
+    tensors.update({k: torch.as_tensor(v, dtype=torch.float64) for k, v in scaler.to_arrays().items()})
+    doc = {"format": FORMAT, "format_version": FORMAT_VERSION, "code_version": __version__,
+           "net": net.cfg.to_dict(), "schedule": {"kind": "cosine", "T": 1000, "s": 0.008}, **meta}
+    tmp = model_dir / (MODEL_WEIGHTS + ".tmp")
+    save_file(tensors, str(tmp))
+    tmp.replace(model_dir / MODEL_WEIGHTS)
+    write_json_atomic(model_dir / MODEL_JSON, doc)
+    return model_dir
+
+
+def load_model(model_dir: str | Path | None = None) -> TrajDiffuser:
+    model_dir = Path(model_dir) if model_dir is not None else SHIPPED_MODEL
+    doc = read_model_json(model_dir)
+    tensors = read_weights(model_dir / MODEL_WEIGHTS)
+    try:
+        cfg = NetConfig.from_dict(doc["net"])
+        net = EnergyModel(cfg)
+        scaler = TrajectoryScaler.from_arrays({k: v.numpy() for k, v in tensors.items() if k.startswith("scaler.")})
+        state = {k[4:]: v for k, v in tensors.items() if k.startswith("net.")}
+        net.load_state_dict(state, strict=True)
+        schedule = cosine_schedule(int(doc["schedule"]["T"]), float(doc["schedule"]["s"]))
+    except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise ModelError(f"{model_dir}: the weights do not match the model description ({first})") from None
+    if scaler.K != cfg.K:
+        raise ModelError(f"{model_dir}: scaler is for K = {scaler.K} nodes but the network for K = {cfg.K}")
+    return TrajDiffuser(net, scaler, schedule, doc)
+
+
+def read_model_json(model_dir: Path) -> dict[str, Any]:
+    path = model_dir / MODEL_JSON
+    if not model_dir.is_dir():
+        raise ModelError(f"{model_dir}: no such model directory")
+    if not path.is_file():
+        raise ModelError(f"{model_dir}: not a trajdiffuser model (no {MODEL_JSON})")
+    try:
+        doc = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ModelError(f"{path}: corrupt model description ({exc})") from None
+    if not isinstance(doc, dict) or doc.get("format") != FORMAT:
+        raise ModelError(f"{path}: not a trajdiffuser model (format is {doc.get('format')!r}"
+                         if isinstance(doc, dict) else f"{path}: not a trajdiffuser model")
+    if doc.get("format_version") != FORMAT_VERSION:
+        raise ModelError(f"{path}: model format version {doc.get('format_version')} is not supported "
+                         f"(this trajdiffuser reads version {FORMAT_VERSION})")
+    return doc
+
+
+def read_weights(path: Path) -> dict[str, torch.Tensor]:
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    if not path.is_file():
+        raise ModelError(f"{path}: weights file is missing")
+    try:
+        return load_file(str(path))
+    except (SafetensorError, OSError, ValueError) as exc:
+        raise ModelError(f"{path}: corrupt weights file ({exc})") from None
+
+
+def write_json_atomic(path: Path, doc: dict[str, Any]) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(doc, indent=2, default=_json_default) + "\n")
+    tmp.replace(path)
+
+
+def _json_default(obj: Any) -> Any:
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    raise TypeError(f"not JSON serializable: {type(obj).__name__}")

@@ -1,0 +1,102 @@
+"""TrajDiffuser: a trained energy model with its scaler and schedule, and how to sample it.
+
+    model = TrajDiffuser.load()                     # the shipped checkpoint (or a MODEL_DIR)
+    z, t_f = model.sample(problem, n=16, steps=20)  # physical units: (16, 17, K), (16,)
+    z, t_f = model.sample(None, n=16)               # unconditional, as in the paper
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+
+from ..problem import Problem
+from .networks import EnergyModel, NetConfig
+from .representation import N_CHANNELS, TrajectoryScaler, limits_of
+from .samplers import SAMPLERS
+from .schedule import NoiseSchedule, cosine_schedule
+
+DEFAULT_STEPS = {"ddim": 20, "ddpm": 1000}
+
+
+@dataclass
+class SampleResult:
+    z: np.ndarray  # (n, 17, K) physical
+    t_f: np.ndarray  # (n,)
+    wall_s: float
+    sampler: str
+    steps: int
+    conditional: bool
+
+
+class TrajDiffuser:
+    def __init__(self, net: EnergyModel, scaler: TrajectoryScaler, schedule: NoiseSchedule,
+                 meta: dict | None = None) -> None:
+        self.net = net.eval()
+        self.scaler = scaler
+        self.schedule = schedule
+        self.meta = meta or {}
+
+    @property
+    def K(self) -> int:
+        return self.net.cfg.K
+
+    @property
+    def config(self) -> NetConfig:
+        return self.net.cfg
+
+    @classmethod
+    def load(cls, model_dir: str | Path | None = None) -> "TrajDiffuser":
+        from .checkpoint import load_model
+
+        return load_model(model_dir)
+
+    # --- energies and noise predictions (used by samplers and by compose/) --------------
+    def eps_fn(self, cond: torch.Tensor) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
+        return lambda x, t: self.net.eps(x, t, cond)
+
+    def energy(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        return self.net.energy(x, t, cond)
+
+    def condition(self, problem: Problem | None, n: int) -> torch.Tensor:
+        if problem is None:
+            return self.scaler.unconditional(n)
+        return self.scaler.condition(np.repeat(limits_of([problem]), n, axis=0))
+
+    def inpainter(self, problem: Problem | None, n: int):
+        if problem is None:
+            return None
+        mask, values = self.scaler.boundary([problem])
+        values = values.expand(n, -1, -1)
+        return lambda x: torch.where(mask, values, x)
+
+    # --- sampling -----------------------------------------------------------------------
+    def sample(self, problem: Problem | None = None, n: int = 1, steps: int | None = None,
+               sampler: str = "ddim", seed: int = 0, return_scaled: bool = False) -> SampleResult:
+        """n samples for `problem` (boundary conditions inpainted, limits as condition) or,
+        with problem None, unconditional ones. Deterministic for a given seed."""
+        if sampler not in SAMPLERS:
+            raise ValueError(f"sampler '{sampler}' is not known (allowed: {', '.join(SAMPLERS)})")
+        if n < 1:
+            raise ValueError(f"n must be >= 1, got {n}")
+        if problem is not None and problem.K != self.K:
+            raise ValueError(f"the model was trained with K = {self.K} nodes; the problem has K = {problem.K}")
+        steps = steps or DEFAULT_STEPS[sampler]
+        t0 = time.perf_counter()
+        generator = torch.Generator().manual_seed(int(seed))
+        x = torch.randn((n, N_CHANNELS, self.K), generator=generator)
+        x = SAMPLERS[sampler](self.eps_fn(self.condition(problem, n)), x, self.schedule, steps=steps,
+                              generator=generator, inpaint=self.inpainter(problem, n))
+        z, t_f = self.scaler.decode(x)
+        if problem is not None:  # inpainted entries are exact in physical units too
+            z[:, :14, 0] = problem.x0
+        return SampleResult(z, t_f, time.perf_counter() - t0, sampler, steps, problem is not None)
+
+
+def build(cfg: NetConfig, scaler: TrajectoryScaler, T: int = 1000) -> TrajDiffuser:
+    return TrajDiffuser(EnergyModel(cfg), scaler, cosine_schedule(T))

@@ -1,0 +1,209 @@
+"""Networks: the energy wrapper and its two U-Net backbones.
+
+Energy parameterization (Du et al. 2023, "Reduce, Reuse, Recycle"): a backbone f_theta maps
+the noisy image to an image of the same shape, and the energy is the scalar
+
+    E_theta(x, t, c) = 1/2 |x - f_theta(x, t, c)|^2,       eps_theta = grad_x E_theta.
+
+At initialization (f ~ 0) the gradient is ~x, which is already the right answer at high noise.
+Training supervises grad_x E with the denoising loss and so differentiates through a
+gradient (double backprop); sampling needs one backward pass per step. Because eps is a
+gradient of a scalar, energies can be added, mixed and negated (compose/).
+
+Backbones (both take x (N, 18, K), t (N,) step indices, c (N, 5) condition):
+  * UNet2d: the paper's Table Unet. The image is one channel, 18 x K, zero-padded to a size
+    that halves three times; conv blocks (two 3x3 convs, layer norm, Swish) of 32, 64, 128,
+    256 channels with max-pooling, then transposed convolutions back up with skip
+    connections. The time (and condition) embedding enters every block through a linear layer.
+  * UNet1d: a temporal U-Net in the style of Diffuser (Janner et al. 2022): the 18 rows are
+    channels and convolutions run over the K nodes; K = 20 is halved twice (20, 10, 5).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .representation import N_CHANNELS, N_COND
+
+
+@dataclass(frozen=True)
+class NetConfig:
+    arch: str = "unet1d"  # unet1d | unet2d
+    K: int = 20
+    dims: tuple[int, ...] = (32, 64, 128)  # channels per level
+    emb_dim: int = 64  # time / condition embedding width
+    kernel: int = 5  # temporal kernel (unet1d)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "NetConfig":
+        return cls(**{**d, "dims": tuple(d["dims"])})
+
+
+ARCH_DEFAULTS = {
+    "unet1d": NetConfig("unet1d", dims=(32, 64, 128), emb_dim=64, kernel=5),
+    "unet2d": NetConfig("unet2d", dims=(32, 64, 128, 256), emb_dim=32, kernel=3),  # paper Table Unet
+}
+
+
+def sinusoidal_embedding(t: torch.Tensor, dim: int) -> torch.Tensor:
+    """e_t = [sin(w t), cos(w t)], w_i = 10000^(-2i/d) (the paper's timestep embedding)."""
+    half = dim // 2
+    freqs = torch.exp(-math.log(10000.0) * torch.arange(half, dtype=torch.float32) * 2 / dim)
+    args = t.float()[:, None] * freqs[None, :]
+    return torch.cat([torch.sin(args), torch.cos(args)], dim=1)
+
+
+class Embedding(nn.Module):
+    """Time embedding plus condition embedding, through a small MLP."""
+
+    def __init__(self, dim: int) -> None:
+        super().__init__()
+        self.dim = dim
+        self.time = nn.Sequential(nn.Linear(dim, 2 * dim), nn.SiLU(), nn.Linear(2 * dim, dim))
+        self.cond = nn.Sequential(nn.Linear(N_COND, 2 * dim), nn.SiLU(), nn.Linear(2 * dim, dim))
+
+    def forward(self, t: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+        return F.silu(self.time(sinusoidal_embedding(t, self.dim)) + self.cond(c))
+
+
+# ---------------------------------------------------------------------------------------
+# temporal 1-D U-Net
+# ---------------------------------------------------------------------------------------
+
+class ResBlock1d(nn.Module):
+    def __init__(self, c_in: int, c_out: int, emb_dim: int, kernel: int) -> None:
+        super().__init__()
+        self.conv1 = nn.Conv1d(c_in, c_out, kernel, padding=kernel // 2)
+        self.conv2 = nn.Conv1d(c_out, c_out, kernel, padding=kernel // 2)
+        self.norm1, self.norm2 = nn.GroupNorm(1, c_out), nn.GroupNorm(1, c_out)
+        self.emb = nn.Linear(emb_dim, c_out)
+        self.skip = nn.Conv1d(c_in, c_out, 1) if c_in != c_out else nn.Identity()
+
+    def forward(self, x: torch.Tensor, emb: torch.Tensor) -> torch.Tensor:
+        h = F.silu(self.norm1(self.conv1(x))) + self.emb(emb)[:, :, None]
+        h = F.silu(self.norm2(self.conv2(h)))
+        return h + self.skip(x)
+
+
+class UNet1d(nn.Module):
+    def __init__(self, cfg: NetConfig) -> None:
+        super().__init__()
+        if cfg.K % (2 ** (len(cfg.dims) - 1)):
+            raise ValueError(f"unet1d halves K {len(cfg.dims) - 1} times; K = {cfg.K} is not divisible by "
+                             f"{2 ** (len(cfg.dims) - 1)}")
+        self.embed = Embedding(cfg.emb_dim)
+        k, e = cfg.kernel, cfg.emb_dim
+        chans = [N_CHANNELS, *cfg.dims]
+        self.down = nn.ModuleList()
+        for i, (a, b) in enumerate(zip(chans[:-1], chans[1:])):
+            last = i == len(cfg.dims) - 1
+            self.down.append(nn.ModuleList([ResBlock1d(a, b, e, k), ResBlock1d(b, b, e, k),
+                                            nn.Identity() if last else nn.Conv1d(b, b, 3, stride=2, padding=1)]))
+        self.mid = ResBlock1d(cfg.dims[-1], cfg.dims[-1], e, k)
+        self.up = nn.ModuleList()
+        rev = list(reversed(cfg.dims))
+        for i, (a, b) in enumerate(zip(rev[:-1], rev[1:])):
+            self.up.append(nn.ModuleList([ResBlock1d(2 * a, b, e, k), ResBlock1d(b, b, e, k),
+                                          nn.ConvTranspose1d(b, b, 4, stride=2, padding=1)]))
+        self.final = ResBlock1d(2 * cfg.dims[0], cfg.dims[0], e, k)
+        self.out = nn.Conv1d(cfg.dims[0], N_CHANNELS, 1)
+
+    def forward(self, x: torch.Tensor, t: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+        emb = self.embed(t, c)
+        skips = []
+        h = x
+        for block1, block2, downsample in self.down:
+            h = block2(block1(h, emb), emb)
+            skips.append(h)
+            h = downsample(h)
+        h = self.mid(h, emb)
+        for block1, block2, upsample in self.up:
+            h = block2(block1(torch.cat([h, skips.pop()], dim=1), emb), emb)
+            h = upsample(h)
+        return self.out(self.final(torch.cat([h, skips.pop()], dim=1), emb))
+
+
+# ---------------------------------------------------------------------------------------
+# the paper's 2-D U-Net
+# ---------------------------------------------------------------------------------------
+
+class ConvBlock2d(nn.Module):
+    """Two 3x3 convolutions, each followed by layer norm and Swish; the embedding is added."""
+
+    def __init__(self, c_in: int, c_out: int, emb_dim: int) -> None:
+        super().__init__()
+        self.conv1 = nn.Conv2d(c_in, c_out, 3, padding=1)
+        self.conv2 = nn.Conv2d(c_out, c_out, 3, padding=1)
+        self.norm1, self.norm2 = nn.GroupNorm(1, c_out), nn.GroupNorm(1, c_out)
+        self.emb = nn.Linear(emb_dim, c_out)
+
+    def forward(self, x: torch.Tensor, emb: torch.Tensor) -> torch.Tensor:
+        h = F.silu(self.norm1(self.conv1(x))) + self.emb(emb)[:, :, None, None]
+        return F.silu(self.norm2(self.conv2(h)))
+
+
+class UNet2d(nn.Module):
+    def __init__(self, cfg: NetConfig) -> None:
+        super().__init__()
+        self.levels = len(cfg.dims)
+        m = 2 ** (self.levels - 1)
+        self.H, self.W = N_CHANNELS, cfg.K
+        self.pad_h, self.pad_w = -self.H % m, -self.W % m  # pad so the image halves cleanly
+        e = cfg.emb_dim
+        self.embed = Embedding(e)
+        chans = [1, *cfg.dims]
+        self.down = nn.ModuleList(ConvBlock2d(a, b, e) for a, b in zip(chans[:-1], chans[1:]))
+        rev = list(reversed(cfg.dims))
+        self.upsample = nn.ModuleList(nn.ConvTranspose2d(a, b, 2, stride=2) for a, b in zip(rev[:-1], rev[1:]))
+        self.up = nn.ModuleList(ConvBlock2d(2 * b, b, e) for b in rev[1:])
+        self.out = nn.Conv2d(cfg.dims[0], 1, 3, padding=1)
+
+    def forward(self, x: torch.Tensor, t: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+        emb = self.embed(t, c)
+        h = F.pad(x[:, None], (0, self.pad_w, 0, self.pad_h))
+        skips = []
+        for i, block in enumerate(self.down):
+            h = block(h, emb)
+            if i < self.levels - 1:
+                skips.append(h)
+                h = F.max_pool2d(h, 2)
+        for upsample, block in zip(self.upsample, self.up):
+            h = block(torch.cat([upsample(h), skips.pop()], dim=1), emb)
+        return self.out(h)[:, 0, : self.H, : self.W]
+
+
+BACKBONES = {"unet1d": UNet1d, "unet2d": UNet2d}
+
+
+class EnergyModel(nn.Module):
+    """E_theta(x, t, c) = 1/2 |x - f_theta(x, t, c)|^2 and its gradient eps_theta."""
+
+    def __init__(self, cfg: NetConfig) -> None:
+        super().__init__()
+        if cfg.arch not in BACKBONES:
+            raise ValueError(f"arch '{cfg.arch}' is not known (allowed: {', '.join(BACKBONES)})")
+        self.cfg = cfg
+        self.backbone = BACKBONES[cfg.arch](cfg)
+
+    def energy(self, x: torch.Tensor, t: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+        """(N,) energies."""
+        return 0.5 * (x - self.backbone(x, t, c)).pow(2).flatten(1).sum(1)
+
+    def eps(self, x: torch.Tensor, t: torch.Tensor, c: torch.Tensor, create_graph: bool = False) -> torch.Tensor:
+        """grad_x E: the predicted noise. create_graph=True for training (double backprop)."""
+        with torch.enable_grad():
+            x = x if x.requires_grad else x.detach().requires_grad_(True)
+            energy = self.energy(x, t, c).sum()
+            (grad,) = torch.autograd.grad(energy, x, create_graph=create_graph)
+        return grad
+
+    def n_parameters(self) -> int:
+        return sum(p.numel() for p in self.parameters())

@@ -1,0 +1,125 @@
+"""What the network sees: the trajectory as a scaled 18 x K image, the problem as a condition.
+
+Image rows 0..16 are the paper's 17 x K matrix (layout.py: r, v, q, omega, m, T); row 17 holds
+t_f, repeated at every node so that both U-Nets treat it like any other row (the sampled t_f
+is the row's mean). Every entry is scaled with scikit-learn's RobustScaler fitted on the
+training split (the paper's choice: optimizer outputs have outliers); entries that never vary
+(the final position, say) get scale 1, as RobustScaler does, and no scale is below MIN_SCALE.
+
+Conditioning on a problem (beyond the paper):
+  * boundary conditions are inpainted: the known entries (node 0: the whole initial state;
+    node K-1: r = 0, v = v_f, q = identity, omega = 0, and thrust along body e1) are set to
+    their scaled values after every reverse step, so node 0 equals the initial state exactly;
+  * the vehicle limits (m_dry, T_min, T_max, delta_max) enter the network as a vector, with a
+    flag that is 0 when the condition is dropped (unconditional sampling, as in the paper).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from ..layout import N_ROWS, N_STATE, OMEGA, Q, R, V
+from ..problem import Problem
+
+N_CHANNELS = N_ROWS + 1  # 17 trajectory rows + the t_f row
+TF_ROW = N_ROWS
+LIMIT_FIELDS = ("m_dry", "T_min", "T_max", "delta_max_deg")
+N_COND = len(LIMIT_FIELDS) + 1  # the scaled limits and a "condition present" flag
+# Floor on every entry's scale (non-dimensional units). Entries that are almost constant in
+# the data (the roll rate omega_1 ~ 1e-15, say) would otherwise be scaled by ~1e15 and turn
+# round-off into huge network inputs.
+MIN_SCALE = 0.02
+
+
+@dataclass(frozen=True)
+class TrajectoryScaler:
+    """Per-entry robust scaling of the 18 x K image and of the limit vector."""
+
+    center: np.ndarray  # (18, K)
+    scale: np.ndarray  # (18, K)
+    limit_center: np.ndarray  # (4,)
+    limit_scale: np.ndarray  # (4,)
+
+    @property
+    def K(self) -> int:
+        return self.center.shape[1]
+
+    @classmethod
+    def fit(cls, z: np.ndarray, t_f: np.ndarray, limits: np.ndarray) -> "TrajectoryScaler":
+        from sklearn.preprocessing import RobustScaler
+
+        n, rows, K = z.shape
+        flat = np.concatenate([z.reshape(n, rows * K), t_f.reshape(n, 1)], axis=1)
+        rs = RobustScaler().fit(flat)
+        center = np.vstack([rs.center_[:-1].reshape(rows, K), np.full((1, K), rs.center_[-1])])
+        scale = np.vstack([rs.scale_[:-1].reshape(rows, K), np.full((1, K), rs.scale_[-1])])
+        lim = RobustScaler().fit(limits)
+        return cls(center, np.maximum(scale, MIN_SCALE), lim.center_.copy(), np.maximum(lim.scale_, MIN_SCALE))
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        return {"scaler.center": self.center, "scaler.scale": self.scale,
+                "scaler.limit_center": self.limit_center, "scaler.limit_scale": self.limit_scale}
+
+    @classmethod
+    def from_arrays(cls, arrays: dict[str, np.ndarray]) -> "TrajectoryScaler":
+        return cls(*(np.asarray(arrays[f"scaler.{k}"], dtype=np.float64)
+                     for k in ("center", "scale", "limit_center", "limit_scale")))
+
+    # --- trajectories ------------------------------------------------------------------
+    def encode(self, z: np.ndarray, t_f: np.ndarray) -> torch.Tensor:
+        """Physical (N, 17, K), (N,) -> scaled images (N, 18, K), float32."""
+        img = np.concatenate([z, np.repeat(np.asarray(t_f, float).reshape(-1, 1, 1), self.K, axis=2)], axis=1)
+        return torch.as_tensor((img - self.center) / self.scale, dtype=torch.float32)
+
+    def decode(self, x: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+        """Scaled images (N, 18, K) -> physical z (N, 17, K) and t_f (N,), float64."""
+        img = x.detach().cpu().double().numpy() * self.scale + self.center
+        return img[:, :N_ROWS, :], img[:, TF_ROW, :].mean(axis=1)
+
+    # --- conditions --------------------------------------------------------------------
+    def condition(self, limits: np.ndarray, present: np.ndarray | None = None) -> torch.Tensor:
+        """(N, 4) physical limits -> (N, 5) network input; rows with present = False are zeroed."""
+        limits = np.atleast_2d(np.asarray(limits, dtype=np.float64))
+        present = np.ones(len(limits), bool) if present is None else np.asarray(present, bool)
+        scaled = (limits - self.limit_center) / self.limit_scale
+        out = np.concatenate([scaled, np.ones((len(limits), 1))], axis=1) * present[:, None]
+        return torch.as_tensor(out, dtype=torch.float32)
+
+    def unconditional(self, n: int) -> torch.Tensor:
+        return torch.zeros(n, N_COND)
+
+    def boundary(self, problems: Sequence[Problem]) -> tuple[torch.Tensor, torch.Tensor]:
+        """Inpainting mask (18, K) bool and the scaled known values (N, 18, K)."""
+        K = self.K
+        mask = boundary_mask(K)
+        values = np.zeros((len(problems), N_CHANNELS, K))
+        for i, p in enumerate(problems):
+            values[i, :, :] = self.center  # scaled value 0 where unknown
+            values[i, :N_STATE, 0] = p.x0
+            values[i, :, K - 1][mask[:, K - 1]] = final_values(p)
+        scaled = (values - self.center) / self.scale
+        return torch.as_tensor(mask), torch.as_tensor(scaled, dtype=torch.float32)
+
+
+def limits_of(problems: Sequence[Problem]) -> np.ndarray:
+    return np.array([[getattr(p, f) for f in LIMIT_FIELDS] for p in problems], dtype=np.float64)
+
+
+def boundary_mask(K: int) -> np.ndarray:
+    """Entries fixed by the boundary conditions (paper Eq. boundary_conditions2)."""
+    mask = np.zeros((N_CHANNELS, K), dtype=bool)
+    mask[:N_STATE, 0] = True  # r0, v0, q0, omega0, m_wet
+    for rows in (R, V, Q, OMEGA):
+        mask[rows, K - 1] = True
+    mask[15:17, K - 1] = True  # final thrust along body e1: T_2 = T_3 = 0
+    return mask
+
+
+def final_values(problem: Problem) -> np.ndarray:
+    """The known node K-1 entries in mask order: r = 0, v = v_f, q = (1,0,0,0), omega = 0, T_2 = T_3 = 0."""
+    return np.concatenate([np.zeros(3), np.asarray(problem.v_f, float), np.asarray(problem.q_f, float),
+                           np.zeros(3), np.zeros(2)])

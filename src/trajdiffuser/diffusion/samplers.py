@@ -1,0 +1,79 @@
+"""Reverse-diffusion samplers. Each is one function with the same signature:
+
+    sampler(eps_fn, x, schedule, steps, generator, inpaint=None, callback=None) -> x_0
+
+eps_fn(x, t) returns the predicted noise for a batch at 0-based step indices t (a tensor of
+shape (N,)); `x` is the starting noise x_T; `inpaint(x)` resets the known entries (boundary
+conditions) and is applied to the start and after every step; `generator` (torch.Generator)
+makes the run deterministic. Everything runs in the scaled image space.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import torch
+
+from .schedule import NoiseSchedule
+
+EpsFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+Inpaint = Callable[[torch.Tensor], torch.Tensor]
+
+
+def _identity(x: torch.Tensor) -> torch.Tensor:
+    return x
+
+
+def sample_ddpm(eps_fn: EpsFn, x: torch.Tensor, schedule: NoiseSchedule, steps: int | None = None,
+                generator: torch.Generator | None = None, inpaint: Inpaint | None = None,
+                callback=None) -> torch.Tensor:
+    """DDPM ancestral sampling (Ho et al. 2020) over all T steps; `steps` must be None or T."""
+    if steps not in (None, schedule.T):
+        raise ValueError(f"DDPM runs all T = {schedule.T} steps; use DDIM for fewer (got steps={steps})")
+    inpaint = inpaint or _identity
+    x = inpaint(x)
+    var = schedule.posterior_variance()
+    for i in reversed(range(schedule.T)):
+        t = torch.full((x.shape[0],), i, dtype=torch.long)
+        eps = eps_fn(x, t)
+        mean = (x - schedule.betas[i] / (1 - schedule.alpha_bar[i]).sqrt() * eps) / schedule.alphas[i].sqrt()
+        noise = torch.randn(x.shape, generator=generator) if i > 0 else torch.zeros_like(x)
+        x = inpaint(mean + var[i].sqrt() * noise)
+        if callback is not None:
+            callback(i, x)
+    return x
+
+
+def ddim_timesteps(T: int, steps: int) -> list[int]:
+    """`steps` 0-based step indices from T-1 down to 0, evenly spaced (DDIM's uniform skip)."""
+    if not 1 <= steps <= T:
+        raise ValueError(f"steps must be in [1, {T}], got {steps}")
+    if steps == 1:
+        return [T - 1]
+    return sorted({round(i * (T - 1) / max(steps - 1, 1)) for i in range(steps)}, reverse=True)
+
+
+def sample_ddim(eps_fn: EpsFn, x: torch.Tensor, schedule: NoiseSchedule, steps: int | None = 20,
+                generator: torch.Generator | None = None, inpaint: Inpaint | None = None,
+                callback=None, eta: float = 0.0) -> torch.Tensor:
+    """DDIM (Song et al. 2021) on a uniform sub-sequence of `steps` steps; eta = 0 is deterministic
+    given x_T, eta = 1 is DDPM-like."""
+    inpaint = inpaint or _identity
+    x = inpaint(x)
+    ts = ddim_timesteps(schedule.T, steps or 20)
+    for j, i in enumerate(ts):
+        t = torch.full((x.shape[0],), i, dtype=torch.long)
+        eps = eps_fn(x, t)
+        ab = schedule.alpha_bar[i]
+        ab_prev = schedule.alpha_bar[ts[j + 1]] if j + 1 < len(ts) else torch.tensor(1.0)
+        x0 = (x - (1 - ab).sqrt() * eps) / ab.sqrt()
+        sigma = eta * ((1 - ab_prev) / (1 - ab) * (1 - ab / ab_prev)).clamp(min=0).sqrt()
+        direction = (1 - ab_prev - sigma**2).clamp(min=0).sqrt() * eps
+        noise = torch.randn(x.shape, generator=generator) if eta > 0 and j + 1 < len(ts) else 0.0
+        x = inpaint(ab_prev.sqrt() * x0 + direction + sigma * noise)
+        if callback is not None:
+            callback(i, x)
+    return x
+
+
+SAMPLERS = {"ddpm": sample_ddpm, "ddim": sample_ddim}

@@ -1,0 +1,208 @@
+"""Dataset generation and the store: resume after SIGKILL / Ctrl-C, Ray, refusals, failures."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from trajdiffuser.cli import main
+from trajdiffuser.dataset import GenerateConfig, StoreError, TrajectoryStore, generate
+from trajdiffuser.dataset.records import STATUS_CODES, problem_to_vector, solve_task
+from trajdiffuser.problem import sample_problem
+
+N, SEED = 10, 3
+
+
+def _config(out, **kw) -> GenerateConfig:
+    return GenerateConfig(n=kw.pop("n", N), seed=kw.pop("seed", SEED), out=out, **{"workers": 2, **kw})
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory) -> TrajectoryStore:
+    """An uninterrupted local run: the store every other run must reproduce."""
+    out = tmp_path_factory.mktemp("ref") / "data"
+    generate(_config(out))
+    return TrajectoryStore.open(out)
+
+
+def test_store_holds_every_record(reference):
+    info = reference.info()
+    assert info["n_total"] == N and info["complete"] and info["duplicate_indices"] == 0
+    assert sum(info["status_counts"].values()) == N
+    assert info["n_converged"] >= 1 and info["status_counts"]["infeasible"] >= 1  # seed 3 has both
+    allrec = reference.read(status=None)
+    assert allrec["index"].tolist() == list(range(N))
+    for i, row in zip(allrec["index"], allrec["problem"]):
+        np.testing.assert_array_equal(row, problem_to_vector(sample_problem(SEED, int(i))))
+
+
+def test_reader_filters_by_status(reference):
+    conv = reference.read()  # converged by default
+    assert len(conv["index"]) == reference.info()["n_converged"]
+    assert np.all(conv["status"] == STATUS_CODES["converged"]) and np.all(np.isfinite(conv["z"]))
+    infeasible = reference.read("infeasible")
+    assert np.all(np.isnan(infeasible["z"])) and np.all(np.isnan(infeasible["t_f"]))
+    both = reference.read(["converged", "infeasible"], fields=["index"])
+    assert len(both["index"]) == len(conv["index"]) + len(infeasible["index"])
+    with pytest.raises(Exception, match="unknown status 'done'"):
+        reference.read("done")
+
+
+def test_stored_trajectories_start_at_the_problem(reference):
+    for problem, z in zip(reference.problems(), reference.read()["z"]):
+        np.testing.assert_allclose(z[:14, 0], problem.x0, atol=1e-9)
+        assert abs(z[0, -1]) < 1e-6  # lands at the origin
+
+
+def test_resume_after_sigkill_equals_uninterrupted(reference, tmp_path):
+    out = tmp_path / "data"
+    code = (f"from trajdiffuser.dataset import GenerateConfig, generate\n"
+            f"generate(GenerateConfig(n={N}, seed={SEED}, out={str(out)!r}, workers=2, flush_every=1))\n")
+    proc = subprocess.Popen([sys.executable, "-c", code])
+    try:
+        _wait_for_commits(out, at_least=2, proc=proc)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=10)
+    finally:
+        proc.kill()
+    committed = TrajectoryStore.open(out).n_committed
+    assert 2 <= committed < N, "the kill must land mid-run for this test to mean anything"
+    summary = generate(_config(out))
+    assert summary.n_skipped == committed and summary.n_solved == N - committed
+    store = TrajectoryStore.open(out)
+    assert store.info()["duplicate_indices"] == 0
+    assert store.fingerprint() == reference.fingerprint()
+
+
+def test_ctrl_c_commits_then_resumes(reference, tmp_path):
+    out = tmp_path / "data"
+    proc = subprocess.Popen([sys.executable, "-m", "trajdiffuser", "generate", "--n", str(N), "--seed", str(SEED),
+                             "--out", str(out), "--workers", "1"], stderr=subprocess.PIPE, text=True)
+    _wait_for_commits(out, at_least=0, proc=proc)  # store created
+    time.sleep(1.0)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    assert "Run the same command to resume" in err
+    assert main(["generate", "--n", str(N), "--seed", str(SEED), "--out", str(out)]) == 0
+    assert TrajectoryStore.open(out).fingerprint() == reference.fingerprint()
+
+
+def test_ray_executor_writes_the_same_store(reference, tmp_path):
+    pytest.importorskip("ray")
+    out = tmp_path / "data"
+    generate(_config(out, executor="ray"))
+    assert TrajectoryStore.open(out).fingerprint() == reference.fingerprint()
+
+
+def test_resume_with_other_arguments_is_refused(reference, tmp_path):
+    with pytest.raises(StoreError, match="different root_seed"):
+        generate(_config(reference.path, seed=SEED + 1))
+    with pytest.raises(StoreError, match="different settings"):
+        generate(_config(reference.path, solver="ecos"))
+    with pytest.raises(StoreError, match="different problem_template"):
+        generate(_config(reference.path, stc_aoa=True))
+    assert TrajectoryStore.open(reference.path).info()["n_total"] == N
+
+
+def test_foreign_directory_is_refused_and_untouched(tmp_path, capsys):
+    out = tmp_path / "mine"
+    out.mkdir()
+    (out / "notes.txt").write_text("keep me")
+    assert main(["generate", "--n", "3", "--seed", "0", "--out", str(out)]) == 2
+    assert "not a trajdiffuser dataset store" in capsys.readouterr().err
+    assert sorted(p.name for p in out.iterdir()) == ["notes.txt"] and (out / "notes.txt").read_text() == "keep me"
+    assert main(["data", "info", str(out)]) == 2
+
+
+def test_foreign_zarr_group_is_refused(tmp_path, capsys):
+    import zarr
+
+    out = tmp_path / "other.zarr"
+    zarr.open_group(str(out), mode="w").attrs["owner"] = "someone else"
+    before = (out / "zarr.json").read_bytes()
+    assert main(["generate", "--n", "3", "--seed", "0", "--out", str(out)]) == 2
+    assert "without our metadata" in capsys.readouterr().err
+    assert (out / "zarr.json").read_bytes() == before
+
+
+@pytest.mark.parametrize("damage", ["garbage_metadata", "missing_array", "short_array"])
+def test_corrupt_store_gets_a_clear_error(reference, tmp_path, capsys, damage):
+    import shutil
+
+    out = tmp_path / "data"
+    shutil.copytree(reference.path, out)
+    if damage == "garbage_metadata":
+        (out / "zarr.json").write_text("{not json")
+        expected = "corrupt store metadata"
+    elif damage == "missing_array":
+        shutil.rmtree(out / "z")
+        expected = "array 'z' is missing"
+    else:
+        meta = json.loads((out / "t_f" / "zarr.json").read_text())
+        meta["shape"] = [3]
+        (out / "t_f" / "zarr.json").write_text(json.dumps(meta))
+        expected = "array 't_f' holds 3 records"
+    snapshot = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    assert main(["generate", "--n", str(N), "--seed", str(SEED), "--out", str(out)]) == 2
+    assert expected in capsys.readouterr().err
+    assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == snapshot  # nothing overwritten
+
+
+# a task function for the workers: problem 1 kills its worker, problem 2 hangs
+def _crash_or_hang(task):
+    if task.index == 1:
+        os._exit(3)
+    if task.index == 2:
+        time.sleep(3600)
+    return solve_task(task)
+
+
+def test_crashed_and_hung_workers_become_failure_records(tmp_path):
+    out = tmp_path / "data"
+    summary = generate(_config(out, n=5, seed=0, hard_limit_s=8.0), task_fn=_crash_or_hang)
+    assert summary.counts["crashed"] == 1 and summary.counts["time_limit"] == 1
+    rec = TrajectoryStore.open(out).read(status=None)
+    assert rec["index"].tolist() == [0, 1, 2, 3, 4]
+    status = dict(zip(rec["index"].tolist(), rec["status"].tolist()))
+    assert status[1] == STATUS_CODES["crashed"] and status[2] == STATUS_CODES["time_limit"]
+    assert status[0] == STATUS_CODES["converged"]  # and the run went on around them
+
+
+def test_soft_time_limit_is_recorded(tmp_path):
+    out = tmp_path / "data"
+    summary = generate(_config(out, n=3, seed=0, time_limit_s=1e-4, workers=1))
+    assert summary.counts["time_limit"] >= 1
+    assert len(TrajectoryStore.open(out).read()["index"]) == summary.counts["converged"]
+
+
+def test_data_info_json_and_plot(reference, tmp_path, capsys):
+    assert main(["data", "info", str(reference.path), "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["n_total"] == N and info["fingerprint"] == reference.fingerprint()
+    assert set(info["status_counts"]) == set(STATUS_CODES)
+    png = tmp_path / "panels.png"
+    assert main(["data", "plot", str(reference.path), "--out", str(png), "--n", "50"]) == 0
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert main(["data", "plot", str(reference.path), "--out", str(tmp_path / "no" / "x.png")]) == 2
+
+
+def _wait_for_commits(out: Path, at_least: int, proc: subprocess.Popen, timeout: float = 90.0) -> None:
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        assert proc.poll() is None, "generator ended before it could be interrupted"
+        try:
+            if TrajectoryStore.open(out).n_committed >= at_least:
+                return
+        except StoreError:
+            pass  # not created yet
+        time.sleep(0.05)
+    raise AssertionError("no commits within the timeout")
