@@ -18,19 +18,16 @@ from trajdiffuser.dataset import GenerateConfig, StoreError, TrajectoryStore, ge
 from trajdiffuser.dataset.records import STATUS_CODES, problem_to_vector, solve_task
 from trajdiffuser.problem import sample_problem
 
-N, SEED = 10, 3
+from conftest import SMALL_N as N, SMALL_SEED as SEED
 
 
 def _config(out, **kw) -> GenerateConfig:
     return GenerateConfig(n=kw.pop("n", N), seed=kw.pop("seed", SEED), out=out, **{"workers": 2, **kw})
 
 
-@pytest.fixture(scope="module")
-def reference(tmp_path_factory) -> TrajectoryStore:
-    """An uninterrupted local run: the store every other run must reproduce."""
-    out = tmp_path_factory.mktemp("ref") / "data"
-    generate(_config(out))
-    return TrajectoryStore.open(out)
+@pytest.fixture
+def reference(small_store) -> TrajectoryStore:
+    return small_store
 
 
 def test_store_holds_every_record(reference):

@@ -80,6 +80,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_data(sub, fmt)
     _add_train(sub, fmt)
     _add_sample(sub, fmt)
+    _add_evaluate(sub, fmt)
     _add_bench(sub, fmt)
     return parser
 
@@ -393,6 +394,44 @@ def cmd_sample(args: argparse.Namespace) -> int:
     report = {"n": args.n, "wall_s": result.wall_s, "sampler": result.sampler, "steps": result.steps,
               "conditional": result.conditional, "out": args.out,
               "t_f_median": float(np.median(result.t_f))}
+    print(_dumps(report) if args.json else _table(list(_flatten(report))))
+    return EXIT_OK
+
+
+def _add_evaluate(sub, fmt) -> None:
+    p = sub.add_parser("evaluate", formatter_class=fmt, help="measure sample quality on held-out problems")
+    kinds = p.add_subparsers(dest="evaluate", required=True, metavar="WHAT")
+    s = kinds.add_parser("samples", formatter_class=fmt, epilog=EXIT_CODES_EPILOG,
+                         help="TrajDiffuser samples vs the optimizer on held-out problems",
+                         description="For the first P converged problems of a held-out store, draw S conditioned "
+                                     "samples each; report dynamics violation per state group against a straight-"
+                                     "line guess, t_f error against the optimizer, quaternion-norm and mass-increase "
+                                     "violations (physical units). Writes DIR/evaluation.json, "
+                                     "DIR/dynamics_violation.png, DIR/comparison.png.")
+    s.add_argument("--data", metavar="DATA", required=True, help="held-out dataset store")
+    s.add_argument("--model", metavar="MODEL_DIR", help="model directory (default: the shipped model)")
+    s.add_argument("--problems", type=_positive_int, default=20, help="held-out problems (default 20)")
+    s.add_argument("--samples", type=_positive_int, default=10, help="samples per problem (default 10)")
+    s.add_argument("--steps", type=_positive_int, help="reverse steps (default: ddim 20, ddpm 1000)")
+    s.add_argument("--sampler", choices=("ddim", "ddpm"), default="ddim", help="sampler (default ddim)")
+    s.add_argument("--seed", type=int, default=0, help="sampling seed (default 0)")
+    s.add_argument("--out", metavar="DIR", required=True, help="output folder")
+    s.add_argument("--json", action="store_true", help="print the report as one JSON object")
+    s.set_defaults(func=cmd_evaluate_samples)
+
+
+def cmd_evaluate_samples(args: argparse.Namespace) -> int:
+    from .diffusion import TrajDiffuser
+    from .evaluate import evaluate_samples
+
+    model = TrajDiffuser.load(args.model)
+    try:
+        report = evaluate_samples(model, args.data, args.out, n_problems=args.problems,
+                                  samples_per_problem=args.samples, steps=args.steps, sampler=args.sampler,
+                                  seed=args.seed, progress=_Progress("evaluate"))
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
+    report.pop("model", None)
     print(_dumps(report) if args.json else _table(list(_flatten(report))))
     return EXIT_OK
 

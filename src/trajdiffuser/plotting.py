@@ -196,9 +196,12 @@ _COMPONENT_PANELS: tuple[tuple[str, int, str], ...] = (
     ("T", -1, "|T|"), ("T", 14, "T_1 (body)"), ("T", 15, "T_2 (body)"), ("T", 16, "T_3 (body)"))
 
 
-def plot_trajectories(trajs: Sequence[Trajectory], path: str | Path, title: str | None = None) -> Path:
+def plot_trajectories(trajs: Sequence[Trajectory], path: str | Path, title: str | None = None,
+                      references: Sequence[Trajectory] = (), label: str = "trajectories",
+                      reference_label: str = "numerical optimizer") -> Path:
     """Overlay many trajectories: 3-D positions, and mass, velocity, quaternion, angular
-    velocity and thrust components over time, one colour per trajectory."""
+    velocity and thrust components over time, one colour per trajectory. `references` (e.g.
+    the optimizer's solutions of the same problems) are drawn as thin black dashed lines."""
     path = Path(path)
     fig = Figure(figsize=(19, 10), dpi=100, layout="constrained")
     grid = fig.add_gridspec(4, 6, width_ratios=[1.2, 1.2, 1, 1, 1, 1])
@@ -206,6 +209,12 @@ def plot_trajectories(trajs: Sequence[Trajectory], path: str | Path, title: str 
     axes = [fig.add_subplot(grid[i // 4, 2 + i % 4]) for i in range(len(_COMPONENT_PANELS))]
     colors = _colormap(len(trajs))
     points = []
+    for ref in references:
+        z, t = ref.z, ref.times
+        ax3.plot(*_plot_xyz(z[R]), color="k", lw=0.7, ls="--", alpha=0.7)
+        points.append(z[R])
+        for ax, (_, row, _) in zip(axes, _COMPONENT_PANELS):
+            ax.plot(t, np.linalg.norm(z[T], axis=0) if row < 0 else z[row], color="k", lw=0.7, ls="--", alpha=0.7)
     for traj, color in zip(trajs, colors):
         z, t = traj.z, traj.times
         x, y, up = _plot_xyz(z[R])
@@ -226,7 +235,9 @@ def plot_trajectories(trajs: Sequence[Trajectory], path: str | Path, title: str 
         ax.tick_params(labelsize=8)
     for ax in axes[-4:]:
         ax.set_xlabel(_T_LABEL, fontsize=8)
-    heading = f"{len(trajs)} trajectories"
+    heading = f"{len(trajs)} {label}"
+    if references:
+        heading += f" (colour) vs {len(references)} {reference_label} (black dashed)"
     fig.suptitle(f"{title}: {heading}" if title else heading, fontsize=13)
     fig.savefig(path, format="png")
     return path

@@ -62,6 +62,7 @@ def load_model(model_dir: str | Path | None = None) -> TrajDiffuser:
         net = EnergyModel(cfg)
         scaler = TrajectoryScaler.from_arrays({k: v.numpy() for k, v in tensors.items() if k.startswith("scaler.")})
         state = {k[4:]: v for k, v in tensors.items() if k.startswith("net.")}
+        _check_keys(net, state)
         net.load_state_dict(state, strict=True)
         schedule = cosine_schedule(int(doc["schedule"]["T"]), float(doc["schedule"]["s"]))
     except (KeyError, TypeError, ValueError, RuntimeError) as exc:
@@ -70,6 +71,17 @@ def load_model(model_dir: str | Path | None = None) -> TrajDiffuser:
     if scaler.K != cfg.K:
         raise ModelError(f"{model_dir}: scaler is for K = {scaler.K} nodes but the network for K = {cfg.K}")
     return TrajDiffuser(net, scaler, schedule, doc)
+
+
+def _check_keys(net: EnergyModel, state: dict[str, torch.Tensor]) -> None:
+    expected = net.state_dict()
+    missing = [k for k in expected if k not in state]
+    unexpected = [k for k in state if k not in expected]
+    wrong = [k for k in expected if k in state and state[k].shape != expected[k].shape]
+    problems = [f"{len(v)} {what} (e.g. {v[0]})" for what, v in
+                (("missing", missing), ("unexpected", unexpected), ("of the wrong shape", wrong)) if v]
+    if problems:
+        raise ValueError("tensors " + "; ".join(problems))
 
 
 def read_model_json(model_dir: Path) -> dict[str, Any]:

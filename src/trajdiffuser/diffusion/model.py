@@ -17,7 +17,8 @@ import torch
 
 from ..problem import Problem
 from .networks import EnergyModel, NetConfig
-from .representation import N_CHANNELS, TrajectoryScaler, limits_of
+from ..layout import N_ROWS, N_STATE
+from .representation import N_CHANNELS, TrajectoryScaler, boundary_mask, final_values, limits_of
 from .samplers import SAMPLERS
 from .schedule import NoiseSchedule, cosine_schedule
 
@@ -93,9 +94,18 @@ class TrajDiffuser:
         x = SAMPLERS[sampler](self.eps_fn(self.condition(problem, n)), x, self.schedule, steps=steps,
                               generator=generator, inpaint=self.inpainter(problem, n))
         z, t_f = self.scaler.decode(x)
-        if problem is not None:  # inpainted entries are exact in physical units too
-            z[:, :14, 0] = problem.x0
+        if problem is not None:
+            impose_boundary(z, problem)
         return SampleResult(z, t_f, time.perf_counter() - t0, sampler, steps, problem is not None)
+
+
+def impose_boundary(z: np.ndarray, problem: Problem) -> None:
+    """Write the boundary values into physical samples (N, 17, K) exactly, in place (they are
+    inpainted already; this removes the float32 round-off of scaling)."""
+    K = z.shape[2]
+    mask = boundary_mask(K)[:N_ROWS]
+    z[:, :N_STATE, 0] = problem.x0
+    z[:, mask[:, K - 1], K - 1] = final_values(problem)
 
 
 def build(cfg: NetConfig, scaler: TrajectoryScaler, T: int = 1000) -> TrajDiffuser:

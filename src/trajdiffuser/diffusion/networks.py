@@ -38,6 +38,7 @@ class NetConfig:
     dims: tuple[int, ...] = (32, 64, 128)  # channels per level
     emb_dim: int = 64  # time / condition embedding width
     kernel: int = 5  # temporal kernel (unet1d)
+    blocks: int = 1  # residual blocks per level (unet1d)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -71,7 +72,7 @@ class Embedding(nn.Module):
         self.cond = nn.Sequential(nn.Linear(N_COND, 2 * dim), nn.SiLU(), nn.Linear(2 * dim, dim))
 
     def forward(self, t: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
-        return F.silu(self.time(sinusoidal_embedding(t, self.dim)) + self.cond(c))
+        return F.silu(self.time(sinusoidal_embedding(t, self.dim).to(c.dtype)) + self.cond(c))
 
 
 # ---------------------------------------------------------------------------------------
@@ -102,17 +103,21 @@ class UNet1d(nn.Module):
         self.embed = Embedding(cfg.emb_dim)
         k, e = cfg.kernel, cfg.emb_dim
         chans = [N_CHANNELS, *cfg.dims]
-        self.down = nn.ModuleList()
+        def blocks(c_in: int, c_out: int) -> nn.ModuleList:
+            return nn.ModuleList([ResBlock1d(c_in, c_out, e, k)] +
+                                 [ResBlock1d(c_out, c_out, e, k) for _ in range(cfg.blocks - 1)])
+
+        self.down, self.downsample = nn.ModuleList(), nn.ModuleList()
         for i, (a, b) in enumerate(zip(chans[:-1], chans[1:])):
             last = i == len(cfg.dims) - 1
-            self.down.append(nn.ModuleList([ResBlock1d(a, b, e, k), ResBlock1d(b, b, e, k),
-                                            nn.Identity() if last else nn.Conv1d(b, b, 3, stride=2, padding=1)]))
+            self.down.append(blocks(a, b))
+            self.downsample.append(nn.Identity() if last else nn.Conv1d(b, b, 3, stride=2, padding=1))
         self.mid = ResBlock1d(cfg.dims[-1], cfg.dims[-1], e, k)
-        self.up = nn.ModuleList()
+        self.up, self.upsample = nn.ModuleList(), nn.ModuleList()
         rev = list(reversed(cfg.dims))
-        for i, (a, b) in enumerate(zip(rev[:-1], rev[1:])):
-            self.up.append(nn.ModuleList([ResBlock1d(2 * a, b, e, k), ResBlock1d(b, b, e, k),
-                                          nn.ConvTranspose1d(b, b, 4, stride=2, padding=1)]))
+        for a, b in zip(rev[:-1], rev[1:]):
+            self.up.append(blocks(2 * a, b))
+            self.upsample.append(nn.ConvTranspose1d(b, b, 4, stride=2, padding=1))
         self.final = ResBlock1d(2 * cfg.dims[0], cfg.dims[0], e, k)
         self.out = nn.Conv1d(cfg.dims[0], N_CHANNELS, 1)
 
@@ -120,13 +125,16 @@ class UNet1d(nn.Module):
         emb = self.embed(t, c)
         skips = []
         h = x
-        for block1, block2, downsample in self.down:
-            h = block2(block1(h, emb), emb)
+        for level, downsample in zip(self.down, self.downsample):
+            for block in level:
+                h = block(h, emb)
             skips.append(h)
             h = downsample(h)
         h = self.mid(h, emb)
-        for block1, block2, upsample in self.up:
-            h = block2(block1(torch.cat([h, skips.pop()], dim=1), emb), emb)
+        for level, upsample in zip(self.up, self.upsample):
+            h = torch.cat([h, skips.pop()], dim=1)
+            for block in level:
+                h = block(h, emb)
             h = upsample(h)
         return self.out(self.final(torch.cat([h, skips.pop()], dim=1), emb))
 

@@ -189,19 +189,22 @@ class Trainer:
         return sum(losses) / n
 
     # --- the loop -----------------------------------------------------------------------
-    def run(self, progress: Callable[[int, int, float, float | None], None] | None = None) -> dict[str, Any]:
+    def run(self, progress: Callable[[int, int, float, float | None], None] | None = None,
+            stop_after: int | None = None) -> dict[str, Any]:
+        """Train to config.steps (or for `stop_after` more steps, then checkpoint and return)."""
         cfg = self.config
         window: list[float] = []
         t0, step0 = time.perf_counter(), self.step
+        stop = cfg.steps if stop_after is None else min(cfg.steps, self.step + stop_after)
         try:
-            while self.step < cfg.steps:
+            while self.step < stop:
                 window.append(self.train_step())
                 if self.step % cfg.eval_every == 0 or self.step == cfg.steps:
                     val = self.validation_loss()
                     self.history.append({"step": self.step, "train_loss": float(np.mean(window)), "val_loss": val,
                                          "wall_s": time.perf_counter() - t0})
                     window = []
-                if self.step % cfg.checkpoint_every == 0 or self.step == cfg.steps:
+                if self.step % cfg.checkpoint_every == 0 or self.step == stop:
                     self.save()
                 if progress:
                     progress(self.step, cfg.steps, window[-1] if window else self.history[-1]["train_loss"],

@@ -1,0 +1,126 @@
+"""`evaluate samples`: TrajDiffuser's samples against the optimizer on held-out problems.
+
+For each of the first `n_problems` converged problems of a held-out store (by index), draw
+`samples_per_problem` conditioned samples and measure, in physical units:
+  * the dynamics violation per state group (metrics.py), and the same for the straight-line
+    guess of that problem (the issue's yardstick: ratio <= 0.25 per group);
+  * the relative error of the median sampled t_f against the optimizer's t_f;
+  * quaternion-norm error and mass-increase violations.
+Writes evaluation.json, dynamics_violation.png (the paper's figure: mean and std per variable
+per node) and comparison.png (diffusion vs optimizer panels) to `out_dir`.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..layout import ROW_NAMES, Trajectory
+from .metrics import (STATE_GROUPS, group_violations, mass_increase, node_defects, quaternion_norm_error,
+                      straight_line_guess)
+
+VIOLATION_RATIO_TARGET = 0.25
+T_F_TARGET = 0.10
+
+
+def evaluate_samples(model, data: str | Path, out_dir: str | Path, n_problems: int = 20,
+                     samples_per_problem: int = 10, steps: int | None = None, sampler: str = "ddim",
+                     seed: int = 0, progress=None) -> dict[str, Any]:
+    from ..dataset import TrajectoryStore
+
+    store = TrajectoryStore.open(data)
+    rec = store.read("converged", fields=["index", "z", "t_f"])
+    problems = store.problems("converged")[:n_problems]
+    if not problems:
+        raise ValueError(f"{data}: no converged problems to evaluate on")
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+
+    sample_defects, guess_defects, tf_errors, quat_err, mass_viol, walls = [], [], [], [], [], []
+    shown, references = [], []
+    for i, problem in enumerate(problems):
+        result = model.sample(problem, n=samples_per_problem, steps=steps, sampler=sampler, seed=seed + i)
+        walls.append(result.wall_s)
+        sample_defects.append(np.stack([node_defects(z, t, problem) for z, t in zip(result.z, result.t_f)]))
+        guess = straight_line_guess(problem)
+        guess_defects.append(node_defects(guess.z, guess.t_f, problem))
+        t_opt = float(rec["t_f"][i])
+        tf_errors.append(abs(float(np.median(result.t_f)) - t_opt) / t_opt)
+        quat_err.append(quaternion_norm_error(result.z))
+        mass_viol.append(mass_increase(result.z))
+        shown.append(Trajectory(result.z[0], float(result.t_f[0])) if result.t_f[0] > 0 else None)
+        references.append(Trajectory(rec["z"][i], t_opt))
+        if progress:
+            progress(i + 1, len(problems))
+
+    D = np.concatenate(sample_defects)  # (P*S, K-1, 14)
+    G = np.stack(guess_defects)  # (P, K-1, 14)
+    sample_groups, guess_groups = group_violations(D), group_violations(G)
+    groups = {}
+    for g in STATE_GROUPS:  # samples with t_f <= 0 cannot be propagated: counted as invalid below
+        s_mean, g_mean = _nanmean(sample_groups[g]), _nanmean(guess_groups[g])
+        ratio = s_mean / g_mean if s_mean is not None and g_mean else None
+        groups[g] = {"diffusion_mean": s_mean, "straight_line_mean": g_mean, "ratio": ratio,
+                     "meets_target": bool(ratio is not None and ratio <= VIOLATION_RATIO_TARGET)}
+    tf_errors_a = np.asarray(tf_errors)
+    quat = np.concatenate(quat_err)
+    report = {
+        "data": str(data), "n_problems": len(problems), "samples_per_problem": samples_per_problem,
+        "sampler": sampler, "steps": steps or (20 if sampler == "ddim" else 1000), "seed": seed,
+        "model": {k: model.meta.get(k) for k in ("net", "dataset", "train")},
+        "dynamics_violation": groups,
+        "dynamics_target_met": all(v["meets_target"] for v in groups.values()),
+        "t_f_relative_error": {"median": float(np.median(tf_errors_a)), "mean": float(np.mean(tf_errors_a)),
+                               "fraction_within_10pct": float(np.mean(tf_errors_a <= T_F_TARGET))},
+        "t_f_target_met": bool(np.median(tf_errors_a) <= T_F_TARGET),
+        "invalid_t_f_fraction": float(np.mean(~np.isfinite(D[:, 0, 0]))),
+        "quaternion_norm_error": {"mean": float(quat.mean()), "max": float(quat.max())},
+        "mass_increase_fraction": float(np.mean(np.concatenate(mass_viol) > 0)),
+        "sample_wall_s_per_problem": {"median": float(np.median(walls)), "max": float(np.max(walls))},
+        "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    }
+    plot_violation(D, G, out_dir / "dynamics_violation.png")
+    from ..plotting import plot_trajectories
+
+    pairs = [(s, r) for s, r in zip(shown, references) if s is not None]
+    plot_trajectories([s for s, _ in pairs], out_dir / "comparison.png", title="TrajDiffuser vs optimizer",
+                      references=[r for _, r in pairs], label="diffusion samples")
+    (out_dir / "evaluation.json").write_text(json.dumps(report, indent=2) + "\n")
+    report["files"] = [str(out_dir / f) for f in ("evaluation.json", "dynamics_violation.png", "comparison.png")]
+    return report
+
+
+def _nanmean(values: np.ndarray) -> float | None:
+    finite = values[np.isfinite(values)]
+    return float(finite.mean()) if finite.size else None
+
+
+def plot_violation(D: np.ndarray, G: np.ndarray, path: Path) -> Path:
+    """Mean and std of |d_k| per state variable per node (samples), with the straight-line
+    guess's mean dashed: the paper's dynamics-violation figure."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(18, 9), dpi=100, layout="constrained")
+    nodes = np.arange(1, D.shape[1] + 1)
+    A, B = np.abs(D[np.isfinite(D[:, 0, 0])]), np.abs(G)  # valid samples only
+    if len(A) == 0:
+        A = np.zeros((1, *D.shape[1:]))
+    for j in range(14):
+        ax = fig.add_subplot(3, 5, j + 1)
+        mean, std = A[:, :, j].mean(axis=0), A[:, :, j].std(axis=0)
+        ax.plot(nodes, mean, color="tab:blue", label="diffusion, mean")
+        ax.fill_between(nodes, np.maximum(mean - std, 0), mean + std, color="tab:blue", alpha=0.25, label="± std")
+        ax.plot(nodes, np.nanmean(B[:, :, j], axis=0), color="k", ls="--", lw=1, label="straight line")
+        ax.set_title(f"|{ROW_NAMES[j]}| violation", fontsize=10)
+        ax.set_xlabel("node k+1", fontsize=8)
+        ax.tick_params(labelsize=8)
+        ax.grid(True, alpha=0.3)
+        if j == 0:
+            ax.legend(fontsize=8)
+    fig.suptitle(f"Dynamics violation |x_k+1 - F(x_k, u)| per variable, {len(A)} valid samples (physical units)")
+    fig.savefig(path, format="png")
+    return path

@@ -1,0 +1,243 @@
+"""TrajDiffuser: schedule, energy gradient, training, sampling, inpainting, checkpoints."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from trajdiffuser.cli import main
+from trajdiffuser.diffusion import ModelError, TrajDiffuser
+from trajdiffuser.diffusion.networks import EnergyModel, NetConfig
+from trajdiffuser.diffusion.representation import N_CHANNELS, TrajectoryScaler, boundary_mask
+from trajdiffuser.diffusion.samplers import ddim_timesteps
+from trajdiffuser.diffusion.schedule import cosine_schedule
+from trajdiffuser.diffusion.train import TrainConfig, Trainer
+from trajdiffuser.problem import sample_problem
+
+TINY_NET = {"dims": [8, 16, 16], "emb_dim": 16, "kernel": 3}
+
+
+def _config(small_store, out, **kw) -> TrainConfig:
+    base = dict(data=str(small_store.path), out=str(out), steps=30, batch=8, lr=3e-3, eval_every=10,
+                checkpoint_every=10, val_every_index=4, net=TINY_NET)
+    return TrainConfig(**{**base, **kw})
+
+
+@pytest.fixture(scope="module")
+def trained(small_store, tmp_path_factory):
+    out = tmp_path_factory.mktemp("model") / "m"
+    trainer = Trainer(_config(small_store, out, steps=60))
+    trainer.run()
+    return out, trainer
+
+
+def test_cosine_schedule_matches_the_paper():
+    s = cosine_schedule(1000, 0.008)
+    f = lambda t: math.cos((t / 1000 + 0.008) / 1.008 * math.pi / 2) ** 2  # noqa: E731
+    for t in (1, 10, 500, 900):
+        assert s.alpha_bar[t - 1].item() == pytest.approx(f(t) / f(0), rel=1e-5)
+    assert torch.all(s.betas > 0) and torch.all(s.betas <= 0.999)
+    assert s.alpha_bar[0] > 0.9999 and s.alpha_bar[-1] < 1e-6
+
+
+@pytest.mark.parametrize("arch", ["unet1d", "unet2d"])
+def test_eps_is_the_gradient_of_the_energy(arch):
+    torch.manual_seed(0)
+    cfg = NetConfig(arch, dims=(4, 8, 8) if arch == "unet1d" else (4, 8, 8, 8), emb_dim=8, kernel=3)
+    net = EnergyModel(cfg).double()
+    x = torch.randn(2, N_CHANNELS, 20, dtype=torch.float64)
+    t, c = torch.tensor([5, 700]), torch.randn(2, 5, dtype=torch.float64)
+    eps = net.eps(x, t, c)
+    assert eps.shape == x.shape
+    rng = np.random.default_rng(0)
+    for _ in range(6):  # central differences of E along random coordinates
+        b, i, k = rng.integers(2), rng.integers(N_CHANNELS), rng.integers(20)
+        h = 1e-6
+        xp, xm = x.clone(), x.clone()
+        xp[b, i, k] += h
+        xm[b, i, k] -= h
+        fd = (net.energy(xp, t, c)[b] - net.energy(xm, t, c)[b]) / (2 * h)
+        assert eps[b, i, k].item() == pytest.approx(fd.item(), rel=1e-5, abs=1e-8)
+
+
+def test_training_loss_falls(trained):
+    _, trainer = trained
+    hist = trainer.history
+    assert len(hist) == 6
+    assert hist[-1]["train_loss"] < 0.8 * hist[0]["train_loss"]
+    assert hist[-1]["val_loss"] < hist[0]["val_loss"]
+    assert (trained[0] / "loss.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_resume_is_exact(small_store, tmp_path):
+    straight = Trainer(_config(small_store, tmp_path / "a", steps=20))
+    straight.run()
+    first = Trainer(_config(small_store, tmp_path / "b", steps=20))
+    first.run(stop_after=10)  # as if killed after the checkpoint at step 10
+    resumed = Trainer(_config(small_store, tmp_path / "b", steps=20), resume=True)
+    assert resumed.step == 10
+    resumed.run()
+    for (name, a), b in zip(straight.net.state_dict().items(), resumed.net.state_dict().values()):
+        assert torch.equal(a, b), name
+    assert straight.history[-1] == {**resumed.history[-1], "wall_s": straight.history[-1]["wall_s"]}
+
+
+def test_refuses_to_overwrite_or_mix_runs(small_store, trained, tmp_path):
+    from trajdiffuser.errors import UserError
+
+    with pytest.raises(UserError, match="pass --resume"):
+        Trainer(_config(small_store, trained[0]))
+
+
+def test_sampling_shapes_and_determinism(trained):
+    model = TrajDiffuser.load(trained[0])
+    problem = sample_problem(3, 1)
+    a = model.sample(problem, n=3, steps=5, seed=7)
+    b = model.sample(problem, n=3, steps=5, seed=7)
+    c = model.sample(problem, n=3, steps=5, seed=8)
+    assert a.z.shape == (3, 17, 20) and a.t_f.shape == (3,)
+    np.testing.assert_array_equal(a.z, b.z)
+    np.testing.assert_array_equal(a.t_f, b.t_f)
+    assert not np.array_equal(a.z, c.z)
+    u = model.sample(None, n=2, steps=5, seed=7)  # unconditional, as in the paper
+    assert u.z.shape == (2, 17, 20) and not u.conditional
+
+
+# std tolerance: DDIM with 20 uniform steps is measurably narrow (0.463 for 0.5: its
+# discretization error); 50 steps and DDPM are within sampling noise
+@pytest.mark.parametrize("sampler, T, steps, std_tol", [("ddpm", 200, None, 0.03), ("ddim", 1000, 50, 0.03),
+                                                       ("ddim", 1000, 20, 0.05)])
+def test_samplers_recover_a_gaussian(sampler, T, steps, std_tol):
+    """With the exact noise predictor of a Gaussian data distribution N(mu, s^2), both samplers
+    must return samples with that mean and standard deviation."""
+    from trajdiffuser.diffusion.samplers import SAMPLERS
+
+    mu, s = 2.0, 0.5
+    schedule = cosine_schedule(T)
+
+    def eps_fn(x, t):
+        ab = schedule.alpha_bar[t].view(-1, 1, 1)
+        return (1 - ab).sqrt() * (x - ab.sqrt() * mu) / (ab * s**2 + 1 - ab)
+
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(4000, 1, 2, generator=g)
+    out = SAMPLERS[sampler](eps_fn, x, schedule, steps=steps, generator=g)
+    assert out.mean().item() == pytest.approx(mu, abs=0.03)
+    assert out.std().item() == pytest.approx(s, abs=std_tol)
+
+
+def test_inpainting_is_exact(trained):
+    model = TrajDiffuser.load(trained[0])
+    problem = sample_problem(3, 2)
+    seen = []
+    mask, values = model.scaler.boundary([problem])
+    model.sample(problem, n=2, steps=4, seed=0)  # the physical result:
+    r = model.sample(problem, n=2, steps=4, seed=0)
+    np.testing.assert_array_equal(r.z[:, :14, 0], np.broadcast_to(problem.x0, (2, 14)))
+    np.testing.assert_array_equal(r.z[:, 0:3, -1], 0.0)
+    np.testing.assert_array_equal(r.z[:, 3:6, -1], np.broadcast_to(problem.v_f, (2, 3)))
+    np.testing.assert_array_equal(r.z[:, 6:10, -1], np.broadcast_to((1.0, 0, 0, 0), (2, 4)))
+    # and in the scaled space after every reverse step
+    from trajdiffuser.diffusion.samplers import sample_ddim
+
+    x = torch.randn(2, N_CHANNELS, 20, generator=torch.Generator().manual_seed(0))
+    sample_ddim(model.eps_fn(model.condition(problem, 2)), x, model.schedule, steps=4,
+                inpaint=model.inpainter(problem, 2), callback=lambda i, xt: seen.append(xt.clone()))
+    assert len(seen) == 4
+    for xt in seen:
+        assert torch.equal(xt[:, mask], values.expand(2, -1, -1)[:, mask])
+
+
+def test_ddim_timesteps():
+    assert ddim_timesteps(1000, 20)[0] == 999 and ddim_timesteps(1000, 20)[-1] == 0
+    assert len(ddim_timesteps(1000, 20)) == 20 and ddim_timesteps(1000, 1) == [999]
+    with pytest.raises(ValueError):
+        ddim_timesteps(1000, 0)
+
+
+def test_checkpoint_round_trip(trained):
+    out, trainer = trained
+    model = TrajDiffuser.load(out)
+    x = torch.randn(2, N_CHANNELS, 20)
+    t, c = torch.tensor([3, 400]), torch.randn(2, 5)
+    torch.testing.assert_close(model.net.eps(x, t, c), trainer.ema.module.eval().eps(x, t, c), rtol=0, atol=0)
+    np.testing.assert_array_equal(model.scaler.center, trainer.scaler.center)
+    doc = json.loads((out / "model.json").read_text())
+    assert doc["dataset"]["fingerprint"] == trainer.fingerprint and doc["train"]["step"] == 60
+
+
+def test_scaler_round_trip_and_floor(small_store):
+    rec = small_store.read()
+    limits = rec["problem"][:, 14:18]
+    sc = TrajectoryScaler.fit(rec["z"], rec["t_f"], limits)
+    z, t_f = sc.decode(sc.encode(rec["z"], rec["t_f"]))
+    np.testing.assert_allclose(z, rec["z"], atol=1e-5)
+    np.testing.assert_allclose(t_f, rec["t_f"], rtol=1e-6)
+    assert sc.scale.min() >= 0.02  # omega_1 is ~1e-15 everywhere: no 1e15 scale factors
+    assert boundary_mask(20).sum() == 14 + 15
+
+
+@pytest.mark.parametrize("damage", ["weights", "json", "foreign", "missing"])
+def test_corrupt_or_foreign_checkpoint(trained, tmp_path, capsys, damage):
+    import shutil
+
+    bad = tmp_path / "bad"
+    shutil.copytree(trained[0], bad)
+    if damage == "weights":
+        (bad / "model.safetensors").write_bytes(b"\x00garbage" * 10)
+    elif damage == "json":
+        (bad / "model.json").write_text("{oops")
+    elif damage == "foreign":
+        (bad / "model.json").write_text(json.dumps({"format": "someone.else"}))
+    else:
+        (bad / "model.json").unlink()
+    with pytest.raises(ModelError):
+        TrajDiffuser.load(bad)
+    assert main(["sample", "--model", str(bad), "--n", "2", "--out", str(tmp_path / "s.npz")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("trajdiffuser: error:") and len(err.splitlines()) == 1
+
+
+def test_sample_cli_writes_physical_samples(trained, tmp_path, capsys):
+    problem_path = tmp_path / "p.json"
+    problem = sample_problem(3, 1)
+    problem_path.write_text(problem.to_json())
+    out = tmp_path / "s.npz"
+    assert main(["sample", "--model", str(trained[0]), "--problem", str(problem_path), "--n", "4",
+                 "--steps", "5", "--out", str(out), "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["n"] == 4 and report["wall_s"] > 0
+    with np.load(out) as f:
+        assert f["z"].shape == (4, 17, 20) and f["t_f"].shape == (4,)
+        np.testing.assert_array_equal(f["z"][:, :14, 0], np.broadcast_to(problem.x0, (4, 14)))
+    assert main(["sample", "--model", str(trained[0]), "--sampler", "ddpm", "--steps", "5", "--out", str(out)]) == 2
+
+
+def test_train_cli_and_resume(small_store, tmp_path, capsys):
+    out = tmp_path / "cli_model"
+    args = ["train", "--data", str(small_store.path), "--out", str(out), "--steps", "4", "--batch", "4", "--json"]
+    assert main(args) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["step"] == 4 and (out / "model.safetensors").is_file()
+    assert main(args) == 2  # an existing run is not silently restarted
+    assert "pass --resume" in capsys.readouterr().err
+    assert main(args[:-3] + ["--steps", "6", "--resume", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["step"] == 6
+    assert TrajDiffuser.load(out).meta["train"]["step"] == 6
+    assert main(["train", "--data", str(tmp_path / "none"), "--out", str(out)]) == 2
+
+
+def test_evaluate_cli(small_store, trained, tmp_path, capsys):
+    out = tmp_path / "eval"
+    assert main(["evaluate", "samples", "--data", str(small_store.path), "--model", str(trained[0]),
+                 "--problems", "2", "--samples", "2", "--steps", "3", "--out", str(out), "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["n_problems"] == 2 and set(report["dynamics_violation"]) == {"r", "v", "q", "omega", "m"}
+    for g in report["dynamics_violation"].values():
+        assert g["straight_line_mean"] > 0
+    for name in ("evaluation.json", "dynamics_violation.png", "comparison.png"):
+        assert (out / name).stat().st_size > 0
