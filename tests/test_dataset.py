@@ -79,13 +79,14 @@ def test_resume_after_sigkill_equals_uninterrupted(reference, tmp_path):
     assert store.fingerprint() == reference.fingerprint()
 
 
-def test_ctrl_c_commits_then_resumes(reference, tmp_path):
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_ctrl_c_or_sigterm_commits_then_resumes(reference, tmp_path, sig):
     out = tmp_path / "data"
     proc = subprocess.Popen([sys.executable, "-m", "trajdiffuser", "generate", "--n", str(N), "--seed", str(SEED),
                              "--out", str(out), "--workers", "1"], stderr=subprocess.PIPE, text=True)
     _wait_for_commits(out, at_least=0, proc=proc)  # store created
     time.sleep(1.0)
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(sig)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err
     assert "Run the same command to resume" in err

@@ -382,3 +382,21 @@ def test_stc_solution_satisfies_the_constraint(stc_case):
     assert np.all(aoa[triggered] <= stc.alpha_max_deg + 1e-3), (speed, aoa)
     # the other constraints still hold
     assert max(v for k, v in node_violations(ps, z).items()) <= CONSTRAINT_TOL
+
+
+def test_a_failed_solve_does_not_poison_the_next():
+    """Regression: a wild warm start (an untrained model's sample, stored in tests/data) made
+    Clarabel fail, and CVXPY's reused solver object then failed every later subproblem too."""
+    from pathlib import Path
+
+    problem = sample_problem(3, 1)
+    wild = Trajectory.load_npz(Path(__file__).parent / "data" / "wild_warm_start.npz")
+    assert not solve(problem, warm_start=wild).converged
+    assert solve(problem).converged
+
+
+def test_overflowing_warm_start_is_a_solver_error_not_a_crash():
+    problem = sample_problem(3, 1)
+    z = np.random.default_rng(1).normal(size=(17, problem.K)) * 1e120
+    r = solve(problem, warm_start=Trajectory(z, 69.0))
+    assert r.status == "solver_error" and not r.converged

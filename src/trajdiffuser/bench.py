@@ -10,6 +10,7 @@ from datetime import datetime, timezone
 import numpy as np
 
 from . import __version__
+from .errors import UserError
 from .optimizer import Settings, solve
 from .problem import Problem, sample_problem
 
@@ -156,3 +157,62 @@ def bench_generate(n: int = 200, seed: int = 0, solver: str = "clarabel", worker
     if 1 in runs and 2 in runs and report["rate_1_worker"] > 0:
         report["speedup_2_vs_1"] = report["rate_2_workers"] / report["rate_1_worker"]
     return report
+
+
+def bench_warmstart(n: int = 50, seed: int = 2, model=None, samples: int = 8, progress=None) -> dict:
+    """Cold SCvx vs `land` (TrajDiffuser warm start, sampling included) on problems 0..n-1 of
+    `seed`, which must not be the seed the model was trained on."""
+    from .diffusion import TrajDiffuser
+    from .guidance import LandSettings, land
+
+    model = model or TrajDiffuser.load()
+    trained_seed = (model.meta.get("dataset") or {}).get("root_seed")
+    if trained_seed is not None and int(trained_seed) == int(seed):
+        raise UserError(f"--seed {seed} is the seed the model was trained on; choose a disjoint seed "
+                        f"for held-out problems")
+    settings = Settings()
+    solve(_warmup_problem(), settings=settings)
+    land(_warmup_problem(), model, LandSettings(samples=samples))
+    rows = []
+    for i in range(n):
+        problem = sample_problem(seed, i)
+        cold = solve(problem, settings=settings)
+        warm = land(problem, model, LandSettings(samples=samples))
+        rows.append({"index": i, "tw": problem.thrust_to_weight, "cold": _run_row(cold, cold.wall_s, cold.iterations),
+                     "warm": _run_row(warm.result, warm.wall_s, warm.summary()["iterations_total"],
+                                      fallback=warm.fallback, sample_s=warm.sample_s)})
+        if progress is not None:
+            progress(i + 1, n)
+    report = {"n": n, "seed": seed, "samples": samples, "trained_on_seed": trained_seed, "version": __version__,
+              "machine": machine_info(), "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+              "cold": _warm_summary(rows, "cold"), "warm": _warm_summary(rows, "warm")}
+    both = [r for r in rows if r["cold"]["converged"] and r["warm"]["converged"]]
+    if both:
+        rel = np.array([(r["warm"]["t_f"] - r["cold"]["t_f"]) / r["cold"]["t_f"] for r in both])
+        report["t_f_warm_vs_cold"] = {"median_relative": float(np.median(rel)), "mean_relative": float(rel.mean()),
+                                      "fraction_warm_lower": float(np.mean(rel < -1e-6)), "n": len(both)}
+    c, w = report["cold"], report["warm"]
+    if c["iterations_median"] and w["iterations_median"] is not None:
+        report["ratios"] = {"iterations": w["iterations_median"] / c["iterations_median"],
+                            "wall": w["wall_median_s"] / c["wall_median_s"]}
+    report["rows"] = rows
+    return report
+
+
+def _run_row(result, wall_s: float, iterations: int, **extra) -> dict:
+    return {"status": result.status, "converged": result.converged, "iterations": iterations, "wall_s": wall_s,
+            "t_f": float(result.t_f) if result.converged else None, **extra}
+
+
+def _warm_summary(rows: list[dict], key: str) -> dict:
+    feasible = [r[key] for r in rows if r["tw"] >= 1.0]
+    conv = [r for r in feasible if r["converged"]]
+    out = {"n_tw_ge_1": len(feasible), "converged": len(conv),
+           "converged_rate": len(conv) / len(feasible) if feasible else None,
+           "iterations_median": float(np.median([r["iterations"] for r in conv])) if conv else None,
+           "wall_median_s": float(np.median([r["wall_s"] for r in conv])) if conv else None,
+           "wall_p90_s": float(np.percentile([r["wall_s"] for r in conv], 90)) if conv else None}
+    if key == "warm":
+        out["fallbacks"] = sum(r["fallback"] for r in feasible)
+        out["sample_median_s"] = float(np.median([r["sample_s"] for r in feasible])) if feasible else None
+    return out

@@ -29,7 +29,7 @@ exit codes:
   1  the solve ran but did not converge (status infeasible, max_iterations, solver_error or time_limit)
   2  user error: bad arguments, unreadable or invalid problem / guess file, unwritable output,
      a dataset path that is not a store of this tool, is corrupt, or was made with other arguments
- 130 interrupted (Ctrl-C); generate commits what finished first, rerun it to resume
+ 130 interrupted (Ctrl-C or SIGTERM); generate and train commit what finished first; rerun to resume
 """
 
 
@@ -75,6 +75,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     _add_problem(sub, fmt)
     _add_solve(sub, fmt)
+    _add_land(sub, fmt)
     _add_demo(sub, fmt)
     _add_generate(sub, fmt)
     _add_data(sub, fmt)
@@ -196,6 +197,84 @@ def format_summary(result, problem=None) -> str:
                                         f"constraint violation {c.max_constraint_violation:.2e}"))
     if not result.converged and result.reason:
         rows.append(("reason", result.reason))
+    return _table(rows)
+
+
+# ---------------------------------------------------------------------------------------
+# trajdiffuser land
+# ---------------------------------------------------------------------------------------
+
+def _add_land(sub, fmt) -> None:
+    p = sub.add_parser("land", formatter_class=fmt, epilog=EXIT_CODES_EPILOG,
+                       help="the main job: solve a problem warm-started by TrajDiffuser",
+                       description="Draw N warm starts from TrajDiffuser conditioned on the problem, rank them "
+                                   "(dynamics defect + constraint violation), warm-start SCvx from the best (then "
+                                   "the next best), and fall back to a cold start if none converges. Writes "
+                                   "DIR/solution.npz, DIR/report.json, DIR/problem.json and DIR/trajectory.png.")
+    p.add_argument("problem", metavar="PROBLEM.json", help="problem file (see README: problem-file format)")
+    p.add_argument("--samples", type=_positive_int, default=8, help="warm starts to draw (default 8)")
+    p.add_argument("--tries", type=_positive_int, default=2, help="best samples tried before the cold fallback (default 2)")
+    p.add_argument("--model", metavar="MODEL_DIR", help="model directory (default: the shipped model)")
+    p.add_argument("--solver", choices=SOLVER_CHOICES, default="clarabel", help="conic solver (default clarabel)")
+    p.add_argument("--seed", type=int, default=0, help="sampling seed (default 0)")
+    p.add_argument("--out", metavar="DIR", default="out/land", help="output folder (default out/land)")
+    p.add_argument("--compare", action="store_true", help="also solve from a cold start and report both")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=cmd_land)
+
+
+def cmd_land(args: argparse.Namespace) -> int:
+    from .diffusion import TrajDiffuser
+    from .guidance import LandSettings, land
+    from .optimizer import Settings
+
+    problem = _load_problem(args.problem)
+    model = TrajDiffuser.load(args.model)
+    Path(args.out).mkdir(parents=True, exist_ok=True)
+    settings = LandSettings(samples=args.samples, tries=args.tries, seed=args.seed, solver=Settings(solver=args.solver))
+    outcome = land(problem, model, settings, compare=args.compare)
+    paths = write_land_outputs(outcome, problem, args.out)
+    summary = outcome.summary()
+    if args.json:
+        print(_dumps(summary))
+    else:
+        print(format_land_summary(summary))
+        for path in paths:
+            print(f"wrote {path}")
+    return EXIT_OK if outcome.converged else EXIT_NOT_CONVERGED
+
+
+def write_land_outputs(outcome, problem, out: str) -> list[Path]:
+    from .artifacts import save_solution, write_problem
+    from .plotting import plot_trajectory
+
+    out_dir = Path(out)
+    paths = [write_problem(problem, out_dir / "problem.json")]
+    sol = save_solution(outcome.result, out_dir / "solution.npz", problem)
+    if sol is not None:
+        paths.append(sol)
+        paths.append(plot_trajectory(outcome.result.trajectory, out_dir / "trajectory.png", problem,
+                                     title="land: TrajDiffuser warm start" if not outcome.fallback else "land: cold fallback"))
+    report = out_dir / "report.json"
+    report.write_text(_dumps(outcome.summary()) + "\n")
+    paths.append(report)
+    return paths
+
+
+def format_land_summary(s: dict) -> str:
+    how = "cold start (fallback: no warm start converged)" if s["fallback"] else "TrajDiffuser warm start"
+    rows = [("status", f"{s['status']} via {how}"), ("t_f", _fmt(s["t_f"])), ("final mass", _fmt(s["m_final"])),
+            ("iterations", f"{s['iterations']} (all solves: {s['iterations_total']})"),
+            ("sampling", f"{s['sample_s']:.3f} s for {s['samples']} samples"), ("solve", f"{s['solve_s']:.3f} s"),
+            ("wall", f"{s['wall_s']:.3f} s")]
+    if not s["in_distribution"]:
+        rows.append(("note", "out of the training distribution: " + ", ".join(s["out_of_distribution_fields"])))
+    if s.get("cold"):
+        c = s["cold"]
+        rows.append(("cold start", f"{c['status']}, t_f {_fmt(c['t_f'])}, {c['iterations']} iterations, "
+                                   f"{c['wall_s']:.3f} s"))
+    if s["reason"]:
+        rows.append(("reason", s["reason"]))
     return _table(rows)
 
 
@@ -464,12 +543,21 @@ def _add_bench(sub, fmt) -> None:
     _add_sample_args(g, n_default=200)
     g.add_argument("--solver", choices=SOLVER_CHOICES, default="clarabel", help="conic solver (default clarabel)")
     g.set_defaults(func=cmd_bench_generate)
+    w = kinds.add_parser("warmstart", formatter_class=fmt, epilog=EXIT_CODES_EPILOG,
+                         help="cold SCvx vs land (TrajDiffuser warm start) on held-out problems",
+                         description="Problems 0..N-1 of SEED (refused if SEED is the model's training seed): "
+                                     "convergence rate (T/W >= 1), median iterations and wall time (sampling "
+                                     "included) of cold starts and of `land`.")
+    _add_sample_args(w, n_default=50, seed_default=2)  # the shipped model is trained on seed 1
+    w.add_argument("--model", metavar="MODEL_DIR", help="model directory (default: the shipped model)")
+    w.add_argument("--samples", type=_positive_int, default=8, help="warm starts drawn per problem (default 8)")
+    w.set_defaults(func=cmd_bench_warmstart)
 
 
-def _add_sample_args(p: argparse.ArgumentParser, n_default: int) -> None:
+def _add_sample_args(p: argparse.ArgumentParser, n_default: int, seed_default: int = 0) -> None:
     """--n, --seed and --json, shared by the benchmarks over sampled problems."""
     p.add_argument("--n", type=_positive_int, default=n_default, help=f"number of problems (default {n_default})")
-    p.add_argument("--seed", type=int, default=0, help="root seed (default 0)")
+    p.add_argument("--seed", type=int, default=seed_default, help=f"root seed (default {seed_default})")
     p.add_argument("--json", action="store_true", help="print the results as one JSON object")
 
 
@@ -495,6 +583,20 @@ def cmd_bench_generate(args: argparse.Namespace) -> int:
 
     report = bench_generate(n=args.n, seed=args.seed, solver=args.solver, progress_factory=CountsProgress)
     print(_dumps(report) if args.json else _table(list(_flatten(report))))
+    return EXIT_OK
+
+
+def cmd_bench_warmstart(args: argparse.Namespace) -> int:
+    from .bench import bench_warmstart
+    from .diffusion import TrajDiffuser
+
+    report = bench_warmstart(n=args.n, seed=args.seed, model=TrajDiffuser.load(args.model), samples=args.samples,
+                             progress=_Progress("bench warmstart"))
+    if args.json:
+        print(_dumps(report))
+    else:
+        report.pop("rows")
+        print(_table(list(_flatten(report))))
     return EXIT_OK
 
 

@@ -8,6 +8,8 @@ loses at most one batch of work and never the store's consistency (see store.py)
 from __future__ import annotations
 
 import dataclasses
+import signal
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -59,7 +61,7 @@ class GenerateSummary:
 
 
 class Interrupted(Exception):
-    """Ctrl-C during generation; everything finished before it was committed."""
+    """Ctrl-C (or SIGTERM) during generation; everything finished before it was committed."""
 
     def __init__(self, summary: GenerateSummary) -> None:
         super().__init__("interrupted")
@@ -121,6 +123,7 @@ def generate(config: GenerateConfig, progress: ProgressFn | None = None, task_fn
     writer = _BatchWriter(store, config)
     if progress:
         progress(0, len(tasks), summary.counts)
+    previous_term = _stop_on_sigterm()
     try:
         for record in (executor.run(tasks) if tasks else ()):
             writer.add(record)
@@ -132,12 +135,26 @@ def generate(config: GenerateConfig, progress: ProgressFn | None = None, task_fn
     except KeyboardInterrupt:
         summary.interrupted = True
     finally:
+        if previous_term is not None:
+            signal.signal(signal.SIGTERM, previous_term)
         writer.flush()
         summary.wall_s = time.perf_counter() - t0
         store.update_meta(generation=_generation_meta(config, executor.name, summary))
     if summary.interrupted:
         raise Interrupted(summary)
     return summary
+
+
+def _stop_on_sigterm():
+    """Treat SIGTERM (what schedulers and `kill` send) like Ctrl-C: commit, then stop. Returns
+    the previous handler, or None when not in the main thread (signals can't be set there)."""
+    if threading.current_thread() is not threading.main_thread():
+        return None
+
+    def handler(signum, frame):
+        raise KeyboardInterrupt
+
+    return signal.signal(signal.SIGTERM, handler)
 
 
 class _BatchWriter:

@@ -77,8 +77,8 @@ class TrainingData:
     index: np.ndarray  # problem indices
 
 
-def load_split(data_path: str, val_every_index: int) -> tuple[dict, dict, str]:
-    """Converged records of the store, split by problem index: (train, val, fingerprint)."""
+def load_split(data_path: str, val_every_index: int) -> tuple[dict, dict, dict]:
+    """Converged records of the store, split by problem index: (train, val, store identity)."""
     from ..dataset import PROBLEM_COLUMNS, TrajectoryStore
 
     store = TrajectoryStore.open(data_path)
@@ -93,7 +93,8 @@ def load_split(data_path: str, val_every_index: int) -> tuple[dict, dict, str]:
         is_val[0] = True
     train = {k: v[~is_val] for k, v in rec.items()}
     val = {k: v[is_val] for k, v in rec.items()}
-    return train, val, store.fingerprint()
+    return train, val, {"fingerprint": store.fingerprint(), "root_seed": store.meta.get("root_seed"),
+                        "n_requested": store.meta.get("n_requested")}
 
 
 def _tensors(split: dict, scaler: TrajectoryScaler, device: str) -> TrainingData:
@@ -107,7 +108,8 @@ class Trainer:
     def __init__(self, config: TrainConfig, resume: bool = False) -> None:
         self.config = config
         self.out = Path(config.out)
-        train, val, self.fingerprint = load_split(config.data, config.val_every_index)
+        train, val, self.store_identity = load_split(config.data, config.val_every_index)
+        self.fingerprint = self.store_identity["fingerprint"]
         K = train["z"].shape[2]
         self.device = _device(config.device)
         state = self._read_state() if resume else None
@@ -221,7 +223,7 @@ class Trainer:
         from safetensors.torch import save_file
 
         self.out.mkdir(parents=True, exist_ok=True)
-        meta = {"dataset": {"path": str(self.config.data), "fingerprint": self.fingerprint,
+        meta = {"dataset": {"path": str(self.config.data), **self.store_identity,
                             "n_train": len(self.train.x), "n_val": len(self.val.x)},
                 "train": {"step": self.step, "val_loss": self.history[-1]["val_loss"] if self.history else None,
                           "config": asdict(self.config)}}

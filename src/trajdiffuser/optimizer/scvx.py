@@ -166,6 +166,10 @@ def solve(problem: Problem, warm_start: Trajectory | None = None, settings: Sett
     w_tr = _initial_weight(warm_start is not None, float(np.abs(disc.defect).max()), settings)
     status, why = "max_iterations", f"not converged in {settings.max_iterations} iterations"
     for it in range(1, settings.max_iterations + 1):
+        if not _finite(disc):  # a wild guess or iterate overflowed the dynamics
+            status, why = "solver_error", (f"the linearization about iterate {it - 1} is not finite (the guess or "
+                                           f"an iterate is far outside the flight envelope)")
+            break
         sub.set_weights(settings.w_nu, w_tr, w_tr * settings.w_sigma_ratio, settings.w_reg)
         sub.set_iterate(X, U, sigma, disc)
         t0 = time.perf_counter()
@@ -239,4 +243,9 @@ def _initial_weight(warm: bool, defect: float, settings: Settings) -> float:
 def _fit_guess(problem: Problem, guess: Trajectory) -> Trajectory:
     if guess.K != problem.K:
         raise GuessError(f"initial guess has K = {guess.K} nodes but the problem has K = {problem.K}")
-    return guess
+    return guess  # (Trajectory itself guarantees finite z and t_f > 0)
+
+
+def _finite(disc) -> bool:
+    return bool(np.isfinite(disc.A).all() and np.isfinite(disc.B).all() and np.isfinite(disc.C).all()
+                and np.isfinite(disc.S).all() and np.isfinite(disc.defect).all())

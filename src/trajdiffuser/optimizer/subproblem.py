@@ -160,20 +160,28 @@ class Subproblem:
             p["h_stc"].value = h
 
     # --- solve ------------------------------------------------------------------------
+    # CVXPY keeps the conic solver object between solves and only updates its data (for
+    # Clarabel: ~12 % faster). After a failed solve that object can be left unusable (seen:
+    # a wild warm start made every later subproblem stop at Clarabel's iteration limit), so
+    # the solve after a failure builds a fresh one (warm_start=False).
+    _fresh_solver_next = False
+
     def _solve_once(self, solver: str, options: dict) -> str:
         try:
             with warnings.catch_warnings():  # "may be inaccurate": the status says it, and we act on it
                 warnings.simplefilter("ignore", UserWarning)
-                self.problem.solve(solver=SOLVERS[solver], **options)
+                self.problem.solve(solver=SOLVERS[solver], warm_start=not self._fresh_solver_next, **options)
+            status = self.problem.status
         except cp.error.SolverError as exc:
-            return f"solver_error: {exc}"
-        return self.problem.status
+            status = f"solver_error: {exc}"
+        self._fresh_solver_next = status != cp.OPTIMAL
+        return status
 
     def solve(self, solver: str) -> tuple[str, np.ndarray, np.ndarray, float, np.ndarray]:
         """Solve; returns (cvxpy status, X, U, sigma, nu)."""
         status = self._solve_once(solver, SOLVER_OPTIONS.get(solver, {}))
         if status != cp.OPTIMAL and SOLVER_OPTIONS.get(solver):
-            status = self._solve_once(solver, {})  # the solver's own, more careful defaults
+            status = self._solve_once(solver, {})  # a fresh solver with its own, more careful defaults
         if status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE):
             return status, None, None, math.nan, None
         p = self.params

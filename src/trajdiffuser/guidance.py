@@ -1,0 +1,161 @@
+"""The main job: land(problem) -> an optimal trajectory, warm-started by TrajDiffuser.
+
+    sample N warm starts conditioned on the problem (boundary conditions inpainted)
+      -> rank them by a cheap score in physical units (dynamics defect + constraint violation)
+      -> warm-start SCvx from the best; if it does not converge, from the next best
+      -> if none converges, fall back to a cold start, and say so.
+
+Whatever path it takes, a returned `converged` solution passed the optimizer's nonlinear check.
+A problem outside the training distribution still lands (through the fallback if need be);
+the result says which fields were out of distribution.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .dynamics import Vehicle
+from .layout import Trajectory
+from .optimizer import Settings, SolveResult, solve
+from .optimizer.check import node_violations
+from .optimizer.discretize import propagate_intervals
+from .problem import PAPER_DISTRIBUTION, Distribution, Problem
+
+# Defaults: 8 samples cost ~0.05 s and give the ranking enough choice; trying a second
+# candidate before the cold fallback rescues most bad first picks.
+DEFAULT_SAMPLES, DEFAULT_TRIES = 8, 2
+
+
+@dataclass(frozen=True)
+class LandSettings:
+    samples: int = DEFAULT_SAMPLES  # warm starts drawn from the model
+    tries: int = DEFAULT_TRIES  # best-ranked samples tried before the cold fallback
+    steps: int | None = None  # reverse steps (None: the sampler's default, DDIM 20)
+    sampler: str = "ddim"
+    seed: int = 0
+    solver: Settings = field(default_factory=Settings)
+
+
+@dataclass
+class LandResult:
+    result: SolveResult  # the solve that is returned (warm or, after fallback, cold)
+    fallback: bool  # True: no warm start converged, this is the cold start
+    sample_s: float  # model sampling time
+    solve_s: float  # all SCvx solves (warm tries and fallback)
+    wall_s: float
+    scores: list[float]  # ranking score of every sample (ascending order = tried order)
+    tried: list[dict[str, Any]]  # one entry per warm-started solve
+    in_distribution: bool
+    out_of_distribution_fields: list[str]
+    cold: SolveResult | None = None  # with compare=True: a cold solve of the same problem
+
+    @property
+    def converged(self) -> bool:
+        return self.result.converged
+
+    def summary(self) -> dict[str, Any]:
+        r = self.result
+        out = {"status": r.status, "converged": r.converged, "iterations": r.iterations,
+               "iterations_total": sum(t["iterations"] for t in self.tried) + (r.iterations if self.fallback else 0),
+               "t_f": _num(r.t_f), "m_final": _num(r.m_final), "sample_s": self.sample_s, "solve_s": self.solve_s,
+               "wall_s": self.wall_s, "fallback": self.fallback, "samples": len(self.scores),
+               "tried": self.tried, "in_distribution": self.in_distribution,
+               "out_of_distribution_fields": self.out_of_distribution_fields, "reason": r.reason,
+               "check": r.check.to_dict() if r.check else None}
+        if self.cold is not None:
+            c = self.cold
+            out["cold"] = {"status": c.status, "converged": c.converged, "iterations": c.iterations,
+                           "t_f": _num(c.t_f), "m_final": _num(c.m_final), "wall_s": c.wall_s}
+        return out
+
+
+def land(problem: Problem, model=None, settings: LandSettings = LandSettings(), compare: bool = False) -> LandResult:
+    """Solve `problem`, warm-started from TrajDiffuser samples (model: a TrajDiffuser; None
+    loads the shipped one)."""
+    t0 = time.perf_counter()
+    ood = out_of_distribution(problem)
+    reason = problem.infeasibility_reason()
+    if reason is not None:  # refused before sampling, as the optimizer would
+        r = solve(problem, settings=settings.solver)
+        return LandResult(r, False, 0.0, r.wall_s, time.perf_counter() - t0, [], [], not ood, ood)
+    if model is None:
+        from .diffusion import TrajDiffuser
+
+        model = TrajDiffuser.load()
+    if problem.K != model.K:  # the model cannot draw this shape: straight to the cold start
+        r = solve(problem, settings=settings.solver)
+        cold = solve(problem, settings=settings.solver) if compare else None
+        return LandResult(r, True, 0.0, r.wall_s, time.perf_counter() - t0 - (cold.wall_s if cold else 0.0),
+                          [], [], False, ood + ["K"], cold)
+    sample = model.sample(problem, n=settings.samples, steps=settings.steps, sampler=settings.sampler,
+                          seed=settings.seed)
+    scores = np.array([warm_start_score(problem, z, t_f) for z, t_f in zip(sample.z, sample.t_f)])
+    order = np.argsort(scores, kind="stable")
+    tried, solve_s, result = [], 0.0, None
+    for i in order[: settings.tries]:
+        if not math.isfinite(scores[i]):
+            break
+        r = solve(problem, warm_start=Trajectory(sample.z[i], float(sample.t_f[i])), settings=settings.solver)
+        solve_s += r.wall_s
+        tried.append({"sample": int(i), "score": float(scores[i]), "status": r.status, "iterations": r.iterations,
+                      "t_f": _num(r.t_f), "wall_s": r.wall_s})
+        if r.converged:
+            result = r
+            break
+    fallback = result is None
+    if fallback:
+        result = solve(problem, settings=settings.solver)
+        solve_s += result.wall_s
+    cold = solve(problem, settings=settings.solver) if compare else None
+    wall = time.perf_counter() - t0 - (cold.wall_s if cold is not None else 0.0)
+    return LandResult(result, fallback, sample.wall_s, solve_s, wall, [float(scores[i]) for i in order], tried,
+                      not ood, ood, cold)
+
+
+def warm_start_score(problem: Problem, z: np.ndarray, t_f: float) -> float:
+    """Cheap ranking score, physical units: the summed absolute dynamics defect of the K-1
+    intervals (one RK4 propagation each) plus the summed node constraint violations.
+    inf for samples that cannot be propagated (t_f <= 0, non-finite entries)."""
+    if not (math.isfinite(t_f) and t_f > 0 and np.all(np.isfinite(z))):
+        return math.inf
+    x, u = z[:14], z[14:]
+    end = propagate_intervals(x, u, float(t_f), Vehicle.from_problem(problem))
+    defect = float(np.abs(x[:, 1:].T - end).sum())
+    violation = sum(node_violations(problem, z).values())
+    return defect + violation
+
+
+def out_of_distribution(problem: Problem, dist: Distribution = PAPER_DISTRIBUTION) -> list[str]:
+    """Fields of `problem` outside the training distribution (the paper's Table sampled), plus
+    any structural difference (another K, the STC option) from what the model was trained on."""
+    r0, v0, w0 = problem.r0, problem.v0, problem.omega0
+    checks = {
+        "r0[up]": (r0[0], dist.r_up), "r0[2]": (r0[1], dist.r_lateral), "r0[3]": (r0[2], dist.r_lateral),
+        "v0[up]": (v0[0], dist.v_up), "v0[2]": (v0[1], dist.v_lateral), "v0[3]": (v0[2], dist.v_lateral),
+        "omega0[2]": (math.degrees(w0[1]), dist.omega_lateral_deg),
+        "omega0[3]": (math.degrees(w0[2]), dist.omega_lateral_deg),
+        "m_wet": (problem.m_wet, dist.m_wet), "m_dry": (problem.m_dry, dist.m_dry),
+        "delta_max_deg": (problem.delta_max_deg, dist.delta_max_deg),
+        "T_max": (problem.T_max, dist.T_max), "T_min": (problem.T_min, dist.T_min),
+    }
+    tol = 1e-9
+    out = [name for name, (value, (lo, hi)) in checks.items() if not lo - tol <= value <= hi + tol]
+    if abs(w0[0]) > tol:
+        out.append("omega0[1]")
+    tilt = math.degrees(2 * math.acos(min(abs(problem.q0[0]), 1.0)))
+    if tilt > math.sqrt(2) * max(abs(a) for a in dist.tilt_deg) + 1e-6:  # both Euler angles at their limit
+        out.append("q0")
+    if problem.stc_aoa is not None:
+        out.append("stc_aoa")
+    if problem.v_f != Problem.__dataclass_fields__["v_f"].default:
+        out.append("v_f")
+    return out
+
+
+def _num(x: float) -> float | None:
+    return None if x is None or not math.isfinite(x) else float(x)
