@@ -82,6 +82,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_train(sub, fmt)
     _add_sample(sub, fmt)
     _add_evaluate(sub, fmt)
+    _add_report(sub, fmt)
     _add_bench(sub, fmt)
     return parser
 
@@ -512,6 +513,33 @@ def cmd_evaluate_samples(args: argparse.Namespace) -> int:
         raise UserError(str(exc)) from None
     report.pop("model", None)
     print(_dumps(report) if args.json else _table(list(_flatten(report))))
+    return EXIT_OK
+
+
+def _add_report(sub, fmt) -> None:
+    p = sub.add_parser("report", formatter_class=fmt, epilog=EXIT_CODES_EPILOG,
+                       help="regenerate every figure and table into one HTML page",
+                       description="Held-out problems, cold vs warm-started solves, sample quality, degree of "
+                                   "optimality (paper Table MSE) and runtime (paper Figure samplingruntime), with "
+                                   "the paper's numbers alongside: DIR/report.html, DIR/report.json and PNGs.")
+    p.add_argument("--out", metavar="DIR", required=True, help="output folder")
+    p.add_argument("--budget", choices=("small", "full"), default="small",
+                   help="small: minutes (CI); full: the published one (default small)")
+    p.add_argument("--model", metavar="MODEL_DIR", help="model directory (default: the shipped model)")
+    p.set_defaults(func=cmd_report)
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from .diffusion import TrajDiffuser
+    from .evaluate.report import make_report
+
+    model = TrajDiffuser.load(args.model)
+
+    def progress(done: int, total: int, label: str) -> None:
+        print(f"report: {done}/{total} {label} done", file=sys.stderr, flush=True)
+
+    results = make_report(args.out, args.budget, model, progress)
+    print(f"wrote {Path(args.out) / 'report.html'} ({results['wall_s']:.0f} s)")
     return EXIT_OK
 
 

@@ -1,0 +1,142 @@
+"""The paper's experiments, reproduced: degree of optimality (Table MSE) and runtime (Figure
+samplingruntime). Each returns a JSON-friendly dict with the paper's numbers beside ours.
+
+Variable names of the paper's table map to this project's rows as: Z, X, Y = r_up, r_2, r_3;
+Vz, Vx, Vy = v_up, v_2, v_3; wx, wy = omega_2, omega_3 (the rates the paper lists); Tz, Tx,
+Ty = T_1 (body thrust axis), T_2, T_3; M = mass.
+"""
+
+from __future__ import annotations
+
+import math
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..layout import Trajectory
+from ..optimizer import Settings, solve
+from ..problem import Problem, sample_problem
+
+PAPER_MSE = {"M": 0.61, "Z": 4.50, "X": 0.47, "Y": 0.68, "Vz": 0.99, "Vx": 0.54, "Vy": 0.65, "q0": 0.60,
+             "q1": 0.057, "q2": 0.30, "q3": 0.25, "wx": 3.56, "wy": 2.25, "Tz": 11.1, "Tx": 9.56, "Ty": 13.7}
+PAPER_ROWS = {"M": 13, "Z": 0, "X": 1, "Y": 2, "Vz": 3, "Vx": 4, "Vy": 5, "q0": 6, "q1": 7, "q2": 8, "q3": 9,
+              "wx": 11, "wy": 12, "Tz": 14, "Tx": 15, "Ty": 16}
+PAPER_RUNTIME_S = {"diffusion": {1: 2.5, 10: 3.9, 50: 4.8, 100: 45.0},
+                   "optimizer": {1: 4.2, 10: 29.0, 50: 148.0, 100: 315.0}}
+# "The warm-started optimizer used the widest bounds" of the sampling distribution
+WIDEST_BOUNDS = {"m_dry": 0.1, "T_min": 0.01, "T_max": 10.0, "delta_max_deg": 90.0}
+
+
+def problem_from_sample(z: np.ndarray, template: Problem | None = None) -> Problem:
+    """The problem a sample poses: its node-0 state as initial condition, widest bounds."""
+    q0 = z[6:10, 0] / np.linalg.norm(z[6:10, 0])
+    base = template.to_dict() if template is not None else {}
+    base.update({"r0": z[0:3, 0].tolist(), "v0": z[3:6, 0].tolist(), "q0": q0.tolist(),
+                 "omega0": z[10:13, 0].tolist(), "m_wet": float(z[13, 0]), **WIDEST_BOUNDS})
+    base.setdefault("stc_aoa", None)
+    return Problem.from_dict(base)
+
+
+def degree_of_optimality(model, n: int = 50, seed: int = 0, steps: int | None = None,
+                         conditional_seed: int | None = None) -> dict[str, Any]:
+    """MSE and its std over the samples between each sample and the local optimum reached by
+    warm-starting SCvx from it, per variable over the K nodes (paper Table MSE).
+
+    conditional_seed None: the paper's protocol (unconditional samples, the problem each sample
+    poses, widest bounds). Otherwise: samples conditioned on held-out problems 0..n-1 of that
+    seed, each warm-starting its own problem (this project's use)."""
+    per_var: dict[str, list[float]] = {k: [] for k in PAPER_ROWS}
+    statuses: dict[str, int] = {}
+    if conditional_seed is None:
+        sample = model.sample(None, n=n, steps=steps, seed=seed)
+        cases = [(None, z, t) for z, t in zip(sample.z, sample.t_f)]
+    else:
+        cases = []
+        for i in range(n):
+            problem = sample_problem(conditional_seed, i)
+            if problem.infeasibility_reason() is None:
+                s = model.sample(problem, n=1, steps=steps, seed=seed + i)
+                cases.append((problem, s.z[0], s.t_f[0]))
+    for problem, z, t_f in cases:
+        if not (np.all(np.isfinite(z)) and math.isfinite(t_f) and t_f > 0 and z[13, 0] > WIDEST_BOUNDS["m_dry"]):
+            statuses["invalid_sample"] = statuses.get("invalid_sample", 0) + 1
+            continue
+        try:
+            target = problem or problem_from_sample(z)
+        except Exception:  # a sample whose initial state is not a valid problem
+            statuses["invalid_problem"] = statuses.get("invalid_problem", 0) + 1
+            continue
+        result = solve(target, warm_start=Trajectory(z, float(t_f)))
+        statuses[result.status] = statuses.get(result.status, 0) + 1
+        if not result.converged:
+            continue
+        err = (z - result.trajectory.z) ** 2
+        for name, row in PAPER_ROWS.items():
+            per_var[name].append(float(err[row].mean()))
+    table = {name: {"mse": float(np.mean(v)) if v else None, "std": float(np.std(v)) if v else None,
+                    "paper_mse": PAPER_MSE[name],
+                    "below_paper": bool(v and np.mean(v) < PAPER_MSE[name])} for name, v in per_var.items()}
+    n_used = len(per_var["M"])
+    return {"protocol": "paper (unconditional, widest bounds)" if conditional_seed is None
+            else f"conditional on held-out seed {conditional_seed}",
+            "n_samples": len(cases), "n_converged": n_used, "statuses": statuses, "table": table,
+            "all_below_paper": bool(n_used and all(r["below_paper"] for r in table.values()))}
+
+
+def runtime(model, counts: tuple[int, ...] = (1, 10, 50, 100), seed: int = 0, steps: int | None = None,
+            workers: int = 2, include_ddpm: bool = False) -> dict[str, Any]:
+    """Wall time to produce 1, 10, 50, 100 trajectories: diffusion sampling (batched) vs the
+    optimizer, sequential cold solves and the dataset process pool (paper Figure samplingruntime)."""
+    from ..dataset import GenerateConfig, generate
+
+    problems = [sample_problem(seed, i) for i in range(max(counts))]
+    solve(problems[0])  # one-time compile, not counted
+    model.sample(None, n=2, steps=steps)
+    rows = []
+    for n in counts:
+        row: dict[str, Any] = {"n": n}
+        row["diffusion_ddim_s"] = model.sample(None, n=n, steps=steps, seed=seed).wall_s
+        if include_ddpm:
+            row["diffusion_ddpm_s"] = model.sample(None, n=n, sampler="ddpm", seed=seed).wall_s
+        t0 = time.perf_counter()
+        conv = sum(solve(p).converged for p in problems[:n])
+        row["optimizer_sequential_s"] = time.perf_counter() - t0
+        row["optimizer_sequential_converged"] = conv
+        with tempfile.TemporaryDirectory() as tmp:
+            t0 = time.perf_counter()
+            summary = generate(GenerateConfig(n=n, seed=seed, out=Path(tmp) / "d", workers=workers))
+            row["optimizer_pool_s"] = time.perf_counter() - t0
+            row["optimizer_pool_converged"] = summary.counts.get("converged", 0)
+        row["paper_diffusion_s"] = PAPER_RUNTIME_S["diffusion"].get(n)
+        row["paper_optimizer_s"] = PAPER_RUNTIME_S["optimizer"].get(n)
+        rows.append(row)
+    return {"seed": seed, "workers": workers, "rows": rows}
+
+
+def plot_runtime(report: dict[str, Any], path: Path) -> Path:
+    from matplotlib.figure import Figure
+
+    rows = report["rows"]
+    n = [r["n"] for r in rows]
+    fig = Figure(figsize=(7, 4.5), dpi=100, layout="constrained")
+    ax = fig.add_subplot()
+    series = [("diffusion_ddim_s", "TrajDiffuser (DDIM)", "tab:blue", "-"),
+              ("diffusion_ddpm_s", "TrajDiffuser (DDPM 1000)", "tab:cyan", "-"),
+              ("optimizer_sequential_s", "SCvx, sequential", "tab:red", "-"),
+              ("optimizer_pool_s", f"SCvx, {report['workers']}-process pool", "tab:orange", "-"),
+              ("paper_diffusion_s", "paper: diffusion", "tab:blue", "--"),
+              ("paper_optimizer_s", "paper: optimizer", "tab:red", "--")]
+    for key, label, color, ls in series:
+        if key in rows[0] and rows[0][key] is not None:
+            ax.plot(n, [r[key] for r in rows], marker="o", color=color, ls=ls, label=label)
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("trajectories")
+    ax.set_ylabel("wall time [s]")
+    ax.grid(True, alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    fig.savefig(path, format="png")
+    return path
