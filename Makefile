@@ -5,7 +5,12 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 PIP_FLAGS := --disable-pip-version-check -q
 
-.PHONY: install demo test bench clean
+.PHONY: install demo test bench dataset model clean
+
+# The shipped model, reproduced from scratch (hours on this 2-core CPU; both steps resume).
+DATA       := data/paper-seed1
+MODEL_DIR  := data/models/unet1d-seed1
+TRAIN_ARGS := --arch unet1d --batch 100 --steps 16000 --seed 0
 
 install: $(STAMP)
 
@@ -25,6 +30,14 @@ test: install
 
 bench: install
 	$(VENV)/bin/trajdiffuser bench solve --n 50 --seed 0
+
+dataset: install
+	$(VENV)/bin/trajdiffuser generate --n 20000 --seed 1 --out $(DATA) --workers 2
+
+model: dataset
+	$(VENV)/bin/trajdiffuser train --data $(DATA) --out $(MODEL_DIR) $(TRAIN_ARGS) \
+		$$(test -f $(MODEL_DIR)/train_state.json && echo --resume)
+	cp $(MODEL_DIR)/model.json $(MODEL_DIR)/model.safetensors src/trajdiffuser/models/default/
 
 clean:
 	rm -rf $(VENV) out .pytest_cache

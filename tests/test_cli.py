@@ -203,13 +203,16 @@ def test_no_command_is_a_usage_error():
 # demo, entry point
 # ---------------------------------------------------------------------------------------
 
-def test_demo_writes_its_files(workdir):
+def test_demo_lands_with_the_shipped_model(workdir):
     out = workdir / "demo"
     proc = run("demo", "--out", out)
     assert proc.returncode == 0, proc.stderr
     assert "Traceback" not in proc.stderr
-    for name in ("problem.json", "solution.npz", "trajectory.png"):
+    assert "TrajDiffuser warm start" in proc.stdout and "cold start" in proc.stdout
+    for name in ("problem.json", "solution.npz", "trajectory.png", "report.json"):
         assert (out / name).is_file(), name
+    report = json.loads((out / "report.json").read_text())
+    assert report["converged"] and not report["fallback"] and report["in_distribution"]
     p = Problem.load(out / "problem.json")
     sol = Trajectory.load_npz(out / "solution.npz")
     assert sol.K == p.K and sol.z[:14, 0] == pytest.approx(p.x0, abs=1e-9)

@@ -38,3 +38,24 @@ def write_problem(problem: Problem, path: str | Path) -> Path:
     path = Path(path)
     path.write_text(problem.to_json() + "\n")
     return path
+
+
+def write_land_outputs(outcome, problem: Problem, out_dir: str | Path) -> list[Path]:
+    """What `land` writes: DIR/problem.json, solution.npz, trajectory.png (when there is a
+    trajectory) and report.json (LandResult.summary())."""
+    from .jsonio import dumps
+    from .plotting import plot_trajectory
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = [write_problem(problem, out / "problem.json")]
+    solution = save_solution(outcome.result, out / "solution.npz", problem)
+    if solution is not None:
+        how = "cold-start fallback" if outcome.fallback else "TrajDiffuser warm start"
+        paths += [solution, plot_trajectory(outcome.result.trajectory, out / "trajectory.png", problem,
+                                            title=f"land: {outcome.result.status} via {how}")]
+    report = out / "report.json"
+    report.write_text(dumps(outcome.summary(), indent=2) + "\n")
+    paths.append(report)
+    return paths
+

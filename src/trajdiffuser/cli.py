@@ -7,7 +7,6 @@ demo.run_demo, bench.bench_solve ...). This is the only module that prints or ex
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 import time
@@ -18,6 +17,7 @@ import numpy as np
 
 from . import __version__
 from .errors import UserError
+from .jsonio import dumps as _dumps
 
 PROG = "trajdiffuser"
 EXIT_OK, EXIT_NOT_CONVERGED, EXIT_USER_ERROR = 0, 1, 2
@@ -234,6 +234,8 @@ def cmd_land(args: argparse.Namespace) -> int:
     Path(args.out).mkdir(parents=True, exist_ok=True)
     settings = LandSettings(samples=args.samples, tries=args.tries, seed=args.seed, solver=Settings(solver=args.solver))
     outcome = land(problem, model, settings, compare=args.compare)
+    from .artifacts import write_land_outputs
+
     paths = write_land_outputs(outcome, problem, args.out)
     summary = outcome.summary()
     if args.json:
@@ -243,23 +245,6 @@ def cmd_land(args: argparse.Namespace) -> int:
         for path in paths:
             print(f"wrote {path}")
     return EXIT_OK if outcome.converged else EXIT_NOT_CONVERGED
-
-
-def write_land_outputs(outcome, problem, out: str) -> list[Path]:
-    from .artifacts import save_solution, write_problem
-    from .plotting import plot_trajectory
-
-    out_dir = Path(out)
-    paths = [write_problem(problem, out_dir / "problem.json")]
-    sol = save_solution(outcome.result, out_dir / "solution.npz", problem)
-    if sol is not None:
-        paths.append(sol)
-        paths.append(plot_trajectory(outcome.result.trajectory, out_dir / "trajectory.png", problem,
-                                     title="land: TrajDiffuser warm start" if not outcome.fallback else "land: cold fallback"))
-    report = out_dir / "report.json"
-    report.write_text(_dumps(outcome.summary()) + "\n")
-    paths.append(report)
-    return paths
 
 
 def format_land_summary(s: dict) -> str:
@@ -285,23 +270,25 @@ def format_land_summary(s: dict) -> str:
 
 def _add_demo(sub, fmt) -> None:
     p = sub.add_parser("demo", formatter_class=fmt, epilog=EXIT_CODES_EPILOG,
-                       help="solve the built-in example problem and write its files",
-                       description="Solve the built-in problem (trajdiffuser.demo.DEFAULT_PROBLEM) from a cold "
-                                   "start; write DIR/problem.json, DIR/solution.npz, DIR/trajectory.png.")
+                       help="the main job (land) on the built-in example problem, with the shipped model",
+                       description="Run `land` on the built-in problem (trajdiffuser.demo.DEFAULT_PROBLEM) with "
+                                   "the shipped model, next to a cold start; write DIR/problem.json, "
+                                   "DIR/solution.npz, DIR/trajectory.png, DIR/report.json.")
     p.add_argument("--out", metavar="DIR", default="out/demo", help="output folder (default out/demo)")
     p.add_argument("--solver", choices=SOLVER_CHOICES, default="clarabel", help="conic solver (default clarabel)")
     p.set_defaults(func=cmd_demo)
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from .demo import DEFAULT_PROBLEM, run_demo
+    from .demo import run_demo
+    from .guidance import LandSettings
     from .optimizer import Settings
 
-    result, paths = run_demo(args.out, Settings(solver=args.solver))
-    print(format_summary(result, DEFAULT_PROBLEM))
-    for path in paths.values():
+    outcome, paths = run_demo(args.out, LandSettings(solver=Settings(solver=args.solver)))
+    print(format_land_summary(outcome.summary()))
+    for path in paths:
         print(f"wrote {path}")
-    return EXIT_OK if result.converged else EXIT_NOT_CONVERGED
+    return EXIT_OK if outcome.converged else EXIT_NOT_CONVERGED
 
 
 # ---------------------------------------------------------------------------------------
@@ -675,23 +662,6 @@ def _fmt(value: Any) -> str:
     if value is None:
         return "-"
     return str(value)
-
-
-def _dumps(obj: Any) -> str:
-    """Strict JSON (NaN / inf become null), one object."""
-    return json.dumps(_json_safe(obj), allow_nan=False)
-
-
-def _json_safe(obj: Any) -> Any:
-    if isinstance(obj, dict):
-        return {str(k): _json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_json_safe(v) for v in obj]
-    if isinstance(obj, np.generic):
-        obj = obj.item()
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    return obj
 
 
 def _int_at_least(low: int):

@@ -1,13 +1,13 @@
-"""The built-in demo: one fixed landing problem, solved from a cold start, with its files."""
+"""The built-in demo: the main job (`land`) on one fixed landing problem with the shipped
+model, compared with a cold start, and its files."""
 
 from __future__ import annotations
 
 import math
 from pathlib import Path
 
-from .artifacts import save_solution, write_problem
-from .optimizer import Settings, SolveResult, solve
-from .plotting import plot_trajectory
+from .artifacts import write_land_outputs
+from .guidance import LandResult, LandSettings, land
 from .problem import Problem, euler_to_quaternion
 
 # A moderate divert: 3 units up, lateral offset (1, -1.5), descending and drifting, tilted
@@ -25,23 +25,10 @@ DEFAULT_PROBLEM = Problem(
 )
 
 
-def run_demo(out_dir: str | Path, settings: Settings = Settings(),
-             problem: Problem = DEFAULT_PROBLEM) -> tuple[SolveResult, dict[str, Path]]:
-    """Solve `problem` cold and write out_dir/problem.json, solution.npz, trajectory.png.
-
-    Returns the result and the paths written, by name ("problem", "solution", "plot");
-    solution and plot are absent when the solve produced no trajectory.
-    """
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    paths = {"problem": write_problem(problem, out / "problem.json")}
-    result = solve(problem, None, settings)
-    if save_solution(result, out / "solution.npz", problem) is not None:
-        paths["solution"] = out / "solution.npz"
-        paths["plot"] = plot_trajectory(result.trajectory, out / "trajectory.png", problem,
-                                        title=_title(result))
-    return result, paths
-
-
-def _title(result: SolveResult) -> str:
-    return f"TrajDiffuser demo: {result.status} in {result.iterations} SCvx iterations ({result.solver})"
+def run_demo(out_dir: str | Path, settings: LandSettings = LandSettings(), problem: Problem = DEFAULT_PROBLEM,
+             model=None) -> tuple[LandResult, list[Path]]:
+    """land() `problem` with the shipped model (or `model`), with a cold solve for comparison;
+    write out_dir/problem.json, solution.npz, trajectory.png, report.json. Returns the outcome
+    and the paths written."""
+    outcome = land(problem, model, settings, compare=True)
+    return outcome, write_land_outputs(outcome, problem, out_dir)

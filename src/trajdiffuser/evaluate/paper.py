@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from ..layout import Trajectory
-from ..optimizer import Settings, solve
+from ..optimizer import solve
 from ..problem import Problem, sample_problem
 
 PAPER_MSE = {"M": 0.61, "Z": 4.50, "X": 0.47, "Y": 0.68, "Vz": 0.99, "Vx": 0.54, "Vy": 0.65, "q0": 0.60,

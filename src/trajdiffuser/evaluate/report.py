@@ -10,13 +10,13 @@ from __future__ import annotations
 
 import base64
 import html
-import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from .. import __version__
+from ..jsonio import dumps
 
 BUDGETS = {
     # held-out problems (seed 2) for sample quality, warm-start and optimality experiments
@@ -71,7 +71,7 @@ def make_report(out_dir: str | Path, budget: str = "small", model=None, progress
     plot_runtime(results["runtime"], out / "runtime.png")
     step("runtime")
     results["wall_s"] = time.perf_counter() - t0
-    (out / "report.json").write_text(json.dumps(results, indent=2, default=str) + "\n")
+    (out / "report.json").write_text(dumps(results, indent=2) + "\n")
     (out / "report.html").write_text(render_html(results, out))
     return results
 

@@ -12,13 +12,13 @@ per node) and comparison.png (diffusion vs optimizer panels) to `out_dir`.
 
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from ..jsonio import dumps
 from ..layout import ROW_NAMES, Trajectory
 from .metrics import (STATE_GROUPS, group_violations, mass_increase, node_defects, quaternion_norm_error,
                       straight_line_guess)
@@ -89,7 +89,7 @@ def evaluate_samples(model, data: str | Path, out_dir: str | Path, n_problems: i
     pairs = [(s, r) for s, r in zip(shown, references) if s is not None]
     plot_trajectories([s for s, _ in pairs], out_dir / "comparison.png", title="TrajDiffuser vs optimizer",
                       references=[r for _, r in pairs], label="diffusion samples")
-    (out_dir / "evaluation.json").write_text(json.dumps(report, indent=2) + "\n")
+    (out_dir / "evaluation.json").write_text(dumps(report, indent=2) + "\n")
     report["files"] = [str(out_dir / f) for f in ("evaluation.json", "dynamics_violation.png", "comparison.png")]
     return report
 

@@ -1,0 +1,1 @@
+"""Shipped model checkpoints (package data): default/ is what `TrajDiffuser.load()` returns."""
