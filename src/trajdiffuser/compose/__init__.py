@@ -1,0 +1,28 @@
+"""C-TrajDiffuser: compose the trained energy with other energies and sample the result.
+
+    from trajdiffuser.compose import ModelEnergy, ConstraintEnergy, Negation, stc_aoa, sample_reverse
+    base = ModelEnergy(model, model.condition(None, n))
+    stc = ConstraintEnergy(stc_aoa(V_alpha=2.0, alpha_max_deg=10.0), model.scaler, lam=10.0)
+    product = base + stc                                                # paper Eq. prod
+    negation = Negation(base, ConstraintEnergy(stc_aoa(), model.scaler, negate=True))  # Eq. neg
+    x = sample_reverse(product, torch.randn(n, 18, K, generator=g), model.schedule, steps=20, generator=g)
+    z, t_f = model.scaler.decode(x)
+
+energy.py: the algebra (Product, Mixture, Negation, ConstraintEnergy); constraints.py: the
+velocity-triggered angle-of-attack STC and other inequalities in torch; mcmc.py: reverse
+diffusion on the composed eps and annealed ULA / MALA / HMC (Du et al. 2023).
+"""
+
+from .constraints import (Inequality, all_of, body_axis, gimbal, glideslope, inequality, max_time, stc_aoa,
+                          stc_aoa_violation, thrust_bounds)
+from .energy import ConstraintEnergy, Energy, Mixture, ModelEnergy, Negation, Product, level_sigma
+from .mcmc import (KERNELS, SAMPLERS, free_entries, hmc_step, mala_step, mcmc_step_sizes, reverse_step,
+                   sample_hmc, sample_mala, sample_reverse, sample_ula, ula_step)
+
+__all__ = [
+    "Energy", "ModelEnergy", "Product", "Mixture", "Negation", "ConstraintEnergy", "level_sigma",
+    "Inequality", "inequality", "all_of", "body_axis", "stc_aoa", "stc_aoa_violation", "thrust_bounds",
+    "gimbal", "glideslope", "max_time",
+    "SAMPLERS", "KERNELS", "sample_reverse", "sample_ula", "sample_mala", "sample_hmc", "ula_step",
+    "mala_step", "hmc_step", "reverse_step", "mcmc_step_sizes", "free_entries",
+]

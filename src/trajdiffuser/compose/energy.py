@@ -1,0 +1,201 @@
+"""Energy algebra of C-TrajDiffuser (paper Sec. "Compositional Diffusion").
+
+Every object is an energy E(x, t) -> (N,) on the model's scaled image x (N, 18, K) -- rows
+0..16 the trajectory, row 17 t_f (diffusion/representation.py) -- at 0-based diffusion steps
+t (N,) long. The toy energies of the tests show that nothing here needs that shape: x may be
+any (N, ...) tensor.
+
+Convention (as diffusion/networks.py, where the networks are trained this way):
+
+    eps(x, t) = grad_x E(x, t)                       the noise prediction,
+    score_t(x) = -eps(x, t) / sigma_t,               sigma_t = sqrt(1 - alpha_bar_t),
+    p_t(x) ∝ exp(-E(x, t) / sigma_t).
+
+The paper writes eps = grad E / sigma_t with p_t ∝ exp(-E); the two differ only in where the
+factor sigma_t sits, and this module keeps it out of E, as the trained EnergyModel does.
+
+Compositions (paper Eqs. prod, mix, neg; Du et al. 2020, 2023):
+    Product(terms, w)       sum_i w_i E_i                        p ∝ prod_i p_i^{w_i}
+    Mixture(terms, w)       -T logsumexp_i(-E_i / T + log w_i)   p ∝ sum_i w_i p_i   (w normalized)
+    Negation(e0, e1, a0, a1) a0 E0 - a1 E1                       p ∝ p_0^{a0} / p_1^{a1}
+Product and Negation are linear, so their eps is the same combination of the terms' eps at
+every level. The mixture is exact at temperature T = sigma_t (pass the schedule); with T = 1
+(no schedule) it is the paper's Eq. mix taken literally. Composites compose further, and
+`a + b` (Product of both) and `w * a` (Product with weight w) are shorthand.
+
+ConstraintEnergy (paper Eqs. statetrigenergy, statetrigenergyneg) decodes x to physical units
+and turns an inequality g(z, t_f) <= 0 into lam * sum relu(g)^2 (zero exactly where g holds),
+or, with negate=True, into lam * sum relu(-g)^2 (the "satisfied amount", zero exactly where g
+is violated) for use as E1 of a Negation.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import torch
+
+from ..diffusion.representation import TF_ROW, TrajectoryScaler
+from ..diffusion.schedule import NoiseSchedule
+from ..layout import N_ROWS
+
+ConstraintFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+
+
+def level_sigma(schedule: NoiseSchedule, t: torch.Tensor) -> torch.Tensor:
+    """sigma_t = sqrt(1 - alpha_bar_t) for 0-based steps t (N,): the level's temperature."""
+    return (1 - schedule.alpha_bar[t]).sqrt()
+
+
+class Energy:
+    """Base class: subclasses define `energy`; `eps` is its gradient through autograd."""
+
+    def energy(self, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """(N,) energies."""
+        raise NotImplementedError
+
+    def energy_and_eps(self, x: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(E (N,), grad_x sum E) in one backward pass, both detached (no create_graph)."""
+        with torch.enable_grad():
+            x = x.detach().requires_grad_(True)
+            e = self.energy(x, t)
+            if not e.requires_grad:  # constant in x (a constraint with nothing to act on)
+                return e.detach(), torch.zeros_like(x)
+            (grad,) = torch.autograd.grad(e.sum(), x, allow_unused=True)
+        return e.detach(), torch.zeros_like(x) if grad is None else grad
+
+    def eps(self, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """grad_x E(x, t): the composed noise prediction (what the samplers consume)."""
+        return self.energy_and_eps(x, t)[1]
+
+    def __call__(self, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        return self.energy(x, t)
+
+    # --- shorthand ----------------------------------------------------------------------
+    def __add__(self, other: Energy) -> Product:
+        if not isinstance(other, Energy):
+            return NotImplemented
+        return Product([self, other])
+
+    def __mul__(self, w: float) -> Product:
+        if isinstance(w, Energy):
+            return NotImplemented
+        return Product([self], [float(w)])
+
+    __rmul__ = __mul__
+
+
+class ModelEnergy(Energy):
+    """A trained TrajDiffuser's energy E_theta(x, t, cond) for a fixed condition.
+
+    `cond` is (N, 5) or (1, 5) (broadcast over the batch), from model.condition(problem_or_None, n).
+    `model` is a TrajDiffuser (its .net is used) or a bare EnergyModel.
+    """
+
+    def __init__(self, model, cond: torch.Tensor) -> None:
+        self.net = getattr(model, "net", model)
+        self.cond = cond
+
+    @classmethod
+    def for_problem(cls, model, problem, n: int) -> ModelEnergy:
+        return cls(model, model.condition(problem, n))
+
+    def energy(self, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        cond = self.cond.to(dtype=x.dtype, device=x.device)
+        if cond.shape[0] == 1 and x.shape[0] != 1:
+            cond = cond.expand(x.shape[0], -1)
+        return self.net.energy(x, t, cond)
+
+
+def _weights(weights: Sequence[float] | None, n: int, what: str) -> torch.Tensor:
+    if n == 0:
+        raise ValueError(f"{what} needs at least one term")
+    w = torch.ones(n, dtype=torch.float64) if weights is None else torch.as_tensor(weights, dtype=torch.float64)
+    if w.shape != (n,):
+        raise ValueError(f"{what}: {n} terms but weights of shape {tuple(w.shape)}")
+    return w
+
+
+class Product(Energy):
+    """sum_i w_i E_i(x, t): the product of the terms' densities (paper Eq. prod)."""
+
+    def __init__(self, terms: Sequence[Energy], weights: Sequence[float] | None = None) -> None:
+        self.terms = list(terms)
+        self.weights = _weights(weights, len(self.terms), "Product")
+
+    def energy(self, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        return sum(float(w) * e.energy(x, t) for w, e in zip(self.weights, self.terms, strict=True))
+
+
+class Mixture(Energy):
+    """-T logsumexp_i(-E_i / T + log w_i), weights normalized to sum 1 (paper Eq. mix).
+
+    T = 1 without a schedule (the paper's equation as written); with a schedule T = sigma_t,
+    which makes exp(-E / sigma_t) exactly sum_i w_i exp(-E_i / sigma_t), the mixture of the
+    terms' level densities in this module's convention.
+    """
+
+    def __init__(self, terms: Sequence[Energy], weights: Sequence[float] | None = None,
+                 schedule: NoiseSchedule | None = None) -> None:
+        self.terms = list(terms)
+        w = _weights(weights, len(self.terms), "Mixture")
+        if torch.any(w <= 0):
+            raise ValueError("Mixture weights must be > 0")
+        self.log_weights = torch.log(w / w.sum())
+        self.schedule = schedule
+
+    def energy(self, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        e = torch.stack([term.energy(x, t) for term in self.terms], dim=1)  # (N, terms)
+        temp = torch.ones_like(e[:, :1]) if self.schedule is None else level_sigma(self.schedule, t).to(e)[:, None]
+        return -temp[:, 0] * torch.logsumexp(-e / temp + self.log_weights.to(e), dim=1)
+
+
+class Negation(Energy):
+    """alpha0 E0 - alpha1 E1: p_0^{alpha0} / p_1^{alpha1} (paper Eq. neg; the paper's 1.3, 0.3)."""
+
+    def __init__(self, e0: Energy, e1: Energy, alpha0: float = 1.3, alpha1: float = 0.3) -> None:
+        self.e0, self.e1 = e0, e1
+        self.alpha0, self.alpha1 = float(alpha0), float(alpha1)
+
+    def energy(self, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        return self.alpha0 * self.e0.energy(x, t) - self.alpha1 * self.e1.energy(x, t)
+
+
+class ConstraintEnergy(Energy):
+    """lam * sum_j relu(g_j(z, t_f))^2 (paper Eq. statetrigenergy), or with negate=True
+    lam * sum_j relu(-g_j)^2, the squared satisfied amount (Eq. statetrigenergyneg).
+
+    g maps physical z (N, 17, K) and t_f (N,) to (N, M) values, <= 0 where satisfied
+    (compose/constraints.py). x is decoded differentiably: z = x * scale + center, t_f = the
+    mean of row 17. The energy does not depend on the diffusion step t: it is evaluated on
+    the noisy x_t, as in the paper.
+    """
+
+    def __init__(self, g: ConstraintFn, scaler: TrajectoryScaler, lam: float = 10.0, negate: bool = False) -> None:
+        self.g = g
+        self.lam = float(lam)
+        self.negate = bool(negate)
+        self.center = torch.as_tensor(scaler.center, dtype=torch.float64)
+        self.scale = torch.as_tensor(scaler.scale, dtype=torch.float64)
+
+    def decode(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Scaled images (N, 18, K) -> physical z (N, 17, K) and t_f (N,), keeping the graph."""
+        img = x * self.scale.to(x) + self.center.to(x)
+        return img[:, :N_ROWS, :], img[:, TF_ROW, :].mean(dim=1)
+
+    def violation(self, x: torch.Tensor) -> torch.Tensor:
+        """g at the decoded x: (N, M), > 0 where violated."""
+        z, t_f = self.decode(x)
+        g = self.g(z, t_f)
+        if g.dim() != 2 or g.shape[0] != x.shape[0]:
+            raise ValueError(f"constraint must return (N, M) = ({x.shape[0]}, M), got {tuple(g.shape)}")
+        return g
+
+    def violated(self, x: torch.Tensor) -> torch.Tensor:
+        """(N, M) bool: which entries violate the constraint."""
+        return self.violation(x) > 0
+
+    def energy(self, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        g = self.violation(x)
+        part = torch.relu(-g) if self.negate else torch.relu(g)
+        return self.lam * part.pow(2).sum(dim=1)
