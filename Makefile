@@ -10,7 +10,7 @@ PIP_FLAGS := --disable-pip-version-check -q
 # The shipped model, reproduced from scratch (hours on this 2-core CPU; both steps resume).
 DATA       := data/paper-seed1
 MODEL_DIR  := data/models/unet1d-seed1
-TRAIN_ARGS := --arch unet1d --batch 100 --steps 16000 --seed 0
+TRAIN_ARGS := --arch unet1d --batch 100 --steps 14000 --seed 0
 
 install: $(STAMP)
 

@@ -34,7 +34,7 @@ def _one_thread():
 def _scaler(seed: int = 0) -> TrajectoryScaler:
     rng = np.random.default_rng(seed)
     return TrajectoryScaler(rng.normal(size=(N_CHANNELS, K)), rng.uniform(0.5, 2.0, size=(N_CHANNELS, K)),
-                            np.zeros(4), np.ones(4))
+                            np.zeros(4), np.ones(4), np.full((N_CHANNELS, K), -50.0), np.full((N_CHANNELS, K), 50.0))
 
 
 def _encode(scaler: TrajectoryScaler, z: np.ndarray, t_f: np.ndarray) -> torch.Tensor:
@@ -70,8 +70,8 @@ def _close(a, b, **kw):
 def test_model_energy_matches_the_network(models):
     m1, _, e1, _, x, t = models
     cond = m1.condition(None, x.shape[0]).double()
-    _close(e1.energy(x, t), m1.net.energy(x, t, cond))
-    _close(e1.eps(x, t), m1.net.eps(x, t, cond))
+    _close(e1.energy(x, t), m1.net.energy(x, t, cond) / m1.net.sigma[t])  # E_theta / sigma_t
+    _close(e1.eps(x, t), m1.net.eps(x, t, cond))  # its gradient is the network's eps
     _close(ModelEnergy(m1, cond[:1]).energy(x, t), e1.energy(x, t))  # (1, 5) broadcasts
 
 

@@ -61,7 +61,8 @@ def test_eps_is_the_gradient_of_the_energy(arch):
         xp[b, i, k] += h
         xm[b, i, k] -= h
         fd = (net.energy(xp, t, c)[b] - net.energy(xm, t, c)[b]) / (2 * h)
-        assert eps[b, i, k].item() == pytest.approx(fd.item(), rel=1e-5, abs=1e-8)
+        sigma = math.sqrt(1 - cosine_schedule(1000).alpha_bar[t[b]].item())  # eps = grad E / sigma_t
+        assert eps[b, i, k].item() == pytest.approx(fd.item() / sigma, rel=1e-4, abs=1e-7)
 
 
 def test_training_loss_falls(trained):
@@ -178,6 +179,11 @@ def test_scaler_round_trip_and_floor(small_store):
     np.testing.assert_allclose(z, rec["z"], atol=1e-5)
     np.testing.assert_allclose(t_f, rec["t_f"], rtol=1e-6)
     assert sc.scale.min() >= 0.02  # omega_1 is ~1e-15 everywhere: no 1e15 scale factors
+    x = sc.encode(rec["z"], rec["t_f"])
+    assert torch.all(x >= torch.as_tensor(sc.lo, dtype=torch.float32))
+    assert torch.all(x <= torch.as_tensor(sc.hi, dtype=torch.float32))
+    clipped = sc.clip_x0()(torch.full_like(x, 1e6))
+    assert torch.equal(clipped, torch.as_tensor(sc.hi, dtype=torch.float32).expand_as(x))
     assert boundary_mask(20).sum() == 14 + 15
 
 

@@ -216,3 +216,23 @@ def _warm_summary(rows: list[dict], key: str) -> dict:
         out["fallbacks"] = sum(r["fallback"] for r in feasible)
         out["sample_median_s"] = float(np.median([r["sample_s"] for r in feasible])) if feasible else None
     return out
+
+
+def bench_sample(model=None, repeats: int = 5, ddpm: bool = True, seed: int = 0) -> dict:
+    """Sampling wall time of conditioned samples: 1 and 100 with DDIM (20 steps), 100 with
+    DDPM (1000 steps); the median of `repeats` runs (DDPM: one run), after one warm-up."""
+    from .diffusion import TrajDiffuser
+
+    model = model or TrajDiffuser.load()
+    problem = _warmup_problem()
+    model.sample(problem, n=4, steps=20)  # warm-up (allocator, oneDNN kernels)
+    out = {"model": {"arch": model.config.arch, "dims": list(model.config.dims),
+                     "parameters": model.net.n_parameters()},
+           "torch_threads": __import__("torch").get_num_threads(), "machine": machine_info(),
+           "date": datetime.now(timezone.utc).isoformat(timespec="seconds"), "version": __version__}
+    for n in (1, 100):
+        times = [model.sample(problem, n=n, steps=20, seed=seed + r).wall_s for r in range(repeats)]
+        out[f"ddim20_n{n}_s"] = float(np.median(times))
+    if ddpm:
+        out["ddpm1000_n100_s"] = model.sample(problem, n=100, sampler="ddpm", seed=seed).wall_s
+    return out

@@ -567,6 +567,13 @@ def _add_bench(sub, fmt) -> None:
     w.add_argument("--model", metavar="MODEL_DIR", help="model directory (default: the shipped model)")
     w.add_argument("--samples", type=_positive_int, default=8, help="warm starts drawn per problem (default 8)")
     w.set_defaults(func=cmd_bench_warmstart)
+    sm = kinds.add_parser("sample", formatter_class=fmt, epilog=EXIT_CODES_EPILOG,
+                          help="TrajDiffuser sampling time: 1 and 100 samples (DDIM 20), 100 (DDPM 1000)",
+                          description="Median wall time of conditioned sampling on the demo problem.")
+    sm.add_argument("--model", metavar="MODEL_DIR", help="model directory (default: the shipped model)")
+    sm.add_argument("--no-ddpm", action="store_true", help="skip the 1000-step DDPM run")
+    sm.add_argument("--json", action="store_true", help="print one JSON object")
+    sm.set_defaults(func=cmd_bench_sample)
 
 
 def _add_sample_args(p: argparse.ArgumentParser, n_default: int, seed_default: int = 0) -> None:
@@ -612,6 +619,15 @@ def cmd_bench_warmstart(args: argparse.Namespace) -> int:
     else:
         report.pop("rows")
         print(_table(list(_flatten(report))))
+    return EXIT_OK
+
+
+def cmd_bench_sample(args: argparse.Namespace) -> int:
+    from .bench import bench_sample
+    from .diffusion import TrajDiffuser
+
+    report = bench_sample(TrajDiffuser.load(args.model), ddpm=not args.no_ddpm)
+    print(_dumps(report) if args.json else _table(list(_flatten(report))))
     return EXIT_OK
 
 

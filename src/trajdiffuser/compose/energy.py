@@ -86,7 +86,9 @@ class Energy:
 
 
 class ModelEnergy(Energy):
-    """A trained TrajDiffuser's energy E_theta(x, t, cond) for a fixed condition.
+    """A trained TrajDiffuser's energy for a fixed condition, in this module's convention:
+    E_theta(x, t, cond) / sigma_t, whose gradient is the network's eps (EnergyModel follows the
+    paper, eps = grad E_theta / sigma_t).
 
     `cond` is (N, 5) or (1, 5) (broadcast over the batch), from model.condition(problem_or_None, n).
     `model` is a TrajDiffuser (its .net is used) or a bare EnergyModel.
@@ -104,7 +106,7 @@ class ModelEnergy(Energy):
         cond = self.cond.to(dtype=x.dtype, device=x.device)
         if cond.shape[0] == 1 and x.shape[0] != 1:
             cond = cond.expand(x.shape[0], -1)
-        return self.net.energy(x, t, cond)
+        return self.net.energy(x, t, cond) / self.net.sigma.to(x)[t]
 
 
 def _weights(weights: Sequence[float] | None, n: int, what: str) -> torch.Tensor:

@@ -8,8 +8,6 @@ loses at most one batch of work and never the store's consistency (see store.py)
 from __future__ import annotations
 
 import dataclasses
-import signal
-import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -18,6 +16,7 @@ from typing import Any, Callable
 from .. import __version__
 from ..optimizer import Settings
 from ..problem import PAPER_DISTRIBUTION, Problem, StcAoa
+from ..signals import sigterm_as_interrupt
 from .executors import make_executor
 from .records import PROBLEM_VECTOR_FIELDS, STATUS_CODES, Task
 from .store import StoreError, TrajectoryStore
@@ -123,38 +122,24 @@ def generate(config: GenerateConfig, progress: ProgressFn | None = None, task_fn
     writer = _BatchWriter(store, config)
     if progress:
         progress(0, len(tasks), summary.counts)
-    previous_term = _stop_on_sigterm()
     try:
-        for record in (executor.run(tasks) if tasks else ()):
-            writer.add(record)
-            summary.n_solved += 1
-            name = _status_name(int(record["status"]))
-            summary.counts[name] = summary.counts.get(name, 0) + 1
-            if progress:
-                progress(summary.n_solved, len(tasks), summary.counts)
+        with sigterm_as_interrupt():
+            for record in (executor.run(tasks) if tasks else ()):
+                writer.add(record)
+                summary.n_solved += 1
+                name = _status_name(int(record["status"]))
+                summary.counts[name] = summary.counts.get(name, 0) + 1
+                if progress:
+                    progress(summary.n_solved, len(tasks), summary.counts)
     except KeyboardInterrupt:
         summary.interrupted = True
     finally:
-        if previous_term is not None:
-            signal.signal(signal.SIGTERM, previous_term)
         writer.flush()
         summary.wall_s = time.perf_counter() - t0
         store.update_meta(generation=_generation_meta(config, executor.name, summary))
     if summary.interrupted:
         raise Interrupted(summary)
     return summary
-
-
-def _stop_on_sigterm():
-    """Treat SIGTERM (what schedulers and `kill` send) like Ctrl-C: commit, then stop. Returns
-    the previous handler, or None when not in the main thread (signals can't be set there)."""
-    if threading.current_thread() is not threading.main_thread():
-        return None
-
-    def handler(signum, frame):
-        raise KeyboardInterrupt
-
-    return signal.signal(signal.SIGTERM, handler)
 
 
 class _BatchWriter:

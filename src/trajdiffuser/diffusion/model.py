@@ -92,7 +92,8 @@ class TrajDiffuser:
         generator = torch.Generator().manual_seed(int(seed))
         x = torch.randn((n, N_CHANNELS, self.K), generator=generator)
         x = SAMPLERS[sampler](self.eps_fn(self.condition(problem, n)), x, self.schedule, steps=steps,
-                              generator=generator, inpaint=self.inpainter(problem, n))
+                              generator=generator, inpaint=self.inpainter(problem, n),
+                              clip_x0=self.scaler.clip_x0())
         z, t_f = self.scaler.decode(x)
         if problem is not None:
             impose_boundary(z, problem)

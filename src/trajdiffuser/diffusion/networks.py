@@ -1,11 +1,17 @@
 """Networks: the energy wrapper and its two U-Net backbones.
 
-Energy parameterization (Du et al. 2023, "Reduce, Reuse, Recycle"): a backbone f_theta maps
-the noisy image to an image of the same shape, and the energy is the scalar
+Energy parameterization (Du et al. 2023, "Reduce, Reuse, Recycle"; the paper's Section
+"Diffusion Models as Energy-Based Models"): a backbone f_theta maps the noisy image to an
+image of the same shape, and the energy is the scalar
 
-    E_theta(x, t, c) = 1/2 |x - f_theta(x, t, c)|^2,       eps_theta = grad_x E_theta.
+    E_theta(x, t, c) = 1/2 |x - f_theta(x, t, c)|^2,    eps_theta = grad_x E_theta / sqrt(1 - alpha_bar_t),
 
-At initialization (f ~ 0) the gradient is ~x, which is already the right answer at high noise.
+with f_theta = x - h_theta written as a residual, i.e. E = 1/2 |h_theta(x, t, c)|^2: at
+initialization (h ~ 0) eps ~ 0, so the loss starts at 1 at every noise level.
+The 1/sqrt(1 - alpha_bar_t) is the paper's: the ideal grad E is then x_t - sqrt(alpha_bar_t) x_0,
+of order one at every noise level. (Without it, grad E would need curvature ~1/sigma_t^2 at
+low noise; measured: such a model's noise error at t < 100 stayed above that of predicting
+zero, and its samples did not denoise.)
 Training supervises grad_x E with the denoising loss and so differentiates through a
 gradient (double backprop); sampling needs one backward pass per step. Because eps is a
 gradient of a scalar, energies can be added, mixed and negated (compose/).
@@ -29,6 +35,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from .representation import N_CHANNELS, N_COND
+from .schedule import cosine_schedule
 
 
 @dataclass(frozen=True)
@@ -192,26 +199,28 @@ BACKBONES = {"unet1d": UNet1d, "unet2d": UNet2d}
 
 
 class EnergyModel(nn.Module):
-    """E_theta(x, t, c) = 1/2 |x - f_theta(x, t, c)|^2 and its gradient eps_theta."""
+    """E_theta(x, t, c) = 1/2 |h_theta(x, t, c)|^2 and eps_theta = grad E / sigma_t."""
 
-    def __init__(self, cfg: NetConfig) -> None:
+    def __init__(self, cfg: NetConfig, T: int = 1000) -> None:
         super().__init__()
         if cfg.arch not in BACKBONES:
             raise ValueError(f"arch '{cfg.arch}' is not known (allowed: {', '.join(BACKBONES)})")
         self.cfg = cfg
         self.backbone = BACKBONES[cfg.arch](cfg)
+        # sigma_t = sqrt(1 - alpha_bar_t) of the cosine schedule (a constant: not in the state dict)
+        self.register_buffer("sigma", (1 - cosine_schedule(T).alpha_bar).sqrt(), persistent=False)
 
     def energy(self, x: torch.Tensor, t: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
-        """(N,) energies."""
-        return 0.5 * (x - self.backbone(x, t, c)).pow(2).flatten(1).sum(1)
+        """(N,) energies, 1/2 |x - f|^2 with f = x - h: 1/2 |h(x, t, c)|^2."""
+        return 0.5 * self.backbone(x, t, c).pow(2).flatten(1).sum(1)
 
     def eps(self, x: torch.Tensor, t: torch.Tensor, c: torch.Tensor, create_graph: bool = False) -> torch.Tensor:
-        """grad_x E: the predicted noise. create_graph=True for training (double backprop)."""
+        """grad_x E / sigma_t: the predicted noise. create_graph=True for training (double backprop)."""
         with torch.enable_grad():
             x = x if x.requires_grad else x.detach().requires_grad_(True)
             energy = self.energy(x, t, c).sum()
             (grad,) = torch.autograd.grad(energy, x, create_graph=create_graph)
-        return grad
+        return grad / self.sigma.to(grad)[t].view(-1, *([1] * (grad.dim() - 1)))
 
     def n_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters())

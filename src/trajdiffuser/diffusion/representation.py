@@ -33,6 +33,10 @@ N_COND = len(LIMIT_FIELDS) + 1  # the scaled limits and a "condition present" fl
 # the data (the roll rate omega_1 ~ 1e-15, say) would otherwise be scaled by ~1e15 and turn
 # round-off into huge network inputs.
 MIN_SCALE = 0.02
+# x0 predictions are clipped to the training data's range widened by this fraction of it: the
+# cosine schedule ends at alpha_bar_T ~ 2e-9, where an unclipped x0 = (x - sqrt(1-ab) eps) /
+# sqrt(ab) amplifies any noise-prediction error ~2e4-fold (improved-diffusion's clip_denoised).
+BOUNDS_MARGIN = 0.1
 
 
 @dataclass(frozen=True)
@@ -43,6 +47,8 @@ class TrajectoryScaler:
     scale: np.ndarray  # (18, K)
     limit_center: np.ndarray  # (4,)
     limit_scale: np.ndarray  # (4,)
+    lo: np.ndarray  # (18, K) scaled-space bounds of the training data (widened): samplers clip
+    hi: np.ndarray  # (18, K) their x0 predictions to [lo, hi]
 
     @property
     def K(self) -> int:
@@ -58,16 +64,27 @@ class TrajectoryScaler:
         center = np.vstack([rs.center_[:-1].reshape(rows, K), np.full((1, K), rs.center_[-1])])
         scale = np.vstack([rs.scale_[:-1].reshape(rows, K), np.full((1, K), rs.scale_[-1])])
         lim = RobustScaler().fit(limits)
-        return cls(center, np.maximum(scale, MIN_SCALE), lim.center_.copy(), np.maximum(lim.scale_, MIN_SCALE))
+        scale = np.maximum(scale, MIN_SCALE)
+        img = (np.concatenate([z, np.repeat(t_f.reshape(-1, 1, 1), K, axis=2)], axis=1) - center) / scale
+        lo, hi = img.min(axis=0), img.max(axis=0)
+        margin = BOUNDS_MARGIN * (hi - lo) + 1e-3
+        return cls(center, scale, lim.center_.copy(), np.maximum(lim.scale_, MIN_SCALE), lo - margin, hi + margin)
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         return {"scaler.center": self.center, "scaler.scale": self.scale,
-                "scaler.limit_center": self.limit_center, "scaler.limit_scale": self.limit_scale}
+                "scaler.limit_center": self.limit_center, "scaler.limit_scale": self.limit_scale,
+                "scaler.lo": self.lo, "scaler.hi": self.hi}
 
     @classmethod
     def from_arrays(cls, arrays: dict[str, np.ndarray]) -> "TrajectoryScaler":
         return cls(*(np.asarray(arrays[f"scaler.{k}"], dtype=np.float64)
-                     for k in ("center", "scale", "limit_center", "limit_scale")))
+                     for k in ("center", "scale", "limit_center", "limit_scale", "lo", "hi")))
+
+    def clip_x0(self):
+        """The clamp samplers apply to their x0 predictions (scaled space)."""
+        lo = torch.as_tensor(self.lo, dtype=torch.float32)
+        hi = torch.as_tensor(self.hi, dtype=torch.float32)
+        return lambda x0: torch.maximum(torch.minimum(x0, hi.to(x0)), lo.to(x0))
 
     # --- trajectories ------------------------------------------------------------------
     def encode(self, z: np.ndarray, t_f: np.ndarray) -> torch.Tensor:

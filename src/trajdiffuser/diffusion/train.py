@@ -28,6 +28,7 @@ import torch
 from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
 from .. import __version__
+from ..signals import sigterm_as_interrupt
 from ..errors import UserError
 from .checkpoint import ModelError, save_model, write_json_atomic
 from .networks import ARCH_DEFAULTS, EnergyModel, NetConfig
@@ -199,24 +200,30 @@ class Trainer:
         t0, step0 = time.perf_counter(), self.step
         stop = cfg.steps if stop_after is None else min(cfg.steps, self.step + stop_after)
         try:
-            while self.step < stop:
-                window.append(self.train_step())
-                if self.step % cfg.eval_every == 0 or self.step == cfg.steps:
-                    val = self.validation_loss()
-                    self.history.append({"step": self.step, "train_loss": float(np.mean(window)), "val_loss": val,
-                                         "wall_s": time.perf_counter() - t0})
-                    window = []
-                if self.step % cfg.checkpoint_every == 0 or self.step == stop:
-                    self.save()
-                if progress:
-                    progress(self.step, cfg.steps, window[-1] if window else self.history[-1]["train_loss"],
-                             self.history[-1]["val_loss"] if self.history else None)
+            with sigterm_as_interrupt():
+                self._loop(stop, window, progress)
         except KeyboardInterrupt:
             self.save()
             raise TrainInterrupted(self.step) from None
         rate = (self.step - step0) / max(time.perf_counter() - t0, 1e-9)
         return {"step": self.step, "steps_per_s": rate, "val_loss": self.history[-1]["val_loss"] if self.history else None,
                 "out": str(self.out)}
+
+    def _loop(self, stop: int, window: list[float], progress) -> None:
+        cfg = self.config
+        t0 = time.perf_counter()
+        while self.step < stop:
+            window.append(self.train_step())
+            if self.step % cfg.eval_every == 0 or self.step == cfg.steps:
+                val = self.validation_loss()
+                self.history.append({"step": self.step, "train_loss": float(np.mean(window)), "val_loss": val,
+                                     "wall_s": time.perf_counter() - t0})
+                window.clear()
+            if self.step % cfg.checkpoint_every == 0 or self.step == stop:
+                self.save()
+            if progress:
+                progress(self.step, cfg.steps, window[-1] if window else self.history[-1]["train_loss"],
+                         self.history[-1]["val_loss"] if self.history else None)
 
     # --- checkpoints --------------------------------------------------------------------
     def save(self) -> None:
