@@ -154,8 +154,8 @@ def test_inpainting_is_exact(trained):
 
 
 def test_ddim_timesteps():
-    assert ddim_timesteps(1000, 20)[0] == 999 and ddim_timesteps(1000, 20)[-1] == 0
-    assert len(ddim_timesteps(1000, 20)) == 20 and ddim_timesteps(1000, 1) == [999]
+    assert ddim_timesteps(1000, 20)[0] == 950 and ddim_timesteps(1000, 20)[-1] == 0
+    assert len(ddim_timesteps(1000, 20)) == 20 and ddim_timesteps(1000, 1000) == list(range(999, -1, -1))
     with pytest.raises(ValueError):
         ddim_timesteps(1000, 0)
 
@@ -180,8 +180,8 @@ def test_scaler_round_trip_and_floor(small_store):
     np.testing.assert_allclose(t_f, rec["t_f"], rtol=1e-6)
     assert sc.scale.min() >= 0.02  # omega_1 is ~1e-15 everywhere: no 1e15 scale factors
     x = sc.encode(rec["z"], rec["t_f"])
-    assert torch.all(x >= torch.as_tensor(sc.lo, dtype=torch.float32))
-    assert torch.all(x <= torch.as_tensor(sc.hi, dtype=torch.float32))
+    inside = (x >= torch.as_tensor(sc.lo, dtype=torch.float32)) & (x <= torch.as_tensor(sc.hi, dtype=torch.float32))
+    assert inside.float().mean() > 0.99  # the box holds the central 99 % (widened), not the outliers
     clipped = sc.clip_x0()(torch.full_like(x, 1e6))
     assert torch.equal(clipped, torch.as_tensor(sc.hi, dtype=torch.float32).expand_as(x))
     assert boundary_mask(20).sum() == 14 + 15

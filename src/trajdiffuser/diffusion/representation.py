@@ -33,9 +33,11 @@ N_COND = len(LIMIT_FIELDS) + 1  # the scaled limits and a "condition present" fl
 # the data (the roll rate omega_1 ~ 1e-15, say) would otherwise be scaled by ~1e15 and turn
 # round-off into huge network inputs.
 MIN_SCALE = 0.02
-# x0 predictions are clipped to the training data's range widened by this fraction of it: the
-# cosine schedule ends at alpha_bar_T ~ 2e-9, where an unclipped x0 = (x - sqrt(1-ab) eps) /
-# sqrt(ab) amplifies any noise-prediction error ~2e4-fold (improved-diffusion's clip_denoised).
+# x0 predictions are clipped to the central BOUNDS_QUANTILE range of the training data, widened
+# by BOUNDS_MARGIN of it (improved-diffusion's clip_denoised): at high noise x0 = (x - sqrt(1-ab)
+# eps) / sqrt(ab) amplifies noise-prediction errors, and a rare outlier (a quaternion sign flip
+# is ~100 in scaled units) must not set the box.
+BOUNDS_QUANTILE = (0.5, 99.5)  # percent
 BOUNDS_MARGIN = 0.1
 
 
@@ -47,8 +49,8 @@ class TrajectoryScaler:
     scale: np.ndarray  # (18, K)
     limit_center: np.ndarray  # (4,)
     limit_scale: np.ndarray  # (4,)
-    lo: np.ndarray  # (18, K) scaled-space bounds of the training data (widened): samplers clip
-    hi: np.ndarray  # (18, K) their x0 predictions to [lo, hi]
+    lo: np.ndarray  # (18, K) scaled-space bounds of the training data (central 99 %, widened):
+    hi: np.ndarray  # (18, K) samplers clip their x0 predictions to [lo, hi]
 
     @property
     def K(self) -> int:
@@ -66,7 +68,7 @@ class TrajectoryScaler:
         lim = RobustScaler().fit(limits)
         scale = np.maximum(scale, MIN_SCALE)
         img = (np.concatenate([z, np.repeat(t_f.reshape(-1, 1, 1), K, axis=2)], axis=1) - center) / scale
-        lo, hi = img.min(axis=0), img.max(axis=0)
+        lo, hi = np.percentile(img, BOUNDS_QUANTILE, axis=0)
         margin = BOUNDS_MARGIN * (hi - lo) + 1e-3
         return cls(center, scale, lim.center_.copy(), np.maximum(lim.scale_, MIN_SCALE), lo - margin, hi + margin)
 

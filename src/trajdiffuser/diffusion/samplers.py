@@ -57,12 +57,13 @@ def sample_ddpm(eps_fn: EpsFn, x: torch.Tensor, schedule: NoiseSchedule, steps: 
 
 
 def ddim_timesteps(T: int, steps: int) -> list[int]:
-    """`steps` 0-based step indices from T-1 down to 0, evenly spaced (DDIM's uniform skip)."""
+    """`steps` 0-based step indices, evenly spaced and leading (0, T/steps, ..., T - T/steps;
+    Song et al.'s DDIM): the first step is at 950 of 1000, not 999, because the cosine
+    schedule's last level (alpha_bar ~ 2e-9) would amplify the noise-prediction error of the
+    first x_0 estimate ~2e4-fold. Returned from high to low."""
     if not 1 <= steps <= T:
         raise ValueError(f"steps must be in [1, {T}], got {steps}")
-    if steps == 1:
-        return [T - 1]
-    return sorted({round(i * (T - 1) / max(steps - 1, 1)) for i in range(steps)}, reverse=True)
+    return sorted({round(i * T / steps) for i in range(steps)}, reverse=True)
 
 
 def sample_ddim(eps_fn: EpsFn, x: torch.Tensor, schedule: NoiseSchedule, steps: int | None = 20,

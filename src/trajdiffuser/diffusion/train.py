@@ -202,6 +202,8 @@ class Trainer:
         try:
             with sigterm_as_interrupt():
                 self._loop(stop, window, progress)
+                if self.step == step0:  # nothing to train: still write the checkpoint with this code
+                    self.save()
         except KeyboardInterrupt:
             self.save()
             raise TrainInterrupted(self.step) from None
