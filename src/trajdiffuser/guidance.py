@@ -26,16 +26,17 @@ from .optimizer.check import node_violations
 from .optimizer.discretize import propagate_intervals
 from .problem import PAPER_DISTRIBUTION, Distribution, Problem
 
-# Defaults: 8 samples cost ~0.05 s and give the ranking enough choice; trying a second
-# candidate before the cold fallback rescues most bad first picks.
-DEFAULT_SAMPLES, DEFAULT_TRIES = 8, 2
+# Defaults, measured on 24 held-out problems (docs/benchmarks.md): 8 samples with 10 DDIM steps
+# cost ~0.08 s; more samples or steps cost more time than they save in SCvx iterations; trying
+# a second candidate before the cold fallback rescues most bad first picks.
+DEFAULT_SAMPLES, DEFAULT_TRIES, DEFAULT_STEPS = 8, 2, 10
 
 
 @dataclass(frozen=True)
 class LandSettings:
     samples: int = DEFAULT_SAMPLES  # warm starts drawn from the model
     tries: int = DEFAULT_TRIES  # best-ranked samples tried before the cold fallback
-    steps: int | None = None  # reverse steps (None: the sampler's default, DDIM 20)
+    steps: int | None = DEFAULT_STEPS  # reverse (DDIM) steps
     sampler: str = "ddim"
     seed: int = 0
     solver: Settings = field(default_factory=Settings)
