@@ -332,7 +332,7 @@ def test_samplers_on_a_composed_model_respect_inpaint_and_are_deterministic(mode
                           mcmc_steps=2, stats=stats)
             runs.append(out)
             assert torch.all(out[:, mask] == 0.25) and torch.isfinite(out).all()
-            assert all(0.0 <= r <= 1.0 for r in stats["accept_rate"]) and stats["levels"] == [66, 33, 0]
+            assert all(0.0 <= r <= 1.0 for r in stats["accept_rate"]) and stats["levels"] == [50, 25, 0]  # after the reverse steps 75 -> 50 -> 25 -> 0
         assert torch.equal(runs[0], runs[1])
     assert all(seen) and len(seen) == 3 * 2 * 4
     # reverse diffusion of the bare model energy is the model's own DDIM sampler

@@ -130,6 +130,7 @@ class Subproblem:
 
     # --- parameters -------------------------------------------------------------------
     def set_problem(self, problem: Problem) -> None:
+        self._fresh_solver_next = True
         p = self.params
         p["x_init"].value = problem.x0
         p["v_f"].value = np.array(problem.v_f)
@@ -163,8 +164,10 @@ class Subproblem:
     # CVXPY keeps the conic solver object between solves and only updates its data (for
     # Clarabel: ~12 % faster). After a failed solve that object can be left unusable (seen:
     # a wild warm start made every later subproblem stop at Clarabel's iteration limit), so
-    # the solve after a failure builds a fresh one (warm_start=False).
-    _fresh_solver_next = False
+    # the solve after a failure builds a fresh one (warm_start=False), and so does the first
+    # subproblem of every SCvx solve (`set_problem`): a result then never depends on what the
+    # process solved before (the dataset's fingerprints rely on that).
+    _fresh_solver_next = True
 
     def _solve_once(self, solver: str, options: dict) -> str:
         try:
