@@ -18,7 +18,7 @@ from ..optimizer import Settings
 from ..problem import PAPER_DISTRIBUTION, Problem, StcAoa
 from ..signals import sigterm_as_interrupt
 from .executors import make_executor
-from .records import PROBLEM_VECTOR_FIELDS, STATUS_CODES, Task
+from .records import PROBLEM_VECTOR_FIELDS, STATUS_CODES, STATUS_NAMES, Task
 from .store import StoreError, TrajectoryStore
 
 ProgressFn = Callable[[int, int, dict[str, int]], None]
@@ -127,7 +127,7 @@ def generate(config: GenerateConfig, progress: ProgressFn | None = None, task_fn
             for record in (executor.run(tasks) if tasks else ()):
                 writer.add(record)
                 summary.n_solved += 1
-                name = _status_name(int(record["status"]))
+                name = STATUS_NAMES[int(record["status"])]
                 summary.counts[name] = summary.counts.get(name, 0) + 1
                 if progress:
                     progress(summary.n_solved, len(tasks), summary.counts)
@@ -166,8 +166,4 @@ def _generation_meta(config: GenerateConfig, executor: str, summary: GenerateSum
             "workers": config.workers, "solved": summary.n_solved, "wall_s": round(summary.wall_s, 3),
             "interrupted": summary.interrupted, "code_version": __version__,
             "time_limit_s": config.time_limit_s}
-
-
-def _status_name(code: int) -> str:
-    return {v: k for k, v in STATUS_CODES.items()}[code]
 

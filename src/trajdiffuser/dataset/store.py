@@ -32,7 +32,7 @@ import numpy as np
 
 from ..errors import UserError
 from ..layout import N_ROWS
-from .records import N_PROBLEM, PROBLEM_COLUMNS, STATUS_CODES, STATUS_NAMES, problem_from_vector
+from .records import N_PROBLEM, PROBLEM_COLUMNS, STATUS_CODES, problem_from_vector
 
 FORMAT = "trajdiffuser.dataset"
 FORMAT_VERSION = 1
@@ -264,6 +264,3 @@ def _short(value: Any, limit: int = 80) -> str:
     text = _canonical(value)
     return text if len(text) <= limit else text[: limit - 3] + "..."
 
-
-def status_name(code: int) -> str:
-    return STATUS_NAMES.get(int(code), f"unknown({code})")
