@@ -220,8 +220,40 @@ def _add_land(sub, fmt) -> None:
     p.add_argument("--seed", type=int, default=0, help="sampling seed (default 0)")
     p.add_argument("--out", metavar="DIR", default="out/land", help="output folder (default out/land)")
     p.add_argument("--compare", action="store_true", help="also solve from a cold start and report both")
+    _add_compose_args(p, steps_default="10 DDIM steps")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_land)
+
+
+SAMPLER_CHOICES = ("ddim", "ddpm", "reverse", "ula", "mala", "hmc")
+
+
+def _add_compose_args(p: argparse.ArgumentParser, steps_default: str = "ddim 20, ddpm 1000, MCMC 50 levels") -> None:
+    p.add_argument("--compose", metavar="SPEC",
+                   help="sample a composed energy (C-TrajDiffuser): product:stc_aoa, negation:stc_aoa, product:drag, "
+                        "op:term[,term] or a .json/.toml spec file (README: composition)")
+    p.add_argument("--sampler", choices=SAMPLER_CHOICES, default="ddim",
+                   help="ddim (default) / ddpm reverse diffusion; reverse = ddim on the composed energy; "
+                        "ula / mala / hmc = annealed MCMC (Du et al. 2023)")
+    p.add_argument("--steps", type=_positive_int, help=f"reverse steps or MCMC levels (default: {steps_default})")
+    p.add_argument("--mcmc-steps", type=_nonneg_int, default=4, help="MCMC steps per level (default 4)")
+    p.add_argument("--step-size", type=float, default=0.05, help="MCMC step size factor (default 0.05)")
+    p.add_argument("--step-scale", choices=("sigma2", "beta", "constant"), default="sigma2",
+                   help="MCMC step h_t = step-size x (1 - alpha_bar_t) | beta_t | 1 (default sigma2)")
+    p.add_argument("--leapfrog", type=_positive_int, default=3, help="HMC leapfrog steps (default 3)")
+
+
+def _compose_from_args(args: argparse.Namespace):
+    """(spec or None, SamplerSettings or None): None, None means the model's own sampler."""
+    from .compose import SamplerSettings, parse_spec
+
+    compose = parse_spec(args.compose) if args.compose else None
+    if compose is None and args.sampler in ("ddim", "ddpm"):
+        return None, None
+    method = "ddpm" if args.sampler == "ddpm" else "ddim"
+    sampler = "reverse" if args.sampler in ("ddim", "ddpm", "reverse") else args.sampler
+    return compose, SamplerSettings(sampler=sampler, steps=args.steps, method=method, mcmc_steps=args.mcmc_steps,
+                                    step_size=args.step_size, step_scale=args.step_scale, leapfrog=args.leapfrog)
 
 
 def cmd_land(args: argparse.Namespace) -> int:
@@ -232,7 +264,12 @@ def cmd_land(args: argparse.Namespace) -> int:
     problem = _load_problem(args.problem)
     model = TrajDiffuser.load(args.model)
     Path(args.out).mkdir(parents=True, exist_ok=True)
-    settings = LandSettings(samples=args.samples, tries=args.tries, seed=args.seed, solver=Settings(solver=args.solver))
+    compose, sampling = _compose_from_args(args)
+    if problem.K != model.K and (compose is not None or sampling is not None):
+        raise UserError(f"--compose / --sampler: the model was trained with K = {model.K} nodes; the problem has K = {problem.K}")
+    settings = LandSettings(samples=args.samples, tries=args.tries, seed=args.seed, solver=Settings(solver=args.solver),
+                            steps=args.steps or LandSettings.steps, sampler=args.sampler if sampling is None else "ddim",
+                            compose=compose, sampling=sampling)
     outcome = land(problem, model, settings, compare=args.compare)
     from .artifacts import write_land_outputs
 
@@ -309,6 +346,9 @@ def _add_generate(sub, fmt) -> None:
     p.add_argument("--ray-address", metavar="ADDR", help="Ray cluster address (default: a local Ray instance)")
     p.add_argument("--solver", choices=SOLVER_CHOICES, default="clarabel", help="conic solver (default clarabel)")
     p.add_argument("--stc-aoa", action="store_true", help="add the angle-of-attack cSTC (V_alpha 2, 10 deg)")
+    p.add_argument("--dynamics", choices=("6dof", "drag3dof"), default="6dof",
+                   help="6dof: solve by SCvx (default); drag3dof: simulate the paper's 3-DoF drag model under "
+                        "PD control from each problem's r0, v0 (rows r, v, T; for `--compose product:drag`)")
     p.add_argument("--time-limit", type=float, default=20.0, metavar="S",
                    help="per-problem time limit in seconds (default 20); a worker hung past 2x+10 s is replaced")
     p.add_argument("--json", action="store_true", help="print the run summary as one JSON object")
@@ -323,7 +363,7 @@ def cmd_generate(args: argparse.Namespace) -> int:
         raise UserError(f"--time-limit must be > 0 seconds, got {args.time_limit}")
     config = GenerateConfig(n=args.n, seed=args.seed, out=args.out, workers=args.workers, executor=args.executor,
                             ray_address=args.ray_address, solver=args.solver, stc_aoa=args.stc_aoa,
-                            time_limit_s=args.time_limit)
+                            time_limit_s=args.time_limit, dynamics=args.dynamics)
     try:
         with CountsProgress("generate") as progress:
             summary = generate(config, progress)
@@ -403,8 +443,23 @@ def _add_train(sub, fmt) -> None:
     p.add_argument("--seed", type=int, default=0, help="training seed (default 0)")
     p.add_argument("--resume", action="store_true", help="continue the run in MODEL_DIR exactly where it stopped")
     p.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="device (default cpu)")
+    p.add_argument("--dims", type=_dims, metavar="C1,C2,...",
+                   help="channels per U-Net level (default: the architecture's, 32,64,128 for unet1d)")
+    p.add_argument("--scaler-from", metavar="MODEL_DIR",
+                   help="for a drag3dof store: the model it will be composed with, whose scaler it shares "
+                        "(default: the shipped TrajDiffuser)")
     p.add_argument("--json", action="store_true", help="print the final summary as one JSON object")
     p.set_defaults(func=cmd_train)
+
+
+def _dims(text: str) -> tuple[int, ...]:
+    try:
+        dims = tuple(int(part) for part in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated channel counts such as 32,64,128, got {text!r}")
+    if not dims or min(dims) < 1:
+        raise argparse.ArgumentTypeError(f"channel counts must be >= 1, got {text!r}")
+    return dims
 
 
 def cmd_train(args: argparse.Namespace) -> int:
@@ -414,7 +469,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     if not args.lr > 0:
         raise UserError(f"--lr must be > 0, got {args.lr}")
     config = TrainConfig(data=args.data, out=args.out, arch=args.arch, steps=args.steps, batch=args.batch,
-                         lr=args.lr, seed=args.seed, device=args.device)
+                         lr=args.lr, seed=args.seed, device=args.device, scaler_from=args.scaler_from,
+                         net={"dims": list(args.dims)} if args.dims else {})
     trainer = Trainer(config, resume=args.resume)
     try:
         with LossProgress("train", start=trainer.step, total=config.steps) as progress:
@@ -437,8 +493,7 @@ def _add_sample(sub, fmt) -> None:
     p.add_argument("--model", metavar="MODEL_DIR", help="model directory (default: the shipped model)")
     p.add_argument("--problem", metavar="P.json", help="problem to condition on")
     p.add_argument("--n", type=_positive_int, default=16, help="number of samples (default 16)")
-    p.add_argument("--steps", type=_positive_int, help="reverse steps (default: ddim 20, ddpm 1000)")
-    p.add_argument("--sampler", choices=("ddim", "ddpm"), default="ddim", help="sampler (default ddim)")
+    _add_compose_args(p)
     p.add_argument("--seed", type=int, default=0, help="sampling seed (default 0)")
     p.add_argument("--out", metavar="SAMPLES.npz", required=True, help="where to write the samples")
     p.add_argument("--json", action="store_true", help="print one JSON object (n, wall_s, ...)")
@@ -453,14 +508,25 @@ def cmd_sample(args: argparse.Namespace) -> int:
     model = TrajDiffuser.load(args.model)
     if args.sampler == "ddpm" and args.steps not in (None, model.schedule.T):
         raise UserError(f"--sampler ddpm runs all {model.schedule.T} steps; use --sampler ddim for --steps {args.steps}")
-    try:
+    if problem is not None and problem.K != model.K:
+        raise UserError(f"the model was trained with K = {model.K} nodes; the problem has K = {problem.K}")
+    compose, sampling = _compose_from_args(args)
+    if compose is None and sampling is None:
         result = model.sample(problem, n=args.n, steps=args.steps, sampler=args.sampler, seed=args.seed)
-    except ValueError as exc:
-        raise UserError(str(exc)) from None
+        extra = {}
+    else:
+        from .compose import build, describe, sample_composed
+
+        energy = build(compose or {"energy": "model"}, model, problem, args.n).energy
+        result = sample_composed(model, energy, problem, args.n, sampling, seed=args.seed)
+        extra = {"compose": describe(compose) if compose else None, "sampling": sampling.to_dict(),
+                 "mcmc": result.stats or None}
     np.savez(args.out, z=result.z, t_f=result.t_f)
     report = {"n": args.n, "wall_s": result.wall_s, "sampler": result.sampler, "steps": result.steps,
               "conditional": result.conditional, "out": args.out,
-              "t_f_median": float(np.median(result.t_f))}
+              "t_f_median": float(np.median(result.t_f)), **extra}
+    if report.get("mcmc"):
+        report["mcmc"] = {"mean_accept": report["mcmc"].get("mean_accept"), "levels": len(report["mcmc"]["levels"])}
     print(_dumps(report) if args.json else _table(list(_flatten(report))))
     return EXIT_OK
 
@@ -485,6 +551,58 @@ def _add_evaluate(sub, fmt) -> None:
     s.add_argument("--out", metavar="DIR", required=True, help="output folder")
     s.add_argument("--json", action="store_true", help="print the report as one JSON object")
     s.set_defaults(func=cmd_evaluate_samples)
+    c = kinds.add_parser("compose", formatter_class=fmt, epilog=EXIT_CODES_EPILOG,
+                         help="C-TrajDiffuser: STC violation, warm starts with the STC, error bound, drag",
+                         description="The paper's composition experiments: STC violation % of 50 unconditional "
+                                     "samples (alone, product, negation, with annealed MALA), their dynamics "
+                                     "violation, STC-enabled SCvx warm-started from composed vs uncomposed samples "
+                                     "vs cold, the error bound of Eq. bound for T = 200..800, and the product with "
+                                     "the 3-DoF drag model. Writes DIR/compose.json and figures.")
+    c.add_argument("--model", metavar="MODEL_DIR", help="model directory (default: the shipped model)")
+    c.add_argument("--drag-model", metavar="MODEL_DIR", help="drag model (default: the shipped one)")
+    c.add_argument("--data", metavar="DATA", help="store of optimizer trajectories for the bound (default: solve 50)")
+    c.add_argument("--budget", choices=("small", "full"), default="full",
+                   help="full: the paper's 50 samples, DDPM 1000 (default); small: a quick check")
+    c.add_argument("--seed", type=int, default=0, help="sampling seed (default 0)")
+    c.add_argument("--out", metavar="DIR", default="out/compose", help="output folder (default out/compose)")
+    c.add_argument("--json", action="store_true", help="print the report as one JSON object")
+    c.set_defaults(func=cmd_evaluate_compose)
+
+
+def cmd_evaluate_compose(args: argparse.Namespace) -> int:
+    from .compose import load_drag_model
+    from .diffusion import TrajDiffuser
+    from .evaluate.compose import evaluate_compose
+
+    model = TrajDiffuser.load(args.model)
+    drag = load_drag_model(args.drag_model, model)
+    report = evaluate_compose(model, args.out, budget=args.budget, data=args.data, seed=args.seed, drag_model=drag,
+                              progress=lambda label: print(f"evaluate compose: {label} done", file=sys.stderr))
+    if args.json:
+        print(_dumps(report))
+    else:
+        print(format_compose_summary(report))
+    return EXIT_OK
+
+
+def format_compose_summary(r: dict) -> str:
+    rows = []
+    for key in ("stc", "stc_stress"):
+        s = r[key]
+        for name, row in s["rows"].items():
+            paper = f" (paper {row['paper_percent']} %)" if row.get("paper_percent") is not None and key == "stc" else ""
+            rows.append((f"STC V_alpha={s['V_alpha']:g} {name}",
+                         f"{row['violation_percent']:.1f} % violated{paper}, dynamics x{_fmt(row['dynamics_ratio_to_alone'])}"))
+    for kind, row in r["stc_warm_start"]["summary"].items():
+        rows.append((f"STC SCvx from {kind}", f"{row['converged']}/{row['n']} converged, median iterations "
+                                             f"{_fmt(row['iterations_median'])}"))
+    for row in r["bound"]["rows"]:
+        rows.append((f"bound T={row['T']}", _fmt(row["bound"])))
+    for k, v in r["drag"]["relative_change"].items():
+        rows.append((f"drag: {k}", f"{100 * v:+.1f} %"))
+    for k, v in r["targets"].items():
+        rows.append((f"target {k}", f"{'met' if v['met'] else 'MISSED'} ({_fmt(v['value'])})"))
+    return _table(rows)
 
 
 def cmd_evaluate_samples(args: argparse.Namespace) -> int:

@@ -155,3 +155,66 @@ def jacobians(x: np.ndarray, u: np.ndarray, veh: Vehicle) -> tuple[np.ndarray, n
     B[:, 10:13, :] = veh.J_inv @ skew(veh.r_T)
     B[:, 13, :] = -veh.alpha_m * u / T_norm
     return fx, A, B
+
+
+# ---------------------------------------------------------------------------------------
+# The paper's 3-DoF model with drag under PD control (Sec. "Including Drag using
+# Compositional Diffusion"): an easy-to-sample, lower-fidelity model whose diffusion model
+# is composed with TrajDiffuser by product.
+# ---------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class DragPD:
+    """Parameters of the 3-DoF drag model; all others as the paper's Table algorithm_settings."""
+
+    C_d: float = 0.1  # drag coefficient [-]: drag acceleration = -C_d |v| v
+    K_p: float = 5.0  # proportional gain [1/s^2]
+    K_d: float = 2.0  # derivative gain [1/s]
+    t_f: float = 3.0  # horizon [-] (the paper's t_f guess)
+    K: int = 20  # nodes
+    g: tuple[float, float, float] = (-1.0, 0.0, 0.0)  # gravity [-], first axis up
+    v_target: tuple[float, float, float] = (-0.1, 0.0, 0.0)  # the landing velocity v_f
+    r_target: tuple[float, float, float] = (0.0, 0.0, 0.0)  # the landing site
+
+    def __post_init__(self) -> None:
+        for name in ("C_d", "K_p", "K_d"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if not self.t_f > 0:
+            raise ValueError(f"t_f must be > 0, got {self.t_f}")
+        if self.K < 2:
+            raise ValueError(f"K must be >= 2, got {self.K}")
+
+    def to_dict(self) -> dict:
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in self.__dict__.items()}
+
+
+def simulate_drag_pd(r0: np.ndarray, v0: np.ndarray, params: DragPD = DragPD()
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Trajectories of the 3-DoF drag model from r0, v0 (N, 3): r, v, T, each (N, 3, K).
+
+    Semi-implicit Euler on the K nodes, dt = t_f / (K - 1) (the paper's equations, with the
+    time step on every acceleration, which the paper's printed velocity update omits):
+
+        T_k     = K_p (r_target - r_k) + K_d (v_target - v_k)          the command at node k
+        v_{k+1} = v_k + dt (g + T_k - C_d |v_k| v_k)
+        r_{k+1} = r_k + dt v_{k+1}
+
+    T is an inertial acceleration command (the model has no attitude and no mass); T at the
+    last node is the command there, not applied. Vectorized over N.
+    """
+    r0, v0 = np.atleast_2d(np.asarray(r0, float)), np.atleast_2d(np.asarray(v0, float))
+    if r0.shape != v0.shape or r0.shape[1] != 3:
+        raise ValueError(f"r0 and v0 must both be (N, 3), got {r0.shape} and {v0.shape}")
+    n, K = r0.shape[0], params.K
+    dt = params.t_f / (K - 1)
+    g, r_t, v_t = (np.asarray(a, float) for a in (params.g, params.r_target, params.v_target))
+    r, v, T = (np.empty((n, 3, K)) for _ in range(3))
+    r[:, :, 0], v[:, :, 0] = r0, v0
+    for k in range(K):
+        T[:, :, k] = params.K_p * (r_t - r[:, :, k]) + params.K_d * (v_t - v[:, :, k])
+        if k + 1 < K:
+            speed = np.linalg.norm(v[:, :, k], axis=1, keepdims=True)
+            v[:, :, k + 1] = v[:, :, k] + dt * (g + T[:, :, k] - params.C_d * speed * v[:, :, k])
+            r[:, :, k + 1] = r[:, :, k] + dt * v[:, :, k + 1]
+    return r, v, T

@@ -37,9 +37,11 @@ class LandSettings:
     samples: int = DEFAULT_SAMPLES  # warm starts drawn from the model
     tries: int = DEFAULT_TRIES  # best-ranked samples tried before the cold fallback
     steps: int | None = DEFAULT_STEPS  # reverse (DDIM) steps
-    sampler: str = "ddim"
+    sampler: str = "ddim"  # ddim | ddpm for the model alone; composed sampling: see `sampling`
     seed: int = 0
     solver: Settings = field(default_factory=Settings)
+    compose: dict | None = None  # a composition spec (compose/spec.py): sample that energy instead
+    sampling: Any = None  # compose.SamplerSettings for composed or MCMC sampling (None: reverse DDIM, `steps`)
 
 
 @dataclass
@@ -93,8 +95,7 @@ def land(problem: Problem, model=None, settings: LandSettings = LandSettings(), 
         cold = solve(problem, settings=settings.solver) if compare else None
         return LandResult(r, True, 0.0, r.wall_s, time.perf_counter() - t0 - (cold.wall_s if cold else 0.0),
                           [], [], False, ood + ["K"], cold)
-    sample = model.sample(problem, n=settings.samples, steps=settings.steps, sampler=settings.sampler,
-                          seed=settings.seed)
+    sample = draw_warm_starts(problem, model, settings)
     scores = np.array([warm_start_score(problem, z, t_f) for z, t_f in zip(sample.z, sample.t_f)])
     order = np.argsort(scores, kind="stable")
     tried, solve_s, result = [], 0.0, None
@@ -116,6 +117,20 @@ def land(problem: Problem, model=None, settings: LandSettings = LandSettings(), 
     wall = time.perf_counter() - t0 - (cold.wall_s if cold is not None else 0.0)
     return LandResult(result, fallback, sample.wall_s, solve_s, wall, [float(scores[i]) for i in order], tried,
                       not ood, ood, cold)
+
+
+def draw_warm_starts(problem: Problem, model, settings: LandSettings):
+    """settings.samples samples for `problem`: the model's own sampler, or, with a composition
+    or an MCMC sampler, the composed energy (C-TrajDiffuser)."""
+    if settings.compose is None and settings.sampling is None:
+        return model.sample(problem, n=settings.samples, steps=settings.steps, sampler=settings.sampler,
+                            seed=settings.seed)
+    from .compose import SamplerSettings, build, sample_composed
+
+    spec = settings.compose or {"energy": "model"}
+    sampling = settings.sampling or SamplerSettings(steps=settings.steps)
+    energy = build(spec, model, problem, settings.samples).energy
+    return sample_composed(model, energy, problem, settings.samples, sampling, seed=settings.seed)
 
 
 def warm_start_score(problem: Problem, z: np.ndarray, t_f: float) -> float:

@@ -8,6 +8,10 @@
     x = sample_reverse(product, torch.randn(n, 18, K, generator=g), model.schedule, steps=20, generator=g)
     z, t_f = model.scaler.decode(x)
 
+On the CLI and in land(): spec.py parses `--compose product:stc_aoa` (or a JSON / TOML spec
+file) into such an energy, sampling.py samples it (SamplerSettings: reverse | ula | mala |
+hmc), drag.py loads the 3-DoF drag model it composes with.
+
 energy.py: the algebra (Product, Mixture, Negation, ConstraintEnergy); constraints.py: the
 velocity-triggered angle-of-attack STC and other inequalities in torch; mcmc.py: reverse
 diffusion on the composed eps and annealed ULA / MALA / HMC (Du et al. 2023).
@@ -16,6 +20,9 @@ diffusion on the composed eps and annealed ULA / MALA / HMC (Du et al. 2023).
 from .constraints import (Inequality, all_of, body_axis, gimbal, glideslope, inequality, max_time, stc_aoa,
                           stc_aoa_violation, thrust_bounds)
 from .energy import ConstraintEnergy, Energy, Mixture, ModelEnergy, Negation, Product, level_sigma
+from .drag import SHIPPED_DRAG_MODEL, load_drag_model
+from .sampling import ComposedSample, SamplerSettings, sample_composed
+from .spec import LEAVES, OPS, SHORTHANDS, ComposeError, Composition, build, describe, parse_spec
 from .mcmc import (KERNELS, SAMPLERS, free_entries, hmc_step, mala_step, mcmc_step_sizes, reverse_step,
                    sample_hmc, sample_mala, sample_reverse, sample_ula, ula_step)
 
@@ -25,4 +32,6 @@ __all__ = [
     "gimbal", "glideslope", "max_time",
     "SAMPLERS", "KERNELS", "sample_reverse", "sample_ula", "sample_mala", "sample_hmc", "ula_step",
     "mala_step", "hmc_step", "reverse_step", "mcmc_step_sizes", "free_entries",
+    "SamplerSettings", "ComposedSample", "sample_composed", "parse_spec", "build", "describe", "Composition",
+    "ComposeError", "OPS", "LEAVES", "SHORTHANDS", "load_drag_model", "SHIPPED_DRAG_MODEL",
 ]

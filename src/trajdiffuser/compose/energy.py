@@ -173,10 +173,12 @@ class ConstraintEnergy(Energy):
     the noisy x_t, as in the paper.
     """
 
-    def __init__(self, g: ConstraintFn, scaler: TrajectoryScaler, lam: float = 10.0, negate: bool = False) -> None:
+    def __init__(self, g: ConstraintFn, scaler: TrajectoryScaler, lam: float = 10.0, negate: bool = False,
+                 cap: float | None = None) -> None:
         self.g = g
         self.lam = float(lam)
         self.negate = bool(negate)
+        self.cap = None if cap is None else float(cap)  # negate: count the satisfied amount up to cap only
         self.center = torch.as_tensor(scaler.center, dtype=torch.float64)
         self.scale = torch.as_tensor(scaler.scale, dtype=torch.float64)
 
@@ -200,4 +202,6 @@ class ConstraintEnergy(Energy):
     def energy(self, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         g = self.violation(x)
         part = torch.relu(-g) if self.negate else torch.relu(g)
+        if self.negate and self.cap is not None:
+            part = part.clamp(max=self.cap)
         return self.lam * part.pow(2).sum(dim=1)

@@ -2,7 +2,7 @@
 "Reduce, Reuse, Recycle"). Every sampler is one function with the same signature as
 diffusion/samplers.py, with an Energy in place of eps_fn:
 
-    sampler(energy, x, schedule, steps, generator, inpaint=None, callback=None, **options) -> x_0
+    sampler(energy, x, schedule, steps, generator, inpaint=None, callback=None, clip_x0=None, **options) -> x_0
 
 x may have any shape (N, ...). `inpaint(x)` resets the known entries and is applied to the
 start, after every reverse step and after every MCMC step; it must be a mask-style reset such
@@ -46,6 +46,7 @@ from ..diffusion.schedule import NoiseSchedule
 from .energy import Energy
 
 Inpaint = Callable[[torch.Tensor], torch.Tensor]
+Clip = Callable[[torch.Tensor], torch.Tensor]  # the scaler's clamp of x0 predictions (optional)
 Cache = tuple[torch.Tensor, torch.Tensor] | None  # (E, eps) at the current x
 
 
@@ -92,23 +93,26 @@ def mcmc_step_sizes(schedule: NoiseSchedule, step_size: float | torch.Tensor = 1
 
 def sample_reverse(energy: Energy, x: torch.Tensor, schedule: NoiseSchedule, steps: int | None = None,
                    generator: torch.Generator | None = None, inpaint: Inpaint | None = None,
-                   callback=None, method: str = "ddim", eta: float = 0.0) -> torch.Tensor:
+                   callback=None, method: str = "ddim", eta: float = 0.0, clip_x0: Clip | None = None) -> torch.Tensor:
     """DDIM (default, 20 steps) or DDPM reverse diffusion with eps = grad_x E of the composite."""
     if method == "ddim":
         return sample_ddim(energy.eps, x, schedule, steps=steps or 20, generator=generator,
-                           inpaint=inpaint, callback=callback, eta=eta)
+                           inpaint=inpaint, callback=callback, eta=eta, clip_x0=clip_x0)
     if method == "ddpm":
         return sample_ddpm(energy.eps, x, schedule, steps=steps, generator=generator, inpaint=inpaint,
-                           callback=callback)
+                           callback=callback, clip_x0=clip_x0)
     raise ValueError(f"method must be 'ddim' or 'ddpm', got {method!r}")
 
 
 def reverse_step(x: torch.Tensor, eps: torch.Tensor, schedule: NoiseSchedule, i: int, i_next: int | None,
-                 eta: float, generator: torch.Generator | None) -> torch.Tensor:
+                 eta: float, generator: torch.Generator | None, clip_x0: Clip | None = None) -> torch.Tensor:
     """One DDIM step from level i to level i_next (None: to the data, alpha_bar = 1)."""
     ab = schedule.alpha_bar[i].to(x)
     ab_next = schedule.alpha_bar[i_next].to(x) if i_next is not None else torch.ones((), dtype=x.dtype, device=x.device)
     x0 = (x - (1 - ab).sqrt() * eps) / ab.sqrt()
+    if clip_x0 is not None:  # as diffusion/samplers.py: clamp x0, keep eps consistent with it
+        x0 = clip_x0(x0)
+        eps = (x - ab.sqrt() * x0) / (1 - ab).sqrt()
     sigma = eta * ((1 - ab_next) / (1 - ab) * (1 - ab / ab_next)).clamp(min=0).sqrt()
     direction = (1 - ab_next - sigma**2).clamp(min=0).sqrt() * eps
     out = ab_next.sqrt() * x0 + direction
@@ -199,7 +203,7 @@ KERNELS = {"ula": ula_step, "mala": mala_step, "hmc": hmc_step}
 def _annealed(kernel, energy: Energy, x: torch.Tensor, schedule: NoiseSchedule, steps: int | None,
               generator: torch.Generator | None, inpaint: Inpaint | None, callback, mcmc_steps: int,
               step_size: float | torch.Tensor, step_scale: str, eta: float, stats: dict | None,
-              **kernel_options) -> torch.Tensor:
+              clip_x0: Clip | None = None, **kernel_options) -> torch.Tensor:
     if mcmc_steps < 0:
         raise ValueError(f"mcmc_steps must be >= 0, got {mcmc_steps}")
     free = free_entries(inpaint, x)
@@ -211,7 +215,7 @@ def _annealed(kernel, energy: Energy, x: torch.Tensor, schedule: NoiseSchedule, 
     accepted_total = torch.zeros(x.shape[0], dtype=torch.float64, device=x.device)
     for j, i in enumerate(ts):
         i_next = ts[j + 1] if j + 1 < len(ts) else None
-        x = inpaint(reverse_step(x, energy.eps(x, _steps_of(x, i)), schedule, i, i_next, eta, generator))
+        x = inpaint(reverse_step(x, energy.eps(x, _steps_of(x, i)), schedule, i, i_next, eta, generator, clip_x0))
         if i_next is not None and mcmc_steps > 0:
             t = _steps_of(x, i_next)
             sigma = (1 - schedule.alpha_bar[i_next]).sqrt().to(x).expand(x.shape[0])
@@ -240,30 +244,31 @@ def _annealed(kernel, energy: Energy, x: torch.Tensor, schedule: NoiseSchedule, 
 def sample_ula(energy: Energy, x: torch.Tensor, schedule: NoiseSchedule, steps: int | None = None,
                generator: torch.Generator | None = None, inpaint: Inpaint | None = None, callback=None,
                mcmc_steps: int = 10, step_size: float | torch.Tensor = 1.0, step_scale: str = "beta",
-               eta: float = 1.0, stats: dict | None = None) -> torch.Tensor:
+               eta: float = 1.0, stats: dict | None = None, clip_x0: Clip | None = None) -> torch.Tensor:
     """Annealed ULA (Du et al. 2023): `steps` reverse levels (default all T), `mcmc_steps` ULA
     steps at each intermediate level."""
     return _annealed(ula_step, energy, x, schedule, steps, generator, inpaint, callback, mcmc_steps,
-                     step_size, step_scale, eta, stats)
+                     step_size, step_scale, eta, stats, clip_x0)
 
 
 def sample_mala(energy: Energy, x: torch.Tensor, schedule: NoiseSchedule, steps: int | None = None,
                 generator: torch.Generator | None = None, inpaint: Inpaint | None = None, callback=None,
                 mcmc_steps: int = 10, step_size: float | torch.Tensor = 1.0, step_scale: str = "beta",
-                eta: float = 1.0, stats: dict | None = None) -> torch.Tensor:
+                eta: float = 1.0, stats: dict | None = None, clip_x0: Clip | None = None) -> torch.Tensor:
     """Annealed MALA (Du et al. 2023), per-sample Metropolis test on U_t = E / sigma_t."""
     return _annealed(mala_step, energy, x, schedule, steps, generator, inpaint, callback, mcmc_steps,
-                     step_size, step_scale, eta, stats)
+                     step_size, step_scale, eta, stats, clip_x0)
 
 
 def sample_hmc(energy: Energy, x: torch.Tensor, schedule: NoiseSchedule, steps: int | None = None,
                generator: torch.Generator | None = None, inpaint: Inpaint | None = None, callback=None,
                mcmc_steps: int = 10, step_size: float | torch.Tensor = 1.0, step_scale: str = "beta",
-               eta: float = 1.0, stats: dict | None = None, leapfrog: int = 3) -> torch.Tensor:
+               eta: float = 1.0, stats: dict | None = None, leapfrog: int = 3, clip_x0: Clip | None = None
+               ) -> torch.Tensor:
     """Annealed HMC (Du et al. 2023): `leapfrog` leapfrog steps of size sqrt(2 h_t) per move,
     per-sample Metropolis test on H = E / sigma_t + |p|^2 / 2."""
     return _annealed(hmc_step, energy, x, schedule, steps, generator, inpaint, callback, mcmc_steps,
-                     step_size, step_scale, eta, stats, leapfrog=leapfrog)
+                     step_size, step_scale, eta, stats, clip_x0, leapfrog=leapfrog)
 
 
 SAMPLERS = {"reverse": sample_reverse, "ula": sample_ula, "mala": sample_mala, "hmc": sample_hmc}

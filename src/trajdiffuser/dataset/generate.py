@@ -14,11 +14,12 @@ from pathlib import Path
 from typing import Any, Callable
 
 from .. import __version__
+from ..dynamics import DragPD
 from ..optimizer import Settings
 from ..problem import PAPER_DISTRIBUTION, Problem, StcAoa
 from ..signals import sigterm_as_interrupt
 from .executors import make_executor
-from .records import PROBLEM_VECTOR_FIELDS, STATUS_CODES, STATUS_NAMES, Task
+from .records import DRAG_ROWS, PROBLEM_VECTOR_FIELDS, STATUS_CODES, STATUS_NAMES, Task
 from .store import StoreError, TrajectoryStore
 
 ProgressFn = Callable[[int, int, dict[str, int]], None]
@@ -39,6 +40,16 @@ class GenerateConfig:
     flush_every: int = 64
     flush_interval_s: float = 5.0
     hard_limit_s: float | None = None  # default 2 * time_limit_s + 10
+    dynamics: str = "6dof"  # 6dof: solve by SCvx | drag3dof: simulate the paper's 3-DoF drag model
+
+    def __post_init__(self) -> None:
+        if self.dynamics not in DYNAMICS:
+            raise StoreError(f"--dynamics '{self.dynamics}' is not known (allowed: {', '.join(DYNAMICS)})")
+        if self.dynamics == "drag3dof" and self.stc_aoa:
+            raise StoreError("--stc-aoa applies to the 6dof optimizer only, not to --dynamics drag3dof")
+
+
+DYNAMICS = ("6dof", "drag3dof")
 
 
 @dataclass
@@ -76,8 +87,11 @@ def store_identity(config: GenerateConfig) -> dict[str, Any]:
                        stc_aoa=StcAoa() if config.stc_aoa else None).to_dict()
     for name, _ in PROBLEM_VECTOR_FIELDS:  # per-record fields are not part of the template
         template.pop(name)
-    return {"root_seed": int(config.seed), "distribution": PAPER_DISTRIBUTION.to_dict(),
-            "problem_template": template, "settings": settings, "K": int(config.K)}
+    identity = {"root_seed": int(config.seed), "distribution": PAPER_DISTRIBUTION.to_dict(),
+                "problem_template": template, "settings": settings, "K": int(config.K)}
+    if config.dynamics == "drag3dof":  # (6dof stores, older ones included, carry no such key)
+        identity.update(dynamics="drag3dof", settings=DragPD(K=config.K).to_dict(), rows=list(DRAG_ROWS))
+    return identity
 
 
 def open_or_create(config: GenerateConfig) -> TrajectoryStore:
@@ -102,7 +116,8 @@ def pending_tasks(store: TrajectoryStore, config: GenerateConfig) -> list[Task]:
     identity = store_identity(config)
     settings = {**identity["settings"], "time_limit_s": config.time_limit_s}
     stc = identity["problem_template"]["stc_aoa"]
-    return [Task(config.seed, i, identity["distribution"], settings, stc, config.K)
+    drag = identity["settings"] if config.dynamics == "drag3dof" else None
+    return [Task(config.seed, i, identity["distribution"], settings, stc, config.K, drag)
             for i in range(config.n) if i not in done]
 
 

@@ -19,7 +19,8 @@ from typing import Any
 
 import numpy as np
 
-from ..layout import N_ROWS
+from ..layout import N_ROWS, R, V
+from ..layout import T as T_ROWS
 from ..problem import Distribution, Problem, StcAoa, sample_problem
 
 # sampled fields of a problem, in column order of the store's `problem` array
@@ -29,6 +30,7 @@ PROBLEM_VECTOR_FIELDS: tuple[tuple[str, int], ...] = (
 PROBLEM_COLUMNS: tuple[str, ...] = tuple(
     name if size == 1 else f"{name}[{i}]" for name, size in PROBLEM_VECTOR_FIELDS for i in range(size))
 N_PROBLEM = len(PROBLEM_COLUMNS)  # 22
+DRAG_ROWS: tuple[str, ...] = ("r", "v", "T")  # the layout groups the 3-DoF drag model defines
 
 # status codes of the store's `status` array; the first four are the optimizer's own
 STATUS_CODES: dict[str, int] = {"converged": 0, "infeasible": 1, "max_iterations": 2, "solver_error": 3,
@@ -46,6 +48,7 @@ class Task:
     settings: dict  # optimizer Settings fields
     stc_aoa: dict | None  # StcAoa fields, or None
     K: int
+    drag: dict | None = None  # DragPD fields: simulate the 3-DoF drag model instead of solving
 
 
 def problem_to_vector(problem: Problem) -> np.ndarray:
@@ -90,6 +93,8 @@ def solve_task(task: Task) -> dict[str, Any]:
     """Sample, solve and package one record (runs in a worker)."""
     from ..optimizer import Settings, solve  # imported here: workers pay the import, not the parent
 
+    if task.drag is not None:
+        return simulate_task(task)
     t0 = time.perf_counter()
     problem = task_problem(task)
     result = solve(problem, settings=Settings(**task.settings))
@@ -98,6 +103,23 @@ def solve_task(task: Task) -> dict[str, Any]:
     if result.converged:
         record["t_f"] = np.float64(result.t_f)
         record["z"] = np.asarray(result.trajectory.z, dtype=np.float64)
+    return record
+
+
+def simulate_task(task: Task) -> dict[str, Any]:
+    """A record of the 3-DoF drag model (dynamics.simulate_drag_pd) from problem `index`'s r0
+    and v0. Only the rows the model defines (r, v, T; DRAG_ROWS) are filled, the others are
+    NaN; status "converged" means "has a trajectory", t_f is the model's fixed horizon."""
+    from ..dynamics import DragPD, simulate_drag_pd
+
+    t0 = time.perf_counter()
+    problem = task_problem(task)
+    params = DragPD(**_tuples(task.drag))
+    r, v, T = simulate_drag_pd(np.asarray(problem.r0)[None], np.asarray(problem.v0)[None], params)
+    record = empty_record(task.index, task.K, problem, "converged")
+    record["z"][R], record["z"][V], record["z"][T_ROWS] = r[0], v[0], T[0]
+    record["t_f"] = np.float64(params.t_f)
+    record["wall_s"] = np.float64(time.perf_counter() - t0)
     return record
 
 

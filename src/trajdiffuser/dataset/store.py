@@ -50,7 +50,7 @@ _ARRAYS: dict[str, tuple[str, Any, Any]] = {
     "z": ("float64", lambda K: (N_ROWS, K), np.nan),
 }
 # the parameters a resumed run must share with the store (n may grow, workers may change)
-IDENTITY_KEYS = ("root_seed", "distribution", "problem_template", "settings", "K")
+IDENTITY_KEYS = ("root_seed", "distribution", "problem_template", "settings", "K", "dynamics")
 
 
 class StoreError(UserError):

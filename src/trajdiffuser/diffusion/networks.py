@@ -46,13 +46,20 @@ class NetConfig:
     emb_dim: int = 64  # time / condition embedding width
     kernel: int = 5  # temporal kernel (unet1d)
     blocks: int = 1  # residual blocks per level (unet1d)
+    rows: tuple[int, ...] | None = None  # image rows the energy reads (None: all 18); a model of
+    # part of the trajectory (the 3-DoF drag model: r, v, T) has zero gradient on the others
+
+    @property
+    def channels(self) -> int:
+        return N_CHANNELS if self.rows is None else len(self.rows)
 
     def to_dict(self) -> dict:
         return asdict(self)
 
     @classmethod
     def from_dict(cls, d: dict) -> "NetConfig":
-        return cls(**{**d, "dims": tuple(d["dims"])})
+        rows = d.get("rows")
+        return cls(**{**d, "dims": tuple(d["dims"]), "rows": None if rows is None else tuple(rows)})
 
 
 ARCH_DEFAULTS = {
@@ -109,7 +116,7 @@ class UNet1d(nn.Module):
                              f"{2 ** (len(cfg.dims) - 1)}")
         self.embed = Embedding(cfg.emb_dim)
         k, e = cfg.kernel, cfg.emb_dim
-        chans = [N_CHANNELS, *cfg.dims]
+        chans = [cfg.channels, *cfg.dims]
         def blocks(c_in: int, c_out: int) -> nn.ModuleList:
             return nn.ModuleList([ResBlock1d(c_in, c_out, e, k)] +
                                  [ResBlock1d(c_out, c_out, e, k) for _ in range(cfg.blocks - 1)])
@@ -126,7 +133,7 @@ class UNet1d(nn.Module):
             self.up.append(blocks(2 * a, b))
             self.upsample.append(nn.ConvTranspose1d(b, b, 4, stride=2, padding=1))
         self.final = ResBlock1d(2 * cfg.dims[0], cfg.dims[0], e, k)
-        self.out = nn.Conv1d(cfg.dims[0], N_CHANNELS, 1)
+        self.out = nn.Conv1d(cfg.dims[0], cfg.channels, 1)
 
     def forward(self, x: torch.Tensor, t: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
         emb = self.embed(t, c)
@@ -170,7 +177,7 @@ class UNet2d(nn.Module):
         super().__init__()
         self.levels = len(cfg.dims)
         m = 2 ** (self.levels - 1)
-        self.H, self.W = N_CHANNELS, cfg.K
+        self.H, self.W = cfg.channels, cfg.K
         self.pad_h, self.pad_w = -self.H % m, -self.W % m  # pad so the image halves cleanly
         e = cfg.emb_dim
         self.embed = Embedding(e)
@@ -209,9 +216,12 @@ class EnergyModel(nn.Module):
         self.backbone = BACKBONES[cfg.arch](cfg)
         # sigma_t = sqrt(1 - alpha_bar_t) of the cosine schedule (a constant: not in the state dict)
         self.register_buffer("sigma", (1 - cosine_schedule(T).alpha_bar).sqrt(), persistent=False)
+        self.rows = None if cfg.rows is None else list(cfg.rows)
 
     def energy(self, x: torch.Tensor, t: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
-        """(N,) energies, 1/2 |x - f|^2 with f = x - h: 1/2 |h(x, t, c)|^2."""
+        """(N,) energies, 1/2 |x - f|^2 with f = x - h: 1/2 |h(x, t, c)|^2 (on cfg.rows of x)."""
+        if self.rows is not None:
+            x = x[:, self.rows]
         return 0.5 * self.backbone(x, t, c).pow(2).flatten(1).sum(1)
 
     def eps(self, x: torch.Tensor, t: torch.Tensor, c: torch.Tensor, create_graph: bool = False) -> torch.Tensor:

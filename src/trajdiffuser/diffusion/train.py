@@ -30,6 +30,7 @@ from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 from .. import __version__
 from ..signals import sigterm_as_interrupt
 from ..errors import UserError
+from ..layout import GROUPS
 from .checkpoint import ModelError, save_model, write_json_atomic
 from .networks import ARCH_DEFAULTS, EnergyModel, NetConfig
 from .representation import LIMIT_FIELDS, TrajectoryScaler, boundary_mask
@@ -57,12 +58,15 @@ class TrainConfig:
     seed: int = 0
     device: str = "cpu"
     net: dict = field(default_factory=dict)  # overrides of the architecture's NetConfig
+    # A model of part of the trajectory (a drag3dof store) shares the scaled space of the model
+    # it will be composed with, so it takes that model's scaler: MODEL_DIR, None = the shipped one.
+    scaler_from: str | None = None
 
-    def net_config(self, K: int) -> NetConfig:
+    def net_config(self, K: int, rows: tuple[int, ...] | None = None) -> NetConfig:
         if self.arch not in ARCH_DEFAULTS:
             raise UserError(f"--arch '{self.arch}' is not known (allowed: {', '.join(ARCH_DEFAULTS)})")
         base = ARCH_DEFAULTS[self.arch].to_dict()
-        return NetConfig.from_dict({**base, **self.net, "K": K})
+        return NetConfig.from_dict({**base, **self.net, "K": K, "rows": rows})
 
 
 class TrainInterrupted(Exception):
@@ -94,13 +98,29 @@ def load_split(data_path: str, val_every_index: int) -> tuple[dict, dict, dict]:
         is_val[0] = True
     train = {k: v[~is_val] for k, v in rec.items()}
     val = {k: v[is_val] for k, v in rec.items()}
-    return train, val, {"fingerprint": store.fingerprint(), "root_seed": store.meta.get("root_seed"),
-                        "n_requested": store.meta.get("n_requested")}
+    identity = {"fingerprint": store.fingerprint(), "root_seed": store.meta.get("root_seed"),
+                "n_requested": store.meta.get("n_requested")}
+    if store.meta.get("dynamics"):
+        identity.update(dynamics=store.meta["dynamics"], rows=list(store.meta["rows"]))
+    return train, val, identity
+
+
+def image_rows(groups: list[str]) -> tuple[int, ...]:
+    """Image row indices of layout groups ("r", "v", "T", ...)."""
+    return tuple(i for name in groups for i in range(GROUPS[name].start, GROUPS[name].stop))
+
+
+def _partial_model_scaler(config: TrainConfig) -> TrajectoryScaler:
+    from .checkpoint import load_model
+
+    return load_model(config.scaler_from).scaler
 
 
 def _tensors(split: dict, scaler: TrajectoryScaler, device: str) -> TrainingData:
-    return TrainingData(scaler.encode(split["z"], split["t_f"]).to(device),
-                        scaler.condition(split["limits"]).to(device), split["index"])
+    # rows a partial model does not define are NaN in its store; they are never read (the
+    # network sees cfg.rows only) and are set to the scaled center so no NaN enters a tensor
+    x = torch.nan_to_num(scaler.encode(split["z"], split["t_f"]), nan=0.0)
+    return TrainingData(x.to(device), scaler.condition(split["limits"]).to(device), split["index"])
 
 
 class Trainer:
@@ -120,15 +140,23 @@ class Trainer:
         if state is None and (self.out / TRAIN_JSON).exists():
             raise UserError(f"{self.out}: holds a training run already; pass --resume to continue it, "
                             f"or choose another --out")
-        self.scaler = TrajectoryScaler.fit(train["z"], train["t_f"], train["limits"])
+        # a partial model (drag3dof store): its rows only, unconditional, the partner's scaler
+        self.rows = image_rows(self.store_identity["rows"]) if "rows" in self.store_identity else None
+        self.scaler = (_partial_model_scaler(config) if self.rows is not None
+                       else TrajectoryScaler.fit(train["z"], train["t_f"], train["limits"]))
         self.train, self.val = _tensors(train, self.scaler, self.device), _tensors(val, self.scaler, self.device)
-        self.net_cfg = self.config.net_config(K) if state is None else NetConfig.from_dict(state["json"]["net"])
+        self.net_cfg = (self.config.net_config(K, self.rows) if state is None
+                        else NetConfig.from_dict(state["json"]["net"]))
         torch.manual_seed(config.seed)
         self.net = EnergyModel(self.net_cfg).to(self.device)
         self.ema = AveragedModel(self.net, multi_avg_fn=get_ema_multi_avg_fn(config.ema_decay), use_buffers=True)
         self.opt = torch.optim.AdamW(self.net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
         self.schedule = cosine_schedule(1000)
         self.mask = torch.as_tensor(boundary_mask(K), device=self.device)
+        self.loss_rows = torch.ones(self.mask.shape[0], 1, dtype=torch.bool, device=self.device)
+        if self.rows is not None:
+            self.loss_rows = torch.zeros_like(self.loss_rows)
+            self.loss_rows[list(self.rows)] = True
         self.step = 0
         self.history: list[dict[str, float]] = []
         if state is not None:
@@ -145,6 +173,8 @@ class Trainer:
         t = torch.randint(0, self.schedule.T, (n,), generator=g).to(self.device)
         noise = torch.randn(x0.shape, generator=g).to(self.device)
         conditioned = (torch.rand(n, generator=g) >= self.config.cond_dropout).to(self.device)
+        if self.rows is not None:  # a partial model has no problem condition
+            conditioned = torch.zeros_like(conditioned)
         sched = self.schedule
         ab = sched.alpha_bar.to(self.device)[t].view(-1, 1, 1)
         x_t = ab.sqrt() * x0 + (1 - ab).sqrt() * noise
@@ -152,7 +182,7 @@ class Trainer:
         x_t = torch.where(known, x0, x_t)
         c = cond * conditioned.view(-1, 1).float()
         eps = net.eps(x_t, t, c, create_graph=create_graph)
-        weight = (~known).float()
+        weight = ((~known) & self.loss_rows[None]).float()
         return ((eps - noise) ** 2 * weight).sum() / weight.sum()
 
     def train_step(self) -> float:

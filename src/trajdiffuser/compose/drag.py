@@ -1,0 +1,33 @@
+"""The 3-DoF drag model as a partner of TrajDiffuser (paper Sec. "Including Drag using
+Compositional Diffusion").
+
+It is a diffusion model trained (`trajdiffuser train` on a `--dynamics drag3dof` store) on the
+rows the drag model defines -- r, v, T -- in the scaled space of the TrajDiffuser it is
+composed with (it shares that model's scaler), so that the product energy
+E_model(x) + E_drag(x[r, v, T]) is a sum over one image; the drag model's gradient is zero on
+q, omega, m and t_f, which only TrajDiffuser determines.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..diffusion.checkpoint import ModelError, load_model
+
+SHIPPED_DRAG_MODEL = Path(__file__).resolve().parent.parent / "models" / "drag"
+
+
+def load_drag_model(model_dir: str | Path | None, partner) -> "TrajDiffuser":  # noqa: F821
+    """Load a drag model and check that it can be composed with `partner` (a TrajDiffuser)."""
+    path = Path(model_dir) if model_dir is not None else SHIPPED_DRAG_MODEL
+    drag = load_model(path)
+    if drag.config.rows is None:
+        raise ModelError(f"{path}: is a full trajectory model, not a drag model (trained on a drag3dof store)")
+    if drag.K != partner.K:
+        raise ModelError(f"{path}: has K = {drag.K} nodes, the model it is composed with K = {partner.K}")
+    if not (np.allclose(drag.scaler.center, partner.scaler.center) and np.allclose(drag.scaler.scale, partner.scaler.scale)):
+        raise ModelError(f"{path}: was trained in another model's scaled space; retrain it with "
+                         f"`trajdiffuser train --scaler-from MODEL_DIR` for the model it is composed with")
+    return drag

@@ -1,0 +1,281 @@
+"""C-TrajDiffuser in use: the drag model (simulation, store, training, loading), composition
+specs, `--compose` / `--sampler` on the CLI and in land(), and `evaluate compose`."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from trajdiffuser.compose import (ComposeError, ConstraintEnergy, ModelEnergy, Mixture, Negation, Product,
+                                  SamplerSettings, build, describe, load_drag_model, parse_spec, sample_composed,
+                                  stc_aoa)
+from trajdiffuser.diffusion import TrajDiffuser
+from trajdiffuser.dynamics import DragPD, simulate_drag_pd
+from trajdiffuser.layout import GROUPS
+from trajdiffuser.problem import StcAoa, sample_problem
+
+
+@pytest.fixture(scope="module")
+def model():
+    return TrajDiffuser.load()
+
+
+# ---------------------------------------------------------------------------------------
+# the 3-DoF drag model
+# ---------------------------------------------------------------------------------------
+
+def test_drag_simulation_follows_the_papers_equations():
+    r0, v0 = np.array([[3.0, 1.0, -1.5]]), np.array([[-0.8, 0.4, -0.3]])
+    p = DragPD()
+    r, v, T = simulate_drag_pd(r0, v0, p)
+    dt = p.t_f / (p.K - 1)
+    assert r.shape == v.shape == T.shape == (1, 3, p.K)
+    np.testing.assert_array_equal(r[:, :, 0], r0)
+    np.testing.assert_array_equal(v[:, :, 0], v0)
+    k = 7  # any node: PD command, semi-implicit Euler with quadratic drag
+    np.testing.assert_allclose(T[0, :, k], p.K_p * (0 - r[0, :, k]) + p.K_d * (np.array(p.v_target) - v[0, :, k]))
+    drag = p.C_d * np.linalg.norm(v[0, :, k]) * v[0, :, k]
+    np.testing.assert_allclose(v[0, :, k + 1], v[0, :, k] + dt * (np.array(p.g) + T[0, :, k] - drag))
+    np.testing.assert_allclose(r[0, :, k + 1], r[0, :, k] + dt * v[0, :, k + 1])
+
+
+def test_drag_slows_the_vehicle_down():
+    rng = np.random.default_rng(0)
+    r0 = np.c_[rng.uniform(1, 4, 64), rng.uniform(-2, 2, (64, 2))]
+    v0 = np.c_[rng.uniform(-1, -0.5, 64), rng.uniform(-0.5, -0.2, (64, 2))]
+    _, v_drag, _ = simulate_drag_pd(r0, v0, DragPD(C_d=0.1))
+    _, v_free, _ = simulate_drag_pd(r0, v0, DragPD(C_d=0.0))
+    speed = lambda v: np.linalg.norm(v, axis=1).max(axis=1)  # noqa: E731
+    assert np.all(speed(v_drag) <= speed(v_free) + 1e-12)
+    assert np.mean(speed(v_drag)) < np.mean(speed(v_free))
+    with pytest.raises(ValueError, match="C_d"):
+        DragPD(C_d=-1)
+
+
+@pytest.fixture(scope="module")
+def drag_store(tmp_path_factory):
+    from trajdiffuser.dataset import GenerateConfig, TrajectoryStore, generate
+
+    out = tmp_path_factory.mktemp("drag") / "data"
+    generate(GenerateConfig(n=24, seed=5, out=out, workers=1, dynamics="drag3dof"))
+    return TrajectoryStore.open(out)
+
+
+def test_drag_store_holds_the_rows_the_model_defines(drag_store):
+    rec = drag_store.read(fields=["index", "problem", "z", "t_f"])
+    assert len(rec["index"]) == 24 and drag_store.meta["dynamics"] == "drag3dof"
+    assert drag_store.meta["rows"] == ["r", "v", "T"]
+    z = rec["z"]
+    defined = np.zeros(17, bool)
+    for g in ("r", "v", "T"):
+        defined[GROUPS[g]] = True
+    assert np.all(np.isfinite(z[:, defined])) and np.all(np.isnan(z[:, ~defined]))
+    np.testing.assert_array_equal(rec["t_f"], 3.0)
+    problem = sample_problem(5, 3)  # record 3 starts where problem 3 of seed 5 does
+    r, v, T = simulate_drag_pd(np.array([problem.r0]), np.array([problem.v0]))
+    np.testing.assert_array_equal(z[3, GROUPS["r"]], r[0])
+    np.testing.assert_array_equal(z[3, GROUPS["T"]], T[0])
+
+
+def test_drag_store_refuses_to_resume_as_6dof(drag_store):
+    from trajdiffuser.dataset import GenerateConfig, StoreError, generate
+
+    with pytest.raises(StoreError, match="different"):
+        generate(GenerateConfig(n=24, seed=5, out=drag_store.path, workers=1))
+    with pytest.raises(StoreError, match="--stc-aoa"):
+        GenerateConfig(n=1, seed=0, out="x", dynamics="drag3dof", stc_aoa=True)
+    with pytest.raises(StoreError, match="allowed: 6dof, drag3dof"):
+        GenerateConfig(n=1, seed=0, out="x", dynamics="4dof")
+
+
+@pytest.fixture(scope="module")
+def drag_model_dir(drag_store, tmp_path_factory):
+    from trajdiffuser.diffusion.train import TrainConfig, Trainer
+
+    out = tmp_path_factory.mktemp("drag_model") / "m"
+    Trainer(TrainConfig(data=str(drag_store.path), out=str(out), steps=3, batch=8, eval_every=3,
+                        net={"dims": [8, 16]})).run()
+    return out
+
+
+def test_drag_model_reads_only_its_rows(drag_model_dir, model):
+    drag = load_drag_model(drag_model_dir, model)
+    rows = list(drag.config.rows)
+    assert rows == list(range(0, 6)) + [14, 15, 16]
+    np.testing.assert_array_equal(drag.scaler.center, model.scaler.center)  # the partner's scaled space
+    x = torch.randn(4, 18, model.K)
+    eps = ModelEnergy(drag, drag.condition(None, 4)).eps(x, torch.full((4,), 300))
+    others = [i for i in range(18) if i not in rows]
+    assert torch.all(eps[:, others] == 0) and torch.any(eps[:, rows] != 0)
+    meta = json.loads((drag_model_dir / "model.json").read_text())
+    assert meta["dataset"]["dynamics"] == "drag3dof" and meta["net"]["rows"] == rows
+
+
+def test_load_drag_model_refuses_what_cannot_compose(drag_model_dir, model, tmp_path):
+    from trajdiffuser.diffusion.checkpoint import ModelError, load_model, save_model
+
+    with pytest.raises(ModelError, match="not a drag model"):
+        load_drag_model(_shipped_dir(), model)
+    drag = load_model(drag_model_dir)
+    other = type(model.scaler)(**{**model.scaler.__dict__, "center": model.scaler.center + 1.0})
+    save_model(tmp_path / "shifted", drag.net, other, {})
+    with pytest.raises(ModelError, match="another model's scaled space"):
+        load_drag_model(tmp_path / "shifted", model)
+
+
+def _shipped_dir():
+    from trajdiffuser.diffusion.checkpoint import SHIPPED_MODEL
+
+    return SHIPPED_MODEL
+
+
+# ---------------------------------------------------------------------------------------
+# composition specs
+# ---------------------------------------------------------------------------------------
+
+def test_shorthands_parse_to_the_papers_compositions():
+    assert parse_spec("product:stc_aoa") == {"op": "product", "terms": [{"energy": "model"}, {"energy": "stc_aoa"}]}
+    neg = parse_spec("negation:stc_aoa")
+    assert neg["alpha0"] == 1.3 and neg["alpha1"] == 0.3
+    assert describe(neg) == "negation(1.3*model, 0.3*stc_aoa)"
+    assert [t["energy"] for t in parse_spec("product:stc_aoa,drag")["terms"]] == ["model", "stc_aoa", "drag"]
+
+
+@pytest.mark.parametrize("text, message", [
+    ("product:foo", "term 'foo' is not known"),
+    ("sum:stc_aoa", "is not known"),
+    ("negation:stc_aoa,gimbal", "exactly one term"),
+    ("nofile.json", "no such spec file"),
+])
+def test_bad_shorthands_name_what_is_allowed(text, message):
+    with pytest.raises(ComposeError, match=message):
+        parse_spec(text)
+
+
+def test_spec_files_json_and_toml(tmp_path, model):
+    toml = tmp_path / "c.toml"
+    toml.write_text('[compose]\nop = "product"\n[[compose.terms]]\nenergy = "model"\n'
+                    '[[compose.terms]]\nenergy = "glideslope"\ngamma_deg = 20\nweight = 2.0\n')
+    energy = build(parse_spec(str(toml)), model, None, 2).energy
+    assert isinstance(energy, Product) and energy.weights.tolist() == [1.0, 2.0]
+    js = tmp_path / "c.json"
+    js.write_text(json.dumps({"op": "mixture", "weights": [3, 1], "terms": [
+        {"energy": "model"}, {"op": "negation", "terms": [{"energy": "model"}, {"energy": "stc_aoa"}]}]}))
+    energy = build(parse_spec(str(js)), model, None, 2).energy
+    assert isinstance(energy, Mixture) and isinstance(energy.terms[1], Negation)
+    assert energy.terms[1].e1.negate and energy.terms[1].e1.cap == 0.5  # satisfied amount, capped
+    (tmp_path / "bad.json").write_text("{not json")
+    with pytest.raises(ComposeError, match="not valid JSON"):
+        parse_spec(str(tmp_path / "bad.json"))
+
+
+@pytest.mark.parametrize("spec, message", [
+    ({"op": "product", "terms": []}, r"compose.terms: must be a non-empty list"),
+    ({"op": "negation", "terms": [{"energy": "model"}]}, "exactly 2 terms"),
+    ({"energy": "stc_aoa", "lam": -1}, r"compose.lam: must be >= 0"),
+    ({"energy": "stc_aoa", "V_alpha": "fast"}, "must be a finite number"),
+    ({"energy": "stc_aoa", "speed": 1}, r"unknown field\(s\) speed"),
+    ({"energy": "glideslope"}, r"gamma_deg: required"),
+    ({"op": "product", "terms": [{"energy": "model"}, {"energy": "warp"}]}, r"terms\[1\].energy: 'warp' is not known"),
+    ({"energy": "gimbal", "delta_max_deg": 120}, "must be <= 90"),
+])
+def test_bad_specs_name_the_field(spec, message, model):
+    with pytest.raises(ComposeError, match=message):
+        build(spec, model, None, 2)
+
+
+def test_constraint_leaves_take_their_bounds_from_the_problem(model):
+    problem = sample_problem(2, 0).replace(stc_aoa=StcAoa(V_alpha=1.7, alpha_max_deg=15.0))
+    energy = build(parse_spec("product:stc_aoa,thrust_bounds"), model, problem, 2).energy
+    stc_term, thrust_term = energy.terms[1], energy.terms[2]
+    z = torch.zeros(1, 17, model.K)
+    z[:, 3] = 1.69  # just below the problem's trigger speed (1.7): satisfied
+    assert float(stc_term.g(z, torch.ones(1)).max()) <= 0
+    z[:, 14] = problem.T_max * 1.01
+    assert float(thrust_term.g(z, torch.ones(1)).max()) > 0
+    assert isinstance(stc_term, ConstraintEnergy) and not stc_term.negate
+
+
+def test_negated_constraint_cap_bounds_the_satisfied_amount(model):
+    x = torch.zeros(3, 18, model.K)
+    raw = ConstraintEnergy(stc_aoa(), model.scaler, negate=True)
+    capped = ConstraintEnergy(stc_aoa(), model.scaler, negate=True, cap=0.5)
+    t = torch.zeros(3, dtype=torch.long)
+    assert torch.all(capped(x, t) <= 10.0 * 0.5**2 * model.K + 1e-9)
+    assert torch.all(capped(x, t) <= raw(x, t))
+
+
+# ---------------------------------------------------------------------------------------
+# sampling a composition, the CLI and land()
+# ---------------------------------------------------------------------------------------
+
+def test_composed_sampling_is_deterministic_and_inpainted(model):
+    problem = sample_problem(2, 1)
+    energy = build(parse_spec("negation:stc_aoa"), model, problem, 3).energy
+    a = sample_composed(model, energy, problem, 3, SamplerSettings("mala", steps=5, mcmc_steps=2), seed=4)
+    b = sample_composed(model, energy, problem, 3, SamplerSettings("mala", steps=5, mcmc_steps=2), seed=4)
+    np.testing.assert_array_equal(a.z, b.z)
+    np.testing.assert_array_equal(a.z[:, :14, 0], np.repeat(np.array(problem.x0)[None], 3, axis=0))
+    assert 0 <= a.stats["mean_accept"] <= 1 and len(a.stats["accept_per_sample"]) == 3
+
+
+def test_negation_reduces_stc_violation_where_the_model_violates(model):
+    """At a trigger speed the model often exceeds (1.5), the negated STC energy removes most
+    violations from the same x_T (the paper's experiment, 20 samples)."""
+    from trajdiffuser.evaluate.compose import stc_specs, stc_violated
+
+    stc = StcAoa(V_alpha=1.5)
+    settings = SamplerSettings("reverse", steps=10)
+    alone = sample_composed(model, build({"energy": "model"}, model, None, 20).energy, None, 20, settings, seed=0)
+    neg = sample_composed(model, build(stc_specs(stc)["negation"], model, None, 20).energy, None, 20, settings, seed=0)
+    assert stc_violated(alone.z, stc).mean() > 0.03
+    assert stc_violated(neg.z, stc).mean() < 0.5 * stc_violated(alone.z, stc).mean()
+
+
+def test_cli_sample_with_compose_and_mcmc(tmp_path, capsys):
+    from trajdiffuser.cli import main
+
+    out = tmp_path / "s.npz"
+    assert main(["sample", "--n", "3", "--steps", "4", "--compose", "negation:stc_aoa", "--sampler", "mala",
+                 "--mcmc-steps", "2", "--out", str(out), "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["compose"] == "negation(1.3*model, 0.3*stc_aoa)" and report["sampler"] == "mala"
+    assert 0 <= report["mcmc"]["mean_accept"] <= 1
+    assert np.load(out)["z"].shape == (3, 17, 20)
+    assert main(["sample", "--n", "2", "--compose", "product:warp", "--out", str(out)]) == 2
+    assert "term 'warp' is not known" in capsys.readouterr().err
+
+
+def test_land_with_a_composed_warm_start(tmp_path, capsys):
+    from trajdiffuser.cli import main
+
+    problem = sample_problem(2, 4).replace(stc_aoa=StcAoa())
+    path = tmp_path / "p.json"
+    path.write_text(json.dumps(problem.to_dict()))
+    rc = main(["land", str(path), "--samples", "3", "--steps", "5", "--compose", "product:stc_aoa",
+               "--out", str(tmp_path / "out"), "--json"])
+    s = json.loads(capsys.readouterr().out)
+    assert rc in (0, 1) and s["samples"] == 3 and "stc_aoa" in s["out_of_distribution_fields"]
+    if s["converged"]:
+        assert s["check"]["passed"]
+
+
+def test_evaluate_compose_small(tmp_path, model, drag_model_dir, small_store):
+    from trajdiffuser.evaluate.compose import evaluate_compose
+
+    drag = load_drag_model(drag_model_dir, model)
+    r = evaluate_compose(model, tmp_path, budget="small", data=small_store.path, drag_model=drag)
+    for key in ("alone", "product", "negation", "product_mcmc"):
+        row = r["stc"]["rows"][key]
+        assert 0 <= row["violation_percent"] <= 100 and row["nodes"] == 8 * 20
+    assert r["stc"]["rows"]["alone"]["paper_percent"] == 15.8
+    assert set(r["stc_warm_start"]["summary"]) == {"cold", "uncomposed", "negation:stc_aoa", "product:stc_aoa"}
+    assert [row["T"] for row in r["bound"]["rows"]] == [200, 400, 600, 800]
+    bounds = [row["bound"] for row in r["bound"]["rows"]]
+    assert all(np.isfinite(bounds)) and bounds == sorted(bounds)  # more steps, more terms summed
+    assert set(r["targets"]) >= {"product_mcmc_violation_le_1pct", "negation_violation_le_0.6pct"}
+    for name in ("compose.json", "stc_violation.png", "bound.png", "drag_positions.png", "drag_velocity.png"):
+        assert (tmp_path / name).is_file()
