@@ -5,12 +5,17 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 PIP_FLAGS := --disable-pip-version-check -q
 
-.PHONY: install demo test bench dataset model clean
+.PHONY: install demo test bench dataset model drag-model clean
 
 # The shipped model, reproduced from scratch (hours on this 2-core CPU; both steps resume).
 DATA       := data/paper-seed1
 MODEL_DIR  := data/models/unet1d-seed1
 TRAIN_ARGS := --arch unet1d --batch 100 --steps 14000 --seed 0
+# The shipped 3-DoF drag model (for --compose product:drag): minutes; trained in the shipped
+# model's scaled space (train's --scaler-from defaults to it).
+DRAG_DATA      := data/drag-seed1
+DRAG_MODEL_DIR := data/models/drag-seed1
+DRAG_ARGS      := --batch 100 --steps 6000 --seed 0
 
 install: $(STAMP)
 
@@ -38,6 +43,13 @@ model: dataset
 	$(VENV)/bin/trajdiffuser train --data $(DATA) --out $(MODEL_DIR) $(TRAIN_ARGS) \
 		$$(test -f $(MODEL_DIR)/train_state.json && echo --resume)
 	cp $(MODEL_DIR)/model.json $(MODEL_DIR)/model.safetensors src/trajdiffuser/models/default/
+
+drag-model: install
+	$(VENV)/bin/trajdiffuser generate --dynamics drag3dof --n 20000 --seed 1 --out $(DRAG_DATA) --workers 2
+	$(VENV)/bin/trajdiffuser train --data $(DRAG_DATA) --out $(DRAG_MODEL_DIR) $(DRAG_ARGS) \
+		$$(test -f $(DRAG_MODEL_DIR)/train_state.json && echo --resume)
+	mkdir -p src/trajdiffuser/models/drag
+	cp $(DRAG_MODEL_DIR)/model.json $(DRAG_MODEL_DIR)/model.safetensors src/trajdiffuser/models/drag/
 
 clean:
 	rm -rf $(VENV) out .pytest_cache

@@ -593,9 +593,12 @@ def format_compose_summary(r: dict) -> str:
             paper = f" (paper {row['paper_percent']} %)" if row.get("paper_percent") is not None and key == "stc" else ""
             rows.append((f"STC V_alpha={s['V_alpha']:g} {name}",
                          f"{row['violation_percent']:.1f} % violated{paper}, dynamics x{_fmt(row['dynamics_ratio_to_alone'])}"))
-    for kind, row in r["stc_warm_start"]["summary"].items():
-        rows.append((f"STC SCvx from {kind}", f"{row['converged']}/{row['n']} converged, median iterations "
-                                             f"{_fmt(row['iterations_median'])}"))
+    for key in ("stc_warm_start", "stc_warm_start_stress"):
+        w = r[key]
+        for kind, row in w["summary"].items():
+            rows.append((f"STC V_alpha={w['V_alpha']:g} SCvx from {kind}",
+                         f"{row['converged']}/{row['n']} converged, median iterations {_fmt(row['iterations_median'])}, "
+                         f"paired {_fmt(w['paired_iterations_median'].get(kind))}"))
     for row in r["bound"]["rows"]:
         rows.append((f"bound T={row['T']}", _fmt(row["bound"])))
     for k, v in r["drag"]["relative_change"].items():

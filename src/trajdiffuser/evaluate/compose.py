@@ -129,14 +129,17 @@ def plot_stc(samples: dict[str, tuple[np.ndarray, np.ndarray]], path: Path) -> P
 # ---------------------------------------------------------------------------------------
 
 def stc_warm_start(model, n_problems: int = 20, seed: int = HELDOUT_SEED, samples: int = 8,
-                   specs: tuple[str, ...] = ("negation:stc_aoa", "product:stc_aoa"), sampling=None) -> dict[str, Any]:
+                   specs: tuple[str, ...] = ("negation:stc_aoa", "product:stc_aoa"), sampling=None,
+                   stc: StcAoa = StcAoa()) -> dict[str, Any]:
     """Held-out problems with the STC enabled; per start kind, the best-ranked of `samples`
-    samples warm-starts SCvx once (no fallback), cold is the optimizer alone."""
+    samples warm-starts SCvx once (no fallback), cold is the optimizer alone. The composed
+    energies take the STC's parameters from the problem. `triggered_fraction`: the share of
+    nodes of the cold solutions where the STC is triggered (|v| > V_alpha)."""
     from ..compose import SamplerSettings, build, parse_spec, sample_composed
     from ..guidance import warm_start_score
 
     sampling = sampling or SamplerSettings("reverse", steps=20)
-    problems = [p.replace(stc_aoa=StcAoa()) for p in (sample_problem(seed, i) for i in range(n_problems))
+    problems = [p.replace(stc_aoa=stc) for p in (sample_problem(seed, i) for i in range(n_problems))
                 if p.infeasibility_reason() is None]
     kinds = {"cold": None, "uncomposed": {"energy": "model"}, **{s: parse_spec(s) for s in specs}}
     per_kind: dict[str, list[dict[str, Any]]] = {k: [] for k in kinds}
@@ -152,7 +155,8 @@ def stc_warm_start(model, n_problems: int = 20, seed: int = HELDOUT_SEED, sample
                 guess = Trajectory(out.z[best], float(out.t_f[best]))
             r = solve(problem, warm_start=guess)
             per_kind[kind].append({"status": r.status, "converged": r.converged, "iterations": r.iterations,
-                                   "t_f": r.t_f if r.converged else None, "wall_s": time.perf_counter() - t0})
+                                   "t_f": r.t_f if r.converged else None, "wall_s": time.perf_counter() - t0,
+                                   "z": r.trajectory.z if r.converged else None})
     summary = {}
     for kind, rows in per_kind.items():
         conv = [r for r in rows if r["converged"]]
@@ -161,10 +165,15 @@ def stc_warm_start(model, n_problems: int = 20, seed: int = HELDOUT_SEED, sample
                          "iterations_median": float(np.median([r["iterations"] for r in conv])) if conv else None,
                          "iterations_mean": float(np.mean([r["iterations"] for r in conv])) if conv else None,
                          "wall_median_s": float(np.median([r["wall_s"] for r in rows])) if rows else None}
+    triggered = [np.linalg.norm(r["z"][3:6], axis=0) > stc.V_alpha for r in per_kind["cold"] if r["converged"]]
+    for rows in per_kind.values():
+        for r in rows:
+            r.pop("z", None)
     both = [j for j in range(len(problems)) if all(per_kind[k][j]["converged"] for k in kinds)]
     paired = {k: float(np.median([per_kind[k][j]["iterations"] for j in both])) if both else None for k in kinds}
-    return {"seed": seed, "n_problems": len(problems), "samples": samples, "sampling": sampling.to_dict(),
-            "summary": summary, "paired_iterations_median": paired, "n_paired": len(both)}
+    return {"seed": seed, "V_alpha": stc.V_alpha, "n_problems": len(problems), "samples": samples,
+            "sampling": sampling.to_dict(), "summary": summary, "paired_iterations_median": paired,
+            "n_paired": len(both), "triggered_fraction": float(np.mean(triggered)) if triggered else None}
 
 
 # ---------------------------------------------------------------------------------------
@@ -322,6 +331,8 @@ def evaluate_compose(model, out_dir: str | Path, budget: str = "full", data: str
     plot_stc(stress.pop("_samples"), out / "stc_violation_stress.png")
     tick("STC violation")
     warm = stc_warm_start(model, n_problems=b["warm_problems"], samples=b["warm_samples"])
+    warm_stress = stc_warm_start(model, n_problems=b["warm_problems"], samples=b["warm_samples"],
+                                 stc=StcAoa(V_alpha=STRESS_V_ALPHA))
     tick("STC warm starts")
     bound = bound_experiment(model, data, n=b["n"], seed=seed)
     plot_bound(bound, out / "bound.png")
@@ -331,7 +342,7 @@ def evaluate_compose(model, out_dir: str | Path, budget: str = "full", data: str
     for key in ("alone", "product_drag"):
         drag[key] = {k: v for k, v in drag[key].items() if not k.startswith("_")}
     tick("drag")
-    report = {"budget": budget, "stc": stc, "stc_stress": stress, "stc_warm_start": warm, "bound": bound, "drag": drag,
+    report = {"budget": budget, "stc": stc, "stc_stress": stress, "stc_warm_start": warm, "stc_warm_start_stress": warm_stress, "bound": bound, "drag": drag,
               "targets": targets(stc, warm), "wall_s": time.perf_counter() - t0,
               "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
     (out / "compose.json").write_text(dumps(report, indent=2) + "\n")

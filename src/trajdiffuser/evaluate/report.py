@@ -39,6 +39,7 @@ def make_report(out_dir: str | Path, budget: str = "small", model=None, progress
     from ..dataset import GenerateConfig, generate
     from ..diffusion import TrajDiffuser
     from .paper import degree_of_optimality, plot_runtime, runtime
+    from .compose import evaluate_compose
     from .samples import evaluate_samples
 
     if budget not in BUDGETS:
@@ -47,7 +48,7 @@ def make_report(out_dir: str | Path, budget: str = "small", model=None, progress
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     model = model or TrajDiffuser.load()
-    step = _stepper(progress, 6)
+    step = _stepper(progress, 7)
     t0 = time.perf_counter()
     results: dict[str, Any] = {"budget": budget, "version": __version__, "machine": machine_info(),
                                "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
@@ -70,6 +71,8 @@ def make_report(out_dir: str | Path, budget: str = "small", model=None, progress
     results["runtime"] = runtime(model, counts=b["runtime_counts"], include_ddpm=b["ddpm"])
     plot_runtime(results["runtime"], out / "runtime.png")
     step("runtime")
+    results["compose"] = evaluate_compose(model, out / "compose", budget=budget, data=heldout)
+    step("composition (C-TrajDiffuser)")
     results["wall_s"] = time.perf_counter() - t0
     (out / "report.json").write_text(dumps(results, indent=2) + "\n")
     (out / "report.html").write_text(render_html(results, out))
@@ -93,6 +96,8 @@ def _stepper(progress, total: int):
 def render_html(r: dict[str, Any], out: Path) -> str:
     sections = [_overview(r), _warm_section(r), _quality_section(r, out), _optimality_section(r),
                 _runtime_section(r, out)]
+    if "compose" in r:
+        sections.append(_compose_section(r, out))
     body = "\n".join(f"<section><h2>{html.escape(s.title)}</h2>\n{s.html}</section>" for s in sections)
     return f"""<!doctype html>
 <html lang="en"><head><meta charset="utf-8"><title>TrajDiffuser report ({r['budget']})</title>
@@ -200,3 +205,38 @@ def _runtime_section(r: dict[str, Any], out: Path) -> Section:
                    _table(["trajectories", "diffusion DDIM", "diffusion DDPM", "SCvx sequential",
                            f"SCvx {r['runtime']['workers']} processes", "paper diffusion", "paper optimizer"], rows)
                    + _img(out, "runtime.png"))
+
+
+def _compose_section(r: dict[str, Any], out: Path) -> Section:
+    c = r["compose"]
+    parts = []
+    for key, title in (("stc", "paper trigger speed"), ("stc_stress", "lower trigger speed")):
+        s = c[key]
+        rows = [[name, row["violation_percent"], row.get("paper_percent"), row["dynamics_violation"]["mean"],
+                 row["dynamics_ratio_to_alone"], row.get("mean_accept"), row["wall_s"]] for name, row in s["rows"].items()]
+        parts.append(f"<h3>STC violation, V_alpha = {s['V_alpha']:g} ({title}), {s['n']} unconditional samples, "
+                     f"seed {s['seed']}</h3>" + _table(["set", "nodes violated [%]", "paper [%]", "dynamics violation",
+                                                        "x alone", "MALA accept", "wall [s]"], rows))
+    for key in ("stc_warm_start", "stc_warm_start_stress"):
+        w = c[key]
+        rows = [[kind, f"{v['converged']}/{v['n']}", v["iterations_median"], w["paired_iterations_median"].get(kind),
+                 v["wall_median_s"]] for kind, v in w["summary"].items()]
+        parts.append(f"<h3>SCvx with the STC enabled, V_alpha = {w['V_alpha']:g} ({w['n_problems']} held-out "
+                     f"problems, seed {w['seed']}; STC triggered at {_cell(w['triggered_fraction'])} of the cold "
+                     f"solutions' nodes)</h3>"
+                     + _table(["start", "converged", "median iterations",
+                               f"paired median ({w['n_paired']} all converged)", "median wall [s]"], rows))
+    b = c["bound"]
+    parts.append("<h3>Composition error bound (Eq. bound)</h3>"
+                 + _table(["T", f"bound (d = {b['d']})", "bound (paper's d = 2)"],
+                          [[row["T"], row["bound"], row["bound_paper_d2"]] for row in b["rows"]]))
+    d = c["drag"]
+    rows = [[k, d["alone"]["metrics"][k], d["product_drag"]["metrics"][k], v] for k, v in d["relative_change"].items()]
+    parts.append("<h3>Product with the 3-DoF drag model</h3>"
+                 + _table(["metric (mean over samples)", "TrajDiffuser", "x drag", "relative change"], rows))
+    parts.append("<h3>Targets</h3>" + _table(["target", "measured", ""],
+                                             [[k, str(v["value"]), v["met"]] for k, v in c["targets"].items()]))
+    figures = "".join(_img(out, f"compose/{name}") for name in
+                      ("stc_violation.png", "stc_violation_stress.png", "bound.png", "drag_positions.png",
+                       "drag_velocity.png"))
+    return Section("C-TrajDiffuser: composition at sampling time", "".join(parts) + figures)
