@@ -32,16 +32,15 @@ T_F_TOL = 1e-4  # agreement of t_f between independent routes to the same optimu
 MIRROR_Z_TOL = 1e-3  # agreement of the mirrored trajectory
 
 # ---------------------------------------------------------------------------------------
-# Known bug (see the report in test_default_result_is_stationary): with the default Settings,
-# SCvx stops on a point that is not stationary. w_tr grows 1.6x per iteration, which shrinks
-# the step geometrically, so the stopping rule (step <= 1e-4) fires while t_f is still
-# decreasing; the returned t_f then depends on the solver path (ECOS vs Clarabel), and a
-# restart with a light trust region keeps lowering it (a warm start from a converged solution
-# is polished at Settings.w_tr_polish, which hides this). These cases fail for that reason
-# (numbers measured at the time of writing; strict: a fix makes them XPASS, then drop the mark).
+# Known limitation: a few cold solves do not reach a stationary point within
+# Settings.freeze_after iterations (the iterates keep zigzagging); the paper's growing trust
+# region then freezes them, and the returned t_f depends on the solver path (ECOS vs Clarabel).
+# Earlier (geometric w_tr growth from the first iteration) every solve ended that way.
+# Cases marked with it fail for that reason (numbers measured at the time of writing; strict:
+# a fix makes them XPASS, then drop the mark).
 # ---------------------------------------------------------------------------------------
-NOT_STATIONARY = ("SCvx default settings stop at a non-stationary point (geometric w_tr growth "
-                  "freezes the iterate): t_f depends on the solver path")
+NOT_STATIONARY = ("SCvx ended at a frozen, non-stationary point (the trust region of the "
+                  "fallback after Settings.freeze_after iterations): t_f depends on the solver path")
 
 
 def xfail_not_stationary(measured: str):
@@ -148,10 +147,7 @@ def test_node_constraints(solved, index, solver):
 # ---------------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("index", cases(INDICES, {
-    0: "t_f(ecos) - t_f(clarabel) = -6.0e-4",
-    1: "t_f(ecos) - t_f(clarabel) = -5.0e-4",
-    2: "t_f(ecos) - t_f(clarabel) = +9.5e-4",
-    3: "t_f(ecos) - t_f(clarabel) = -1.3e-3",
+    2: "t_f(ecos) - t_f(clarabel) = -1.3e-4 (39 iterations, frozen after 25)",
 }))
 def test_solvers_agree_on_t_f(solved, index):
     _, rc = solved(index, "clarabel")
@@ -181,7 +177,10 @@ def test_mirror_map_is_a_symmetry_of_the_check(solved):
     assert cm.terminal_position_error == pytest.approx(r.check.terminal_position_error, rel=1e-6, abs=1e-12)
 
 
-@pytest.mark.parametrize("index,solver", PROBLEM_SOLVER)
+@pytest.mark.parametrize("index,solver", cases(PROBLEM_SOLVER, {
+    (2, "clarabel"): "the restart goes on from the frozen t_f 2.6403 to the stationary 2.5504 (29 iterations)",
+    (2, "ecos"): "the restart goes on from the frozen t_f 2.6402 to the stationary 2.5504",
+}))
 def test_warm_start_from_solution(solved, index, solver):
     p, r = solved(index, solver)
     w = solve(p, warm_start=r.trajectory, settings=Settings(solver=solver))
@@ -191,14 +190,15 @@ def test_warm_start_from_solution(solved, index, solver):
 
 
 # ---------------------------------------------------------------------------------------
-# the known bug, shown against a reference stationary point
+# stationarity, shown against a reference stationary point
 # ---------------------------------------------------------------------------------------
 
 REF_INDEX = 1
-# A constant, light trust-region weight (no growth; capped by w_tr_max, so that no warm-start
-# rule can raise it) lets SCvx run on until the step is small because the point is
+# A constant, light trust-region weight (w_tr_min = w_tr_max, and no fallback growth) and a
+# tight stationarity tolerance let SCvx run on until t_f no longer moves because the point is
 # stationary, not because the trust region froze it.
-REF_SETTINGS = Settings(w_tr=0.003, w_tr_warm=0.003, w_tr_max=0.003, w_tr_growth=1.0, max_iterations=400)
+REF_SETTINGS = Settings(w_tr=0.003, w_tr_warm=0.003, w_tr_min=0.003, w_tr_max=0.003, w_tr_growth=1.0,
+                        freeze_after=400, opt_tol=1e-8, max_iterations=400)
 
 
 @pytest.fixture(scope="module")
@@ -220,11 +220,10 @@ def test_reference_point_is_stationary(reference, solver):
     assert abs(w.t_f - ref.t_f) <= T_F_TOL
 
 
-@pytest.mark.xfail(strict=True, reason=f"{NOT_STATIONARY}; measured on seed 0 index 1: default t_f 3.6854 "
-                                       "vs stationary t_f 3.3895 (+8.7 %)")
 def test_default_result_is_stationary(reference):
-    """Default Settings should return a point at least as good as the reference stationary
-    point reached from it (to T_F_TOL)."""
+    """Default Settings return a point at least as good as the reference stationary point
+    reached from it (to T_F_TOL). (Was a strict xfail with the geometric w_tr growth: default
+    t_f 3.6854 vs stationary 3.3895, +8.7 %.)"""
     _, r, ref = reference
     assert r.t_f <= ref.t_f + T_F_TOL, f"default t_f {r.t_f:.6f}, stationary t_f {ref.t_f:.6f}"
 
@@ -308,13 +307,18 @@ def test_history_and_time_split(solved, index, solver):
         for f in dataclasses.fields(h):
             v = getattr(h, f.name)
             assert math.isfinite(v), f.name
-            if f.name != "cost":
+            if f.name not in ("cost", "rho"):  # rho < 0: the step increased J
                 assert v >= 0, f"{f.name} = {v}"
     assert r.history[-1].t_f == r.t_f
     last = r.history[-1]
     s = Settings()
-    assert last.nu_norm <= s.nu_tol and last.step <= s.step_tol and last.defect <= s.defect_tol
-    assert all(b.w_tr >= a.w_tr for a, b in zip(r.history, r.history[1:]))
+    assert last.nu_norm <= s.nu_tol and last.defect <= s.defect_tol
+    assert abs(last.t_f - r.history[-2].t_f) <= s.opt_tol
+    # the weight moves only by the trust-region update's factors, within its bounds
+    factors = {1.0, s.w_tr_factor, 1 / s.w_tr_factor, s.w_tr_growth}
+    for a, b in zip(r.history, r.history[1:]):
+        assert s.w_tr_min <= b.w_tr <= s.w_tr_max
+        assert any(b.w_tr == pytest.approx(a.w_tr * f, rel=1e-12) for f in factors) or b.w_tr in (s.w_tr_min, s.w_tr_max)
     split = [r.time_discretize_s, r.time_solve_s, r.time_check_s, r.time_other_s]
     assert all(t >= 0 for t in split) and r.time_discretize_s > 0 and r.time_solve_s > 0 and r.time_check_s > 0
     assert sum(split) == pytest.approx(r.wall_s, rel=1e-6, abs=1e-6)

@@ -5,18 +5,30 @@ trajectory, the per-iteration history and the time split. A result only says `co
 passed the independent nonlinear check of `check.py`.
 
 Each iteration linearizes about the current iterate, solves the convex subproblem and takes
-its solution (the paper's penalized trust region: no accept/reject test). The proximal
-trust-region weight starts small (w_tr, large steps) and grows by w_tr_growth every iteration
-(the paper's iteration-dependent w_Delta^i), so the steps shrink geometrically and the
-sequence settles even along the long, nearly flat valleys of this problem family (fast
-attitude dynamics make many attitude profiles almost equally good).
+its solution (the paper's penalized trust region). The proximal trust-region weight w_tr (a
+large weight is a small region) adapts to the iterates:
+  * two consecutive steps that point the same way (cosine > cos_grow) mean the iterate is
+    crawling along a valley of t_f: the region grows (w_tr / w_tr_factor);
+  * steps that zigzag (cosine < cos_shrink) mean the linearization is trusted too far, and so
+    does a step whose actual decrease of the nonlinear penalized cost
+        J = t_f + w_merit (|defects|_1 + |STC violation|_1)
+    is far below its predicted decrease (ratio rho < rho_shrink): the region shrinks.
+Small weights give nearly Newton-like steps (the subproblem's cones carry the curvature), so
+SCvx runs on to a stationary point instead of freezing the iterate (the earlier geometric
+growth of w_tr did that, 6-9 % above the stationary t_f). Steps are never rejected: with the
+L1 merit function a rejection test (Mao et al.'s ratio test) also rejects the good, nearly
+Newton steps near the solution (the Maratos effect) and was measured to cost iterations and
+convergences (docs/benchmarks.md). After freeze_after iterations the paper's rule takes over
+(w_tr grows by w_tr_growth per iteration), so that the few problems that keep zigzagging still
+end, at a frozen point.
 
 Stopping rule (all three at once, after a subproblem solve):
   * virtual control   max |nu| (and STC slack)                 <= nu_tol     (1e-6)
-  * step size         max(|dx|_inf, |du|_inf / T_max, |dt_f|)  <= step_tol   (1e-4)
+  * stationarity      |t_f change| of the step                  <= opt_tol    (1e-5)
   * nonlinear defect  max |x_k propagated - x_{k+1}|           <= defect_tol (1e-6)
 The defect is computed by the discretization about the new iterate, which the next iteration
-needs anyway, so the test costs nothing extra.
+needs anyway, so the test costs nothing extra. (The step itself is not tested: along the flat
+valleys the attitude profile keeps drifting by ~1e-3 long after t_f has settled.)
 """
 
 from __future__ import annotations
@@ -33,8 +45,8 @@ from ..errors import GuessError, UserError
 from ..layout import Trajectory, join
 from ..problem import Problem
 from .check import CheckReport, check_solution
-from .discretize import DEFAULT_SUBSTEPS, discretize
-from .subproblem import SOLVERS, Structure, Subproblem
+from .discretize import DEFAULT_SUBSTEPS, Discretization, discretize
+from .subproblem import SOLVERS, Structure, Subproblem, stc_value
 
 STATUSES = ("converged", "infeasible", "max_iterations", "solver_error", "time_limit")
 
@@ -45,22 +57,26 @@ class Settings:
 
     solver: str = "clarabel"  # clarabel | ecos | qoco
     max_iterations: int = 50
-    w_nu: float = 1e3  # virtual-control (and STC-slack) L1 weight
-    w_tr: float = 0.003  # trust-region (proximal) weight on |dz_k|^2 at the first iteration
-    w_tr_warm: float = 1.0  # ... when warm-started (the guess is trusted to be near a solution)
-    w_tr_growth: float = 1.6  # w_tr is multiplied by this every iteration (the paper's w_Delta^i)
+    w_nu: float = 1e3  # virtual-control (and STC-slack) L1 weight in the subproblem
+    w_tr: float = 0.003  # proximal trust-region weight on |dz_k|^2 at the first iteration
+    w_tr_warm: float = 0.003  # ... when warm-started
+    w_tr_min: float = 1e-4
     w_tr_max: float = 1e4
-    polish_defect: float = 1e-5  # a warm start with defects below this is only polished ...
-    w_tr_polish: float = 100.0  # ... at this weight (about where cold solves end)
+    w_tr_factor: float = 2.0  # the region grows / shrinks by dividing / multiplying w_tr by this
+    cos_grow: float = 0.3  # consecutive steps more aligned than this: grow the region
+    cos_shrink: float = -0.1  # less aligned than this (a zigzag): shrink it
+    rho_shrink: float = -1.0  # actual / predicted decrease of J below this: shrink it
+    w_merit: float = 10.0  # defect weight in J (above the dynamics multipliers, ~3 here)
+    freeze_after: int = 25  # after this many iterations w_tr grows by w_tr_growth per iteration ...
+    w_tr_growth: float = 1.6  # ... (the paper's w_Delta^i), so that every solve ends
     w_sigma_ratio: float = 1.0  # proximal weight on (t_f - t_f,ref)^2, relative to w_tr
     w_reg: float = 0.0  # optional regularization weight on |T_lateral|^2 (smoother thrust)
     nu_tol: float = 1e-6
-    step_tol: float = 1e-4
+    opt_tol: float = 1e-5  # stationarity: |t_f change| of the last step, seconds
     defect_tol: float = 1e-6
     substeps: int = DEFAULT_SUBSTEPS  # RK4 steps per interval in the discretization
     check: bool = True  # run the independent nonlinear check on convergence
     time_limit_s: float | None = None  # stop with status time_limit once a solve has run this long
-
 
     def __post_init__(self) -> None:
         if self.solver not in SOLVERS:
@@ -80,6 +96,7 @@ class Iteration:
     step: float  # max |z - z_ref| and |dt_f|
     defect: float  # nonlinear defect of the new iterate
     w_tr: float  # trust-region weight used
+    rho: float  # actual / predicted decrease of the penalized cost J (0 where nothing was predicted)
     solver_s: float  # time inside the conic solver
     subproblem_s: float  # time in CVXPY's solve() (parameter mapping + solver + unpacking)
     discretize_s: float
@@ -153,53 +170,51 @@ def solve(problem: Problem, warm_start: Trajectory | None = None, settings: Sett
         return SolveResult("infeasible", False, 0, math.nan, None, reason=reason, solver=settings.solver,
                            wall_s=time.perf_counter() - t_start, warm_start=warm_start is not None)
     guess = cold_start(problem) if warm_start is None else _fit_guess(problem, warm_start)
-    veh = Vehicle.from_problem(problem)
     sub = get_subproblem(Structure(problem.K, problem.stc_aoa is not None))
     sub.set_problem(problem)
 
-    X, U, sigma = np.array(guess.x), np.array(guess.u), guess.t_f
-    t_disc = t_solve = 0.0
-    t0 = time.perf_counter()
-    disc = discretize(X, U, sigma, veh, settings.substeps)
-    t_disc += time.perf_counter() - t0
+    ev = _Evaluator(problem, Vehicle.from_problem(problem), settings)
+    cur = ev(np.array(guess.x), np.array(guess.u), guess.t_f)
     history: list[Iteration] = []
-    w_tr = _initial_weight(warm_start is not None, float(np.abs(disc.defect).max()), settings)
+    w_tr = settings.w_tr if warm_start is None else settings.w_tr_warm
+    prev_step = None
     status, why = "max_iterations", f"not converged in {settings.max_iterations} iterations"
     for it in range(1, settings.max_iterations + 1):
-        if not _finite(disc):  # a wild guess or iterate overflowed the dynamics
+        if not _finite(cur.disc):  # a wild guess or iterate overflowed the dynamics
             status, why = "solver_error", (f"the linearization about iterate {it - 1} is not finite (the guess or "
                                            f"an iterate is far outside the flight envelope)")
             break
         sub.set_weights(settings.w_nu, w_tr, w_tr * settings.w_sigma_ratio, settings.w_reg)
-        sub.set_iterate(X, U, sigma, disc)
+        sub.set_iterate(cur.X, cur.U, cur.sigma, cur.disc)
         t0 = time.perf_counter()
         cvx_status, Xn, Un, sn, nu = sub.solve(settings.solver)
         dt_solve = time.perf_counter() - t0
-        t_solve += dt_solve
+        ev.t_solve += dt_solve
         if Xn is None:
             status, why = "solver_error", f"subproblem {it}: {cvx_status}"
             break
-        slack = np.abs(nu).max()
-        if problem.stc_aoa is not None:
-            slack = max(slack, np.abs(sub.s.value).max())
-        step = float(max(np.abs(Xn - X).max(), np.abs(Un - U).max() / problem.T_max, abs(sn - sigma)))
-        X, U, sigma = Xn, Un, sn
-        t0 = time.perf_counter()
-        disc = discretize(X, U, sigma, veh, settings.substeps)
-        dt_disc = time.perf_counter() - t0
-        t_disc += dt_disc
-        defect = float(np.abs(disc.defect).max())
+        s_stc = np.abs(sub.s.value) if problem.stc_aoa is not None else np.zeros(0)
+        slack = float(max(np.abs(nu).max(), s_stc.max(initial=0.0)))
+        model = sn + settings.w_merit * (np.abs(nu).sum() + s_stc.sum())  # L: J as the subproblem predicts it
+        new = ev(Xn, Un, sn)
+        rho = _ratio(cur.J - new.J, cur.J - model)
+        step = np.concatenate([(Xn - cur.X).ravel(), (Un - cur.U).ravel(), [sn - cur.sigma]])
+        d_sigma = abs(sn - cur.sigma)
+        size = float(max(np.abs(Xn - cur.X).max(), np.abs(Un - cur.U).max() / problem.T_max, d_sigma))
         stats = sub.problem.solver_stats
-        history.append(Iteration(it, sigma, float(sub.problem.value), float(slack), step, defect, w_tr,
-                                 float(stats.solve_time or 0.0), dt_solve, dt_disc))
-        if slack <= settings.nu_tol and step <= settings.step_tol and defect <= settings.defect_tol:
+        history.append(Iteration(it, sn, float(sub.problem.value), slack, size, new.defect, w_tr, rho,
+                                 float(stats.solve_time or 0.0), dt_solve, new.discretize_s))
+        cur = new
+        if slack <= settings.nu_tol and d_sigma <= settings.opt_tol and new.defect <= settings.defect_tol:
             status, why = "converged", ""
             break
         if settings.time_limit_s is not None and time.perf_counter() - t_start > settings.time_limit_s:
             status, why = "time_limit", f"stopped after {it} iterations: time limit {settings.time_limit_s:g} s"
             break
-        w_tr = min(w_tr * settings.w_tr_growth, settings.w_tr_max)
+        w_tr = _next_weight(w_tr, it, _cosine(step, prev_step), rho, settings)
+        prev_step = step
 
+    X, U, sigma = cur.X, cur.U, cur.sigma
     if status == "converged":
         U = _clip_thrust(U, problem)
     traj = Trajectory(join(X, U), sigma) if np.all(np.isfinite(X)) and sigma > 0 else None
@@ -214,6 +229,7 @@ def solve(problem: Problem, warm_start: Trajectory | None = None, settings: Sett
                    f"{report.terminal_position_error:.2e}, velocity {report.terminal_velocity_error:.2e}, "
                    f"constraint violation {report.max_constraint_violation:.2e})")
     wall = time.perf_counter() - t_start
+    t_disc, t_solve = ev.t_disc, ev.t_solve
     return SolveResult(
         status=status, converged=status == "converged", iterations=len(history),
         t_f=sigma if traj is not None else math.nan, trajectory=traj, reason=why, history=history,
@@ -230,14 +246,63 @@ def _clip_thrust(U: np.ndarray, problem: Problem) -> np.ndarray:
     return U * (np.clip(norm, problem.T_min, problem.T_max) / norm)
 
 
-def _initial_weight(warm: bool, defect: float, settings: Settings) -> float:
-    """Cold starts begin with large steps. A warm start that already satisfies the dynamics
-    (e.g. a converged solution) is only polished, at a large weight, so that SCvx does not
-    wander along the nearly flat valleys of t_f; other warm starts begin at w_tr_warm."""
-    if not warm:
-        return settings.w_tr
-    w = settings.w_tr_polish if defect <= settings.polish_defect else settings.w_tr_warm
-    return min(w, settings.w_tr_max)
+@dataclass(frozen=True)
+class _Iterate:
+    """An iterate with its discretization (which the next subproblem needs) and its J."""
+    X: np.ndarray
+    U: np.ndarray
+    sigma: float
+    disc: Discretization
+    defect: float  # max |defect|
+    J: float  # t_f + w_merit (|defects|_1 + |STC violation|_1)
+    discretize_s: float
+
+
+class _Evaluator:
+    """Discretizes iterates and evaluates J; accumulates the discretization and solve times."""
+
+    def __init__(self, problem: Problem, veh: Vehicle, settings: Settings) -> None:
+        self.problem, self.veh, self.settings = problem, veh, settings
+        self.t_disc = self.t_solve = 0.0
+
+    def __call__(self, X: np.ndarray, U: np.ndarray, sigma: float) -> _Iterate:
+        t0 = time.perf_counter()
+        disc = discretize(X, U, sigma, self.veh, self.settings.substeps)
+        dt = time.perf_counter() - t0
+        self.t_disc += dt
+        violation = float(np.abs(disc.defect).sum())
+        stc = self.problem.stc_aoa
+        if stc is not None:
+            h = stc_value(X, stc.V_alpha, math.radians(stc.alpha_max_deg))
+            violation += float(np.maximum(h, 0.0).sum())
+        J = sigma + self.settings.w_merit * violation
+        return _Iterate(X, U, sigma, disc, float(np.abs(disc.defect).max()), J if math.isfinite(J) else math.inf, dt)
+
+
+def _ratio(actual: float, predicted: float) -> float:
+    """Actual / predicted decrease of J; 0 (no information) where nothing was predicted (a
+    guess outside the convex constraints) or J overflowed."""
+    if not predicted > 0 or not math.isfinite(actual):
+        return 0.0
+    return float(np.clip(actual / predicted, -1e6, 1e6))
+
+
+def _cosine(a: np.ndarray, b: np.ndarray | None) -> float | None:
+    if b is None:
+        return None
+    norm = float(np.linalg.norm(a) * np.linalg.norm(b))
+    return float(a @ b) / norm if norm > 0 else 0.0
+
+
+def _next_weight(w: float, it: int, cosine: float | None, rho: float, settings: Settings) -> float:
+    """The trust-region update (see the module docstring)."""
+    if it > settings.freeze_after:
+        w *= settings.w_tr_growth
+    elif cosine is not None and (cosine < settings.cos_shrink or rho < settings.rho_shrink):
+        w *= settings.w_tr_factor
+    elif cosine is not None and cosine > settings.cos_grow:
+        w /= settings.w_tr_factor
+    return min(max(w, settings.w_tr_min), settings.w_tr_max)
 
 
 def _fit_guess(problem: Problem, guess: Trajectory) -> Trajectory:
