@@ -21,7 +21,7 @@ from .constraints import (Inequality, all_of, body_axis, gimbal, glideslope, ine
                           stc_aoa_violation, thrust_bounds)
 from .energy import ConstraintEnergy, Energy, Mixture, ModelEnergy, Negation, Product, level_sigma
 from .drag import SHIPPED_DRAG_MODEL, load_drag_model
-from .sampling import ComposedSample, SamplerSettings, sample_composed
+from .sampling import SamplerSettings, sample_composed
 from .spec import LEAVES, OPS, SHORTHANDS, ComposeError, Composition, build, describe, parse_spec
 from .mcmc import (KERNELS, SAMPLERS, free_entries, hmc_step, mala_step, mcmc_step_sizes, reverse_step,
                    sample_hmc, sample_mala, sample_reverse, sample_ula, ula_step)
@@ -32,6 +32,6 @@ __all__ = [
     "gimbal", "glideslope", "max_time",
     "SAMPLERS", "KERNELS", "sample_reverse", "sample_ula", "sample_mala", "sample_hmc", "ula_step",
     "mala_step", "hmc_step", "reverse_step", "mcmc_step_sizes", "free_entries",
-    "SamplerSettings", "ComposedSample", "sample_composed", "parse_spec", "build", "describe", "Composition",
+    "SamplerSettings", "sample_composed", "parse_spec", "build", "describe", "Composition",
     "ComposeError", "OPS", "LEAVES", "SHORTHANDS", "load_drag_model", "SHIPPED_DRAG_MODEL",
 ]

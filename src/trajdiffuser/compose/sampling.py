@@ -8,12 +8,12 @@
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 
-from ..diffusion.model import impose_boundary
+from ..diffusion.model import SampleResult, impose_boundary
 from ..diffusion.representation import N_CHANNELS
 from ..errors import UserError
 from ..problem import Problem
@@ -62,19 +62,8 @@ class SamplerSettings:
         return {**self.__dict__, "steps": self.resolved_steps()}
 
 
-@dataclass
-class ComposedSample:
-    z: np.ndarray  # (n, 17, K) physical
-    t_f: np.ndarray  # (n,)
-    wall_s: float
-    sampler: str
-    steps: int
-    conditional: bool
-    stats: dict = field(default_factory=dict)  # MCMC: accept rates per level and per sample
-
-
 def sample_composed(model, energy: Energy, problem: Problem | None, n: int,
-                    settings: SamplerSettings = SamplerSettings(), seed: int = 0) -> ComposedSample:
+                    settings: SamplerSettings = SamplerSettings(), seed: int = 0) -> SampleResult:
     """n samples of `energy` (built for this problem or unconditional), in physical units.
     Boundary conditions are inpainted as in TrajDiffuser.sample; deterministic for a seed."""
     if n < 1:
@@ -95,7 +84,7 @@ def sample_composed(model, energy: Energy, problem: Problem | None, n: int,
     z, t_f = model.scaler.decode(x)
     if problem is not None:
         impose_boundary(z, problem)
-    return ComposedSample(z, t_f, time.perf_counter() - t0, settings.sampler, steps, problem is not None,
+    return SampleResult(z, t_f, time.perf_counter() - t0, settings.sampler, steps, problem is not None,
                           _json_stats(stats))
 
 

@@ -8,7 +8,7 @@
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
@@ -33,6 +33,7 @@ class SampleResult:
     sampler: str
     steps: int
     conditional: bool
+    stats: dict = field(default_factory=dict)  # composed MCMC sampling: accept rates per level and sample
 
 
 class TrajDiffuser:
