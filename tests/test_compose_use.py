@@ -80,6 +80,14 @@ def test_drag_store_holds_the_rows_the_model_defines(drag_store):
     np.testing.assert_array_equal(z[3, GROUPS["T"]], T[0])
 
 
+def test_data_plot_draws_a_drag_store(drag_store, tmp_path):
+    from trajdiffuser.cli import main
+
+    out = tmp_path / "drag.png"
+    assert main(["data", "plot", str(drag_store.path), "--out", str(out), "--n", "5"]) == 0
+    assert out.stat().st_size > 10_000
+
+
 def test_drag_store_refuses_to_resume_as_6dof(drag_store):
     from trajdiffuser.dataset import GenerateConfig, StoreError, generate
 

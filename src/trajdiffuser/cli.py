@@ -413,14 +413,19 @@ def cmd_data_info(args: argparse.Namespace) -> int:
 def cmd_data_plot(args: argparse.Namespace) -> int:
     from .dataset import TrajectoryStore
     from .layout import Trajectory
-    from .plotting import plot_trajectories
+    from .plotting import Curves, plot_trajectories
 
     _check_writable(args.out)
-    data = TrajectoryStore.open(args.data).read("converged", fields=["z", "t_f"])
+    store = TrajectoryStore.open(args.data)
+    data = store.read("converged", fields=["z", "t_f"])
     if len(data["t_f"]) == 0:
         raise UserError(f"{args.data}: no converged trajectories to plot")
-    trajs = [Trajectory(z, t) for z, t in zip(data["z"][: args.n], data["t_f"][: args.n])]
-    print(f"wrote {plot_trajectories(trajs, args.out, title='numerical optimizer')}")
+    pairs = list(zip(data["z"][: args.n], data["t_f"][: args.n]))
+    if store.meta.get("rows"):  # a partial model's store (drag3dof): the other rows are NaN, drawn as gaps
+        trajs, title = [Curves(z, t) for z, t in pairs], f"{store.meta['dynamics']} model (rows {', '.join(store.meta['rows'])})"
+    else:
+        trajs, title = [Trajectory(z, t) for z, t in pairs], "numerical optimizer"
+    print(f"wrote {plot_trajectories(trajs, args.out, title=title)}")
     return EXIT_OK
 
 

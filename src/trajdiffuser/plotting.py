@@ -9,6 +9,8 @@ inertial axes 2 and 3 are the plot's horizontal x and y.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 from pathlib import Path
 from typing import TYPE_CHECKING, Sequence
 
@@ -196,6 +198,19 @@ _COMPONENT_PANELS: tuple[tuple[str, int, str], ...] = (
     ("T", -1, "|T|"), ("T", 14, "T_1 (body)"), ("T", 15, "T_2 (body)"), ("T", 16, "T_3 (body)"))
 
 
+@dataclass(frozen=True)
+class Curves:
+    """A trajectory for plotting only: z (17, K) may hold NaN (rows a partial model, such as
+    the 3-DoF drag model, does not define), which matplotlib draws as gaps."""
+
+    z: np.ndarray
+    t_f: float
+
+    @property
+    def times(self) -> np.ndarray:
+        return np.linspace(0.0, float(self.t_f), self.z.shape[1])
+
+
 def plot_trajectories(trajs: Sequence[Trajectory], path: str | Path, title: str | None = None,
                       references: Sequence[Trajectory] = (), label: str = "trajectories",
                       reference_label: str = "numerical optimizer") -> Path:
@@ -229,8 +244,8 @@ def plot_trajectories(trajs: Sequence[Trajectory], path: str | Path, title: str 
     _ground(ax3)
     ax3.set_xlabel("r_2"), ax3.set_ylabel("r_3"), ax3.set_zlabel("r_up")
     ax3.set_title("position")
-    for ax, (_, _, label) in zip(axes, _COMPONENT_PANELS):
-        ax.set_title(label, fontsize=10)
+    for ax, (_, _, panel) in zip(axes, _COMPONENT_PANELS):
+        ax.set_title(panel, fontsize=10)
         ax.grid(True, alpha=0.3)
         ax.tick_params(labelsize=8)
     for ax in axes[-4:]:
