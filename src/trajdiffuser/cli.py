@@ -7,6 +7,7 @@ demo.run_demo, bench.bench_solve ...). This is the only module that prints or ex
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import sys
 import time
@@ -265,6 +266,8 @@ def cmd_land(args: argparse.Namespace) -> int:
     model = TrajDiffuser.load(args.model)
     Path(args.out).mkdir(parents=True, exist_ok=True)
     compose, sampling = _compose_from_args(args)
+    if sampling is not None and args.steps is None and sampling.sampler == "reverse":
+        sampling = dataclasses.replace(sampling, steps=LandSettings.steps)  # land's few-step default
     if problem.K != model.K and (compose is not None or sampling is not None):
         raise UserError(f"--compose / --sampler: the model was trained with K = {model.K} nodes; the problem has K = {problem.K}")
     settings = LandSettings(samples=args.samples, tries=args.tries, seed=args.seed, solver=Settings(solver=args.solver),
@@ -290,6 +293,10 @@ def format_land_summary(s: dict) -> str:
             ("iterations", f"{s['iterations']} (all solves: {s['iterations_total']})"),
             ("sampling", f"{s['sample_s']:.3f} s for {s['samples']} samples"), ("solve", f"{s['solve_s']:.3f} s"),
             ("wall", f"{s['wall_s']:.3f} s")]
+    how = s.get("sampling") or {}
+    if how.get("compose") or how.get("sampler") not in (None, "ddim"):
+        accept = f", MCMC acceptance {how['mean_accept']:.2f}" if how.get("mean_accept") is not None else ""
+        rows.append(("warm starts", f"{how.get('compose') or 'model alone'}, {how['sampler']} x {how['steps']}{accept}"))
     if not s["in_distribution"]:
         rows.append(("note", "out of the training distribution: " + ", ".join(s["out_of_distribution_fields"])))
     if s.get("cold"):

@@ -56,6 +56,7 @@ class LandResult:
     in_distribution: bool
     out_of_distribution_fields: list[str]
     cold: SolveResult | None = None  # with compare=True: a cold solve of the same problem
+    sampling: dict[str, Any] = field(default_factory=dict)  # how the warm starts were drawn
 
     @property
     def converged(self) -> bool:
@@ -69,7 +70,7 @@ class LandResult:
                "wall_s": self.wall_s, "fallback": self.fallback, "samples": len(self.scores),
                "tried": self.tried, "in_distribution": self.in_distribution,
                "out_of_distribution_fields": self.out_of_distribution_fields, "reason": r.reason,
-               "check": r.check.to_dict() if r.check else None}
+               "check": r.check.to_dict() if r.check else None, "sampling": self.sampling}
         if self.cold is not None:
             c = self.cold
             out["cold"] = {"status": c.status, "converged": c.converged, "iterations": c.iterations,
@@ -116,7 +117,7 @@ def land(problem: Problem, model=None, settings: LandSettings = LandSettings(), 
     cold = solve(problem, settings=settings.solver) if compare else None
     wall = time.perf_counter() - t0 - (cold.wall_s if cold is not None else 0.0)
     return LandResult(result, fallback, sample.wall_s, solve_s, wall, [float(scores[i]) for i in order], tried,
-                      not ood, ood, cold)
+                      not ood, ood, cold, sampling_summary(settings, sample))
 
 
 def draw_warm_starts(problem: Problem, model, settings: LandSettings):
@@ -131,6 +132,18 @@ def draw_warm_starts(problem: Problem, model, settings: LandSettings):
     sampling = settings.sampling or SamplerSettings(steps=settings.steps)
     energy = build(spec, model, problem, settings.samples).energy
     return sample_composed(model, energy, problem, settings.samples, sampling, seed=settings.seed)
+
+
+def sampling_summary(settings: LandSettings, sample) -> dict[str, Any]:
+    """What drew the warm starts: sampler, steps, composition (one line), MCMC acceptance."""
+    out = {"sampler": sample.sampler, "steps": sample.steps, "samples": settings.samples, "compose": None}
+    if settings.compose is not None:
+        from .compose import describe
+
+        out["compose"] = describe(settings.compose)
+    if sample.stats:
+        out["mean_accept"] = sample.stats.get("mean_accept")
+    return out
 
 
 def warm_start_score(problem: Problem, z: np.ndarray, t_f: float) -> float:
