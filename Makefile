@@ -10,7 +10,9 @@ PIP_FLAGS := --disable-pip-version-check -q
 # The shipped model, reproduced from scratch (hours on this 2-core CPU; both steps resume).
 DATA       := data/paper-seed1
 MODEL_DIR  := data/models/unet1d-seed1
-TRAIN_ARGS := --arch unet1d --batch 100 --steps 14000 --seed 0
+# --scaler-from keeps the scaled space the shipped drag model was trained in (fitted on the first
+# seed-1 dataset), so a retrained default still composes with it.
+TRAIN_ARGS := --arch unet1d --batch 100 --steps 14000 --seed 0 --scaler-from src/trajdiffuser/models/default
 # The shipped 3-DoF drag model (for --compose product:drag): minutes; trained in the shipped
 # model's scaled space (train's --scaler-from defaults to it).
 DRAG_DATA      := data/drag-seed1

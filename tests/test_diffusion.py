@@ -87,6 +87,17 @@ def test_resume_is_exact(small_store, tmp_path):
     assert straight.history[-1] == {**resumed.history[-1], "wall_s": straight.history[-1]["wall_s"]}
 
 
+def test_full_model_can_keep_another_models_scaler(small_store, trained, tmp_path):
+    own = trained[1].scaler
+    kept = Trainer(_config(small_store, tmp_path / "k", steps=1, scaler_from=str(trained[0]))).scaler
+    np.testing.assert_array_equal(kept.center, own.center)
+    np.testing.assert_array_equal(kept.scale, own.scale)
+    from trajdiffuser.diffusion.checkpoint import SHIPPED_MODEL
+
+    shipped = Trainer(_config(small_store, tmp_path / "s", steps=1, scaler_from=str(SHIPPED_MODEL))).scaler
+    assert not np.allclose(shipped.center, own.center)  # not fitted on the tiny store
+
+
 def test_refuses_to_overwrite_or_mix_runs(small_store, trained, tmp_path):
     from trajdiffuser.errors import UserError
 

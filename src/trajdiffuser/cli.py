@@ -458,8 +458,9 @@ def _add_train(sub, fmt) -> None:
     p.add_argument("--dims", type=_dims, metavar="C1,C2,...",
                    help="channels per U-Net level (default: the architecture's, 32,64,128 for unet1d)")
     p.add_argument("--scaler-from", metavar="MODEL_DIR",
-                   help="for a drag3dof store: the model it will be composed with, whose scaler it shares "
-                        "(default: the shipped TrajDiffuser)")
+                   help="take this model's scaler instead of fitting one: for a drag3dof store, the model it "
+                        "will be composed with (default: the shipped TrajDiffuser); for a full store, a model "
+                        "whose scaled space the new one keeps (so partial models trained for it still compose)")
     p.add_argument("--json", action="store_true", help="print the final summary as one JSON object")
     p.set_defaults(func=cmd_train)
 

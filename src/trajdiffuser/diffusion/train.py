@@ -60,6 +60,8 @@ class TrainConfig:
     net: dict = field(default_factory=dict)  # overrides of the architecture's NetConfig
     # A model of part of the trajectory (a drag3dof store) shares the scaled space of the model
     # it will be composed with, so it takes that model's scaler: MODEL_DIR, None = the shipped one.
+    # A full model fits its own scaler unless this names one (a retrained model that keeps the
+    # scaled space of the partial models already trained for it).
     scaler_from: str | None = None
 
     def net_config(self, K: int, rows: tuple[int, ...] | None = None) -> NetConfig:
@@ -142,7 +144,7 @@ class Trainer:
                             f"or choose another --out")
         # a partial model (drag3dof store): its rows only, unconditional, the partner's scaler
         self.rows = image_rows(self.store_identity["rows"]) if "rows" in self.store_identity else None
-        self.scaler = (_partial_model_scaler(config) if self.rows is not None
+        self.scaler = (_partial_model_scaler(config) if self.rows is not None or config.scaler_from
                        else TrajectoryScaler.fit(train["z"], train["t_f"], train["limits"]))
         self.train, self.val = _tensors(train, self.scaler, self.device), _tensors(val, self.scaler, self.device)
         self.net_cfg = (self.config.net_config(K, self.rows) if state is None
