@@ -189,6 +189,8 @@ def test_spec_files_json_and_toml(tmp_path, model):
     ({"energy": "glideslope"}, r"gamma_deg: required"),
     ({"op": "product", "terms": [{"energy": "model"}, {"energy": "warp"}]}, r"terms\[1\].energy: 'warp' is not known"),
     ({"energy": "gimbal", "delta_max_deg": 120}, "must be <= 90"),
+    ({"energy": "dynamics", "substeps": 0}, r"substeps: must be an integer in \[1, 20\]"),
+    ({"energy": "dynamics", "tol": -1e-3}, r"tol: must be >= 0"),
 ])
 def test_bad_specs_name_the_field(spec, message, model):
     with pytest.raises(ComposeError, match=message):
@@ -214,6 +216,37 @@ def test_negated_constraint_cap_bounds_the_satisfied_amount(model):
     t = torch.zeros(3, dtype=torch.long)
     assert torch.all(capped(x, t) <= 10.0 * 0.5**2 * model.K + 1e-9)
     assert torch.all(capped(x, t) <= raw(x, t))
+
+
+def test_dynamics_energy_matches_the_optimizers_propagation(model):
+    from trajdiffuser.compose import Dynamics6DoF, interval_defects
+    from trajdiffuser.dynamics import Vehicle
+    from trajdiffuser.optimizer import solve
+    from trajdiffuser.optimizer.discretize import propagate_intervals
+
+    problem = sample_problem(2, 1)
+    solution = solve(problem)
+    assert solution.converged
+    z = solution.trajectory.z + 0.05 * np.random.default_rng(0).standard_normal(solution.trajectory.z.shape)
+    t_f = solution.t_f * 1.1
+    expected = z[:14, 1:].T - propagate_intervals(z[:14], z[14:], t_f, Vehicle.from_problem(problem), 3)
+    got = interval_defects(torch.tensor(z)[None], torch.tensor([t_f], dtype=torch.float64), Dynamics6DoF(problem), 3)
+    np.testing.assert_allclose(got[0].numpy().T, expected, rtol=0, atol=1e-12)
+
+
+def test_dynamics_energy_is_small_on_optimal_trajectories_and_its_gradient_repairs(model):
+    problem = sample_problem(2, 1)
+    term = build(parse_spec("product:dynamics"), model, problem, 1).energy.terms[1]
+    from trajdiffuser.optimizer import solve
+
+    solution = solve(problem)
+    x = model.scaler.encode(solution.trajectory.z[None], np.array([solution.t_f])).double()
+    t = torch.zeros(1, dtype=torch.long)
+    noisy = x + 0.05 * torch.randn(x.shape, generator=torch.Generator().manual_seed(0), dtype=x.dtype)
+    e0, grad = term.energy_and_eps(noisy, t)
+    # optimal: only float32 scaling and 2-substep RK4 error left, 1e-5 of a 5 % perturbation's
+    assert float(term(x, t)) < 1e-5 * float(e0)
+    assert float(term(noisy - 1e-3 * grad / grad.norm(), t)) < float(e0)  # downhill = more consistent
 
 
 # ---------------------------------------------------------------------------------------

@@ -261,3 +261,9 @@ def test_evaluate_cli(small_store, trained, tmp_path, capsys):
         assert g["straight_line_mean"] > 0
     for name in ("evaluation.json", "dynamics_violation.png", "comparison.png"):
         assert (out / name).stat().st_size > 0
+    assert report["compose"] is None and report["steps"] == 3
+    assert main(["evaluate", "samples", "--data", str(small_store.path), "--model", str(trained[0]),
+                 "--problems", "1", "--samples", "2", "--steps", "3", "--compose", "product:dynamics",
+                 "--out", str(tmp_path / "composed"), "--json"]) == 0
+    composed = json.loads(capsys.readouterr().out)
+    assert composed["compose"] == "product(model, dynamics)" and composed["sampling"]["steps"] == 3

@@ -231,7 +231,7 @@ SAMPLER_CHOICES = ("ddim", "ddpm", "reverse", "ula", "mala", "hmc")
 
 def _add_compose_args(p: argparse.ArgumentParser, steps_default: str = "ddim 20, ddpm 1000, MCMC 50 levels") -> None:
     p.add_argument("--compose", metavar="SPEC",
-                   help="sample a composed energy (C-TrajDiffuser): product:stc_aoa, negation:stc_aoa, product:drag, "
+                   help="sample a composed energy (C-TrajDiffuser): product:stc_aoa, negation:stc_aoa, product:drag, product:dynamics, "
                         "op:term[,term] or a .json/.toml spec file (README: composition)")
     p.add_argument("--sampler", choices=SAMPLER_CHOICES, default="ddim",
                    help="ddim (default) / ddpm reverse diffusion; reverse = ddim on the composed energy; "
@@ -558,8 +558,7 @@ def _add_evaluate(sub, fmt) -> None:
     s.add_argument("--model", metavar="MODEL_DIR", help="model directory (default: the shipped model)")
     s.add_argument("--problems", type=_positive_int, default=20, help="held-out problems (default 20)")
     s.add_argument("--samples", type=_positive_int, default=10, help="samples per problem (default 10)")
-    s.add_argument("--steps", type=_positive_int, help="reverse steps (default: ddim 20, ddpm 1000)")
-    s.add_argument("--sampler", choices=("ddim", "ddpm"), default="ddim", help="sampler (default ddim)")
+    _add_compose_args(s)
     s.add_argument("--seed", type=int, default=0, help="sampling seed (default 0)")
     s.add_argument("--out", metavar="DIR", required=True, help="output folder")
     s.add_argument("--json", action="store_true", help="print the report as one JSON object")
@@ -626,10 +625,11 @@ def cmd_evaluate_samples(args: argparse.Namespace) -> int:
     from .evaluate import evaluate_samples
 
     model = TrajDiffuser.load(args.model)
+    compose, sampling = _compose_from_args(args)
     try:
         report = evaluate_samples(model, args.data, args.out, n_problems=args.problems,
                                   samples_per_problem=args.samples, steps=args.steps, sampler=args.sampler,
-                                  seed=args.seed, progress=_Progress("evaluate"))
+                                  seed=args.seed, progress=_Progress("evaluate"), compose=compose, sampling=sampling)
     except ValueError as exc:
         raise UserError(str(exc)) from None
     report.pop("model", None)

@@ -123,15 +123,10 @@ def land(problem: Problem, model=None, settings: LandSettings = LandSettings(), 
 def draw_warm_starts(problem: Problem, model, settings: LandSettings):
     """settings.samples samples for `problem`: the model's own sampler, or, with a composition
     or an MCMC sampler, the composed energy (C-TrajDiffuser)."""
-    if settings.compose is None and settings.sampling is None:
-        return model.sample(problem, n=settings.samples, steps=settings.steps, sampler=settings.sampler,
-                            seed=settings.seed)
-    from .compose import SamplerSettings, build, sample_composed
+    from .compose import draw
 
-    spec = settings.compose or {"energy": "model"}
-    sampling = settings.sampling or SamplerSettings(steps=settings.steps)
-    energy = build(spec, model, problem, settings.samples).energy
-    return sample_composed(model, energy, problem, settings.samples, sampling, seed=settings.seed)
+    return draw(model, problem, settings.samples, seed=settings.seed, steps=settings.steps,
+                sampler=settings.sampler, compose=settings.compose, sampling=settings.sampling)
 
 
 def sampling_summary(settings: LandSettings, sample) -> dict[str, Any]:

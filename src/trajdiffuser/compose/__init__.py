@@ -13,7 +13,8 @@ file) into such an energy, sampling.py samples it (SamplerSettings: reverse | ul
 hmc), drag.py loads the 3-DoF drag model it composes with.
 
 energy.py: the algebra (Product, Mixture, Negation, ConstraintEnergy); constraints.py: the
-velocity-triggered angle-of-attack STC and other inequalities in torch; mcmc.py: reverse
+velocity-triggered angle-of-attack STC and other inequalities in torch; dynamics.py: the 6-DoF
+equations of motion in torch, as a constraint (the dynamics added at sampling time); mcmc.py: reverse
 diffusion on the composed eps and annealed ULA / MALA / HMC (Du et al. 2023).
 """
 
@@ -21,7 +22,8 @@ from .constraints import (Inequality, all_of, body_axis, gimbal, glideslope, ine
                           stc_aoa_violation, thrust_bounds)
 from .energy import ConstraintEnergy, Energy, Mixture, ModelEnergy, Negation, Product, level_sigma
 from .drag import SHIPPED_DRAG_MODEL, load_drag_model
-from .sampling import SamplerSettings, sample_composed
+from .dynamics import Dynamics6DoF, dynamics_defect, interval_defects
+from .sampling import SamplerSettings, draw, sample_composed
 from .spec import LEAVES, OPS, SHORTHANDS, ComposeError, Composition, build, describe, parse_spec
 from .mcmc import (KERNELS, SAMPLERS, free_entries, hmc_step, mala_step, mcmc_step_sizes, reverse_step,
                    sample_hmc, sample_mala, sample_reverse, sample_ula, ula_step)
@@ -29,9 +31,9 @@ from .mcmc import (KERNELS, SAMPLERS, free_entries, hmc_step, mala_step, mcmc_st
 __all__ = [
     "Energy", "ModelEnergy", "Product", "Mixture", "Negation", "ConstraintEnergy", "level_sigma",
     "Inequality", "inequality", "all_of", "body_axis", "stc_aoa", "stc_aoa_violation", "thrust_bounds",
-    "gimbal", "glideslope", "max_time",
+    "gimbal", "glideslope", "max_time", "dynamics_defect", "interval_defects", "Dynamics6DoF",
     "SAMPLERS", "KERNELS", "sample_reverse", "sample_ula", "sample_mala", "sample_hmc", "ula_step",
     "mala_step", "hmc_step", "reverse_step", "mcmc_step_sizes", "free_entries",
-    "SamplerSettings", "sample_composed", "parse_spec", "build", "describe", "Composition",
+    "SamplerSettings", "sample_composed", "draw", "parse_spec", "build", "describe", "Composition",
     "ComposeError", "OPS", "LEAVES", "SHORTHANDS", "load_drag_model", "SHIPPED_DRAG_MODEL",
 ]

@@ -88,6 +88,19 @@ def sample_composed(model, energy: Energy, problem: Problem | None, n: int,
                           _json_stats(stats))
 
 
+def draw(model, problem: Problem | None, n: int, seed: int = 0, steps: int | None = None, sampler: str = "ddim",
+         compose: dict | None = None, sampling: SamplerSettings | None = None) -> SampleResult:
+    """n samples for `problem` (None: unconditional): the model's own sampler (ddim | ddpm,
+    `steps`), or, with a composition spec or MCMC settings, the composed energy."""
+    if compose is None and sampling is None:
+        return model.sample(problem, n=n, steps=steps, sampler=sampler, seed=seed)
+    from .spec import build
+
+    sampling = sampling or SamplerSettings(steps=steps)
+    energy = build(compose or {"energy": "model"}, model, problem, n).energy
+    return sample_composed(model, energy, problem, n, sampling, seed=seed)
+
+
 def _json_stats(stats: dict) -> dict:
     out = {}
     for k, v in stats.items():

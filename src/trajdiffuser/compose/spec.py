@@ -19,10 +19,13 @@ Leaves ("energy": ...):
     gimbal        delta_max_deg (default: the problem's), lam
     glideslope    gamma_deg (required), lam
     max_time      t_f_max (required), lam
+    dynamics      the 6-DoF equations of motion, |x_k+1 - F(x_k, u; t_f)| <= tol per state and
+                  interval (compose/dynamics.py; the problem's constants, else the paper's):
+                  lam, tol (0), substeps (RK4 steps per interval, 2)
 Any node may carry "weight" (its weight in a product or mixture; default 1).
 
-Shorthands on the CLI: `product:stc_aoa`, `negation:stc_aoa`, `product:drag`, and
-`product:stc_aoa,drag` (several terms). Anything else is a path to a .json or .toml file
+Shorthands on the CLI: `product:stc_aoa`, `negation:stc_aoa`, `product:drag`,
+`product:dynamics`, and `product:stc_aoa,drag` (several terms). Anything else is a path to a .json or .toml file
 holding one tree (a TOML file puts it at top level, or under [compose]).
 """
 
@@ -46,15 +49,16 @@ OPS = ("product", "mixture", "negation")
 # energy falls without bound as the margin grows, and it pushed samples so far that their
 # dynamics violation grew 6x (docs/benchmarks.md); with the cap it stops once satisfied.
 DEFAULT_CAP = 0.5
-CONSTRAINTS = ("stc_aoa", "thrust_bounds", "gimbal", "glideslope", "max_time")
+CONSTRAINTS = ("stc_aoa", "thrust_bounds", "gimbal", "glideslope", "max_time", "dynamics")
 LEAVES = ("model", "drag", *CONSTRAINTS)
-SHORTHANDS = ("product:stc_aoa", "negation:stc_aoa", "product:drag")
+SHORTHANDS = ("product:stc_aoa", "negation:stc_aoa", "product:drag", "product:dynamics")
 _COMMON = {"energy", "weight"}
 _LEAF_KEYS = {
     "model": set(), "drag": {"model"},
     "stc_aoa": {"V_alpha", "alpha_max_deg", "lam", "form", "satisfied", "cap"},
     "thrust_bounds": {"T_min", "T_max", "lam", "satisfied", "cap"}, "gimbal": {"delta_max_deg", "lam", "satisfied", "cap"},
     "glideslope": {"gamma_deg", "lam", "satisfied", "cap"}, "max_time": {"t_f_max", "lam", "satisfied", "cap"},
+    "dynamics": {"lam", "tol", "substeps"},
 }
 _OP_KEYS = {"product": {"op", "terms", "weight"}, "mixture": {"op", "terms", "weights", "weight", "temperature"},
             "negation": {"op", "terms", "alpha0", "alpha1", "weight"}}
@@ -233,7 +237,24 @@ class _Builder:
             return gimbal(_number(spec, "delta_max_deg", where, p.delta_max_deg if p else None, 0.0, True, 90.0))
         if name == "glideslope":
             return glideslope(_number(spec, "gamma_deg", where, None, 0.0, False, 90.0))
+        if name == "dynamics":
+            return self.dynamics(spec, where)
         return max_time(_number(spec, "t_f_max", where, None, minimum=0.0, strict=True))
+
+
+    def dynamics(self, spec: dict, where: str):
+        from .dynamics import dynamics_defect
+
+        substeps = spec.get("substeps", 2)
+        if isinstance(substeps, bool) or not isinstance(substeps, int) or not 1 <= substeps <= 20:
+            raise ComposeError(f"{where}.substeps: must be an integer in [1, 20], got {substeps!r}")
+        constants = self.problem if self.problem is not None else _PAPER_CONSTANTS
+        return dynamics_defect(constants, _number(spec, "tol", where, 0.0, minimum=0.0), substeps)
+
+
+# The vehicle constants of the paper (Problem's defaults), for unconditional dynamics energies.
+_PAPER_CONSTANTS = type("PaperConstants", (), {name: Problem.__dataclass_fields__[name].default
+                                               for name in ("g", "alpha_m", "r_T_B", "J_B")})
 
 
 def _check_keys(spec: dict, allowed: set[str], where: str) -> None:

@@ -29,7 +29,10 @@ T_F_TARGET = 0.10
 
 def evaluate_samples(model, data: str | Path, out_dir: str | Path, n_problems: int = 20,
                      samples_per_problem: int = 10, steps: int | None = None, sampler: str = "ddim",
-                     seed: int = 0, progress=None) -> dict[str, Any]:
+                     seed: int = 0, progress=None, compose: dict | None = None, sampling=None) -> dict[str, Any]:
+    """`compose` / `sampling`: draw composed samples instead (compose.draw), e.g. with the
+    dynamics energy `product:dynamics`."""
+    from ..compose import describe, draw
     from ..dataset import TrajectoryStore
 
     store = TrajectoryStore.open(data)
@@ -43,7 +46,8 @@ def evaluate_samples(model, data: str | Path, out_dir: str | Path, n_problems: i
     sample_defects, guess_defects, tf_errors, quat_err, mass_viol, walls = [], [], [], [], [], []
     shown, references = [], []
     for i, problem in enumerate(problems):
-        result = model.sample(problem, n=samples_per_problem, steps=steps, sampler=sampler, seed=seed + i)
+        result = draw(model, problem, samples_per_problem, seed=seed + i, steps=steps, sampler=sampler,
+                      compose=compose, sampling=sampling)
         walls.append(result.wall_s)
         sample_defects.append(np.stack([node_defects(z, t, problem) for z, t in zip(result.z, result.t_f)]))
         guess = straight_line_guess(problem)
@@ -70,7 +74,9 @@ def evaluate_samples(model, data: str | Path, out_dir: str | Path, n_problems: i
     quat = np.concatenate(quat_err)
     report = {
         "data": str(data), "n_problems": len(problems), "samples_per_problem": samples_per_problem,
-        "sampler": sampler, "steps": steps or (20 if sampler == "ddim" else 1000), "seed": seed,
+        "sampler": result.sampler, "steps": result.steps, "seed": seed,
+        "compose": describe(compose) if compose else None,
+        "sampling": sampling.to_dict() if sampling is not None else None,
         "model": {k: model.meta.get(k) for k in ("net", "dataset", "train")},
         "dynamics_violation": groups,
         "dynamics_target_met": all(v["meets_target"] for v in groups.values()),
