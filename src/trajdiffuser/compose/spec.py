@@ -21,7 +21,7 @@ Leaves ("energy": ...):
     max_time      t_f_max (required), lam
     dynamics      the 6-DoF equations of motion, |x_k+1 - F(x_k, u; t_f)| <= tol per state and
                   interval (compose/dynamics.py; the problem's constants, else the paper's):
-                  lam, tol (0), substeps (RK4 steps per interval, 2)
+                  lam (0.1), tol (0), substeps (RK4 steps per interval, 2)
 Any node may carry "weight" (its weight in a product or mixture; default 1).
 
 Shorthands on the CLI: `product:stc_aoa`, `negation:stc_aoa`, `product:drag`,
@@ -49,6 +49,10 @@ OPS = ("product", "mixture", "negation")
 # energy falls without bound as the margin grows, and it pushed samples so far that their
 # dynamics violation grew 6x (docs/benchmarks.md); with the cap it stops once satisfied.
 DEFAULT_CAP = 0.5
+# lambda of a constraint energy unless the spec gives one. The dynamics energy sums squared
+# defects over all 14 x 19 entries: at lambda 10 it swamped the model's score and multiplied
+# the violation ~20x; 0.1 was the best of 0.01 / 0.1 / 1 / 10 measured (docs/benchmarks.md).
+DEFAULT_LAM = {"dynamics": 0.1}
 CONSTRAINTS = ("stc_aoa", "thrust_bounds", "gimbal", "glideslope", "max_time", "dynamics")
 LEAVES = ("model", "drag", *CONSTRAINTS)
 SHORTHANDS = ("product:stc_aoa", "negation:stc_aoa", "product:drag", "product:dynamics")
@@ -203,7 +207,7 @@ class _Builder:
         satisfied = spec.get("satisfied", second_of_negation)
         if not isinstance(satisfied, bool):
             raise ComposeError(f"{where}.satisfied: must be true or false")
-        lam = _number(spec, "lam", where, 10.0, minimum=0.0)
+        lam = _number(spec, "lam", where, DEFAULT_LAM.get(name, 10.0), minimum=0.0)
         cap = spec.get("cap", DEFAULT_CAP)
         if cap != "none":
             cap = _number(spec, "cap", where, DEFAULT_CAP, minimum=0.0, strict=True)
