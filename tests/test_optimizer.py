@@ -252,6 +252,29 @@ def test_warm_start_with_wrong_K_raises(solved):
     assert issubclass(GuessError, UserError)
 
 
+def test_warm_start_thrust_outside_the_gimbal_cone_is_projected(solved):
+    from trajdiffuser.optimizer.scvx import project_thrust
+
+    p, r = solved(INDICES[0], "clarabel")
+    U = r.trajectory.z[14:]
+    np.testing.assert_array_equal(project_thrust(_clip_into_set(U, p), p), _clip_into_set(U, p))
+    z = r.trajectory.z.copy()
+    z[14:, 5:8] = -z[14:, 5:8]  # thrust pointing backwards at three nodes: d . T >= T_min unreachable
+    z[14:, 9] = 0.0
+    projected = project_thrust(z[14:], p)
+    norm = np.linalg.norm(projected, axis=0)
+    assert np.all(norm >= p.T_min - 1e-12) and np.all(norm <= p.T_max + 1e-12)
+    assert np.all(projected[0] >= math.cos(math.radians(p.delta_max_deg)) * norm - 1e-12)
+    warm = solve(p, warm_start=Trajectory(z, r.t_f))
+    assert warm.converged, warm.reason  # was 'subproblem 1: infeasible' before the projection
+    assert abs(warm.t_f - r.t_f) <= 1e-3 * r.t_f
+
+
+def _clip_into_set(U, p):
+    norm = np.linalg.norm(U, axis=0)
+    return U * (np.clip(norm, p.T_min, p.T_max) / norm)
+
+
 @pytest.mark.parametrize("bad", [np.zeros((16, 20)), np.zeros((17, 2)), np.zeros(17)])
 def test_trajectory_shape_is_checked(bad):
     with pytest.raises(GuessError):

@@ -308,7 +308,36 @@ def _next_weight(w: float, it: int, cosine: float | None, rho: float, settings: 
 def _fit_guess(problem: Problem, guess: Trajectory) -> Trajectory:
     if guess.K != problem.K:
         raise GuessError(f"initial guess has K = {guess.K} nodes but the problem has K = {problem.K}")
-    return guess  # (Trajectory itself guarantees finite z and t_f > 0)
+    # (Trajectory itself guarantees finite z and t_f > 0)
+    z = np.array(guess.z)
+    z[14:] = project_thrust(z[14:], problem)
+    return Trajectory(z, guess.t_f)
+
+
+def project_thrust(U: np.ndarray, problem: Problem) -> np.ndarray:
+    """The guess's thrust (3 x K) moved into the thrust set: within delta_max of body e1 and
+    T_min <= |T| <= T_max; thrust already inside is unchanged.
+
+    Why: the lower bound is linearized about the reference thrust direction (d . T >= T_min,
+    d = T_ref / |T_ref|), and for a reference further than delta_max + acos(T_min / T_max) from
+    e1 no thrust in the gimbal cone meets it, so the first subproblem is infeasible. Samples
+    of the model do this at a node now and then (docs/benchmarks.md)."""
+    U = np.array(U, dtype=float)
+    delta = math.radians(problem.delta_max_deg)
+    norm = np.linalg.norm(U, axis=0)
+    lateral = np.linalg.norm(U[1:], axis=0)
+    angle = np.arctan2(lateral, U[0])
+    outside = angle > delta
+    if np.any(outside):
+        # rotate towards e1 in the plane of e1 and the thrust (along e1 if it has no lateral part)
+        unit_lat = np.where(lateral > 1e-12, U[1:] / np.maximum(lateral, 1e-12), 0.0)
+        U[0, outside] = norm[outside] * math.cos(delta)
+        U[1:, outside] = norm[outside] * math.sin(delta) * unit_lat[:, outside]
+    scale = np.clip(norm, problem.T_min, problem.T_max) / np.maximum(norm, 1e-12)
+    zero = norm <= 1e-12
+    U = U * scale
+    U[:, zero] = np.array([[problem.T_min], [0.0], [0.0]])
+    return U
 
 
 def _finite(disc) -> bool:
