@@ -97,7 +97,9 @@ def test_ctrl_c_or_sigterm_commits_then_resumes(reference, tmp_path, sig):
 def test_ray_executor_writes_the_same_store(reference, tmp_path):
     pytest.importorskip("ray")
     out = tmp_path / "data"
-    generate(_config(out, executor="ray"))
+    # a generous per-problem limit (not part of a record's identity): on a loaded machine the
+    # first task of each new Ray worker (start-up, imports, subproblem compile) ran past 20 s
+    generate(_config(out, executor="ray", time_limit_s=300.0))
     assert TrajectoryStore.open(out).fingerprint() == reference.fingerprint()
 
 

@@ -300,11 +300,14 @@ def plot_drag(report: dict[str, Any], out_dir: Path) -> list[Path]:
 # all of it
 # ---------------------------------------------------------------------------------------
 
+# MCMC of the full budget: 100 levels x 8 MALA steps. 4 steps per level left 1.2 % of the nodes
+# violating the STC with the retrained model (0.7 % with the first one); 8 steps, at twice the
+# sampling time, 0.5 % (docs/benchmarks.md).
 BUDGETS = {
-    "small": {"n": 8, "reverse_steps": 10, "reverse_method": "ddim", "mcmc_levels": 10, "warm_problems": 2,
-              "warm_samples": 2},
-    "full": {"n": 50, "reverse_steps": None, "reverse_method": "ddpm", "mcmc_levels": 100, "warm_problems": 30,
-             "warm_samples": 8},
+    "small": {"n": 8, "reverse_steps": 10, "reverse_method": "ddim", "mcmc_levels": 10, "mcmc_steps": 4,
+              "warm_problems": 2, "warm_samples": 2},
+    "full": {"n": 50, "reverse_steps": None, "reverse_method": "ddpm", "mcmc_levels": 100, "mcmc_steps": 8,
+             "warm_problems": 30, "warm_samples": 8},
 }
 
 
@@ -321,7 +324,7 @@ def evaluate_compose(model, out_dir: str | Path, budget: str = "full", data: str
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     reverse = SamplerSettings("reverse", steps=b["reverse_steps"], method=b["reverse_method"])
-    mcmc = mcmc or SamplerSettings("mala", steps=b["mcmc_levels"], mcmc_steps=4)
+    mcmc = mcmc or SamplerSettings("mala", steps=b["mcmc_levels"], mcmc_steps=b["mcmc_steps"])
     tick = progress or (lambda label: None)
     stc = stc_experiment(model, n=b["n"], seed=seed, reverse=reverse, mcmc=mcmc)
     plot_stc(stc.pop("_samples"), out / "stc_violation.png")
