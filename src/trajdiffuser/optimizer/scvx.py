@@ -323,21 +323,17 @@ def project_thrust(U: np.ndarray, problem: Problem) -> np.ndarray:
     e1 no thrust in the gimbal cone meets it, so the first subproblem is infeasible. Samples
     of the model do this at a node now and then (docs/benchmarks.md)."""
     U = np.array(U, dtype=float)
+    U[:, np.linalg.norm(U, axis=0) <= 1e-12] = np.array([[problem.T_min], [0.0], [0.0]])
     delta = math.radians(problem.delta_max_deg)
     norm = np.linalg.norm(U, axis=0)
     lateral = np.linalg.norm(U[1:], axis=0)
-    angle = np.arctan2(lateral, U[0])
-    outside = angle > delta
+    outside = np.arctan2(lateral, U[0]) > delta
     if np.any(outside):
         # rotate towards e1 in the plane of e1 and the thrust (along e1 if it has no lateral part)
         unit_lat = np.where(lateral > 1e-12, U[1:] / np.maximum(lateral, 1e-12), 0.0)
         U[0, outside] = norm[outside] * math.cos(delta)
         U[1:, outside] = norm[outside] * math.sin(delta) * unit_lat[:, outside]
-    scale = np.clip(norm, problem.T_min, problem.T_max) / np.maximum(norm, 1e-12)
-    zero = norm <= 1e-12
-    U = U * scale
-    U[:, zero] = np.array([[problem.T_min], [0.0], [0.0]])
-    return U
+    return _clip_thrust(U, problem)
 
 
 def _finite(disc) -> bool:
