@@ -146,8 +146,11 @@ def test_node_constraints(solved, index, solver):
 # independent routes to the same t_f
 # ---------------------------------------------------------------------------------------
 
+# Problem 2 was such a case until only steps that make J more than twice as bad as predicted
+# shrink the region (Settings.rho_shrink = -2; it was -1): now 22 iterations to the stationary
+# 2.5503 with either solver. With that setting Clarabel's path for problem 3 zigzags instead.
 @pytest.mark.parametrize("index", cases(INDICES, {
-    2: "t_f(ecos) - t_f(clarabel) = -1.3e-4 (39 iterations, frozen after 25)",
+    3: "t_f(ecos) - t_f(clarabel) = -1.6e-4 (Clarabel: 32 iterations, frozen after 25)",
 }))
 def test_solvers_agree_on_t_f(solved, index):
     _, rc = solved(index, "clarabel")
@@ -178,8 +181,7 @@ def test_mirror_map_is_a_symmetry_of_the_check(solved):
 
 
 @pytest.mark.parametrize("index,solver", cases(PROBLEM_SOLVER, {
-    (2, "clarabel"): "the restart goes on from the frozen t_f 2.6403 to the stationary 2.5504 (29 iterations)",
-    (2, "ecos"): "the restart goes on from the frozen t_f 2.6402 to the stationary 2.5504",
+    (3, "clarabel"): "the restart leaves the frozen t_f 6.59968 and ends at 6.62276 (42 iterations)",
 }))
 def test_warm_start_from_solution(solved, index, solver):
     p, r = solved(index, solver)
@@ -427,3 +429,16 @@ def test_overflowing_warm_start_is_a_solver_error_not_a_crash():
     z = np.random.default_rng(1).normal(size=(17, problem.K)) * 1e120
     r = solve(problem, warm_start=Trajectory(z, 69.0))
     assert r.status == "solver_error" and not r.converged
+
+
+def test_thrust_limited_failure_is_explained():
+    """A cold solve that ends on virtual control says where: here, as on every failure measured
+    (docs/benchmarks.md), on q0 of the first interval, the subproblem inflating |q| to gain
+    thrust. The same problem with 15 % more T_max converges, so the diagnosis is right."""
+    p = sample_problem(5, 91)  # T/W 1.40, yet it cannot stop in time
+    r = solve(p)
+    assert r.status == "max_iterations"
+    assert "virtual control" in r.reason and "on q0 in interval 1" in r.reason
+    assert "more thrust than T_max" in r.reason
+    stronger = solve(dataclasses.replace(p, T_max=1.15 * p.T_max))
+    assert stronger.converged, stronger.reason

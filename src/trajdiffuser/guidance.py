@@ -29,7 +29,7 @@ from .problem import PAPER_DISTRIBUTION, Distribution, Problem
 # Defaults, measured on 24 held-out problems (docs/benchmarks.md): 8 samples with 10 DDIM steps
 # cost ~0.08 s; more samples or steps cost more time than they save in SCvx iterations; trying
 # a second candidate before the cold fallback rescues most bad first picks.
-DEFAULT_SAMPLES, DEFAULT_TRIES, DEFAULT_STEPS = 8, 2, 10
+DEFAULT_SAMPLES, DEFAULT_TRIES, DEFAULT_STEPS = 8, 2, 5
 
 
 @dataclass(frozen=True)

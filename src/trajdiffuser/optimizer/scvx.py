@@ -42,7 +42,7 @@ import numpy as np
 
 from ..dynamics import Vehicle
 from ..errors import GuessError, UserError
-from ..layout import Trajectory, join
+from ..layout import ROW_NAMES, Trajectory, join
 from ..problem import Problem
 from .check import CheckReport, check_solution
 from .discretize import DEFAULT_SUBSTEPS, Discretization, discretize
@@ -59,13 +59,13 @@ class Settings:
     max_iterations: int = 50
     w_nu: float = 1e3  # virtual-control (and STC-slack) L1 weight in the subproblem
     w_tr: float = 0.003  # proximal trust-region weight on |dz_k|^2 at the first iteration
-    w_tr_warm: float = 0.003  # ... when warm-started
+    w_tr_warm: float = 3e-4  # ... when warm-started (a good guess affords a larger first step)
     w_tr_min: float = 1e-4
     w_tr_max: float = 1e4
     w_tr_factor: float = 2.0  # the region grows / shrinks by dividing / multiplying w_tr by this
     cos_grow: float = 0.3  # consecutive steps more aligned than this: grow the region
     cos_shrink: float = -0.1  # less aligned than this (a zigzag): shrink it
-    rho_shrink: float = -1.0  # actual / predicted decrease of J below this: shrink it
+    rho_shrink: float = -2.0  # actual / predicted decrease of J below this: shrink it
     w_merit: float = 10.0  # defect weight in J (above the dynamics multipliers, ~3 here)
     freeze_after: int = 25  # after this many iterations w_tr grows by w_tr_growth per iteration ...
     w_tr_growth: float = 1.6  # ... (the paper's w_Delta^i), so that every solve ends
@@ -193,6 +193,7 @@ def solve(problem: Problem, warm_start: Trajectory | None = None, settings: Sett
         if Xn is None:
             status, why = "solver_error", f"subproblem {it}: {cvx_status}"
             break
+        last_nu = nu
         s_stc = np.abs(sub.s.value) if problem.stc_aoa is not None else np.zeros(0)
         slack = float(max(np.abs(nu).max(), s_stc.max(initial=0.0)))
         model = sn + settings.w_merit * (np.abs(nu).sum() + s_stc.sum())  # L: J as the subproblem predicts it
@@ -215,6 +216,8 @@ def solve(problem: Problem, warm_start: Trajectory | None = None, settings: Sett
         prev_step = step
 
     X, U, sigma = cur.X, cur.U, cur.sigma
+    if status == "max_iterations" and history and history[-1].nu_norm > settings.nu_tol:
+        why += "; " + _diagnose_virtual_control(last_nu, X)
     if status == "converged":
         U = _clip_thrust(U, problem)
     traj = Trajectory(join(X, U), sigma) if np.all(np.isfinite(X)) and sigma > 0 else None
@@ -236,6 +239,24 @@ def solve(problem: Problem, warm_start: Trajectory | None = None, settings: Sett
         time_discretize_s=t_disc, time_solve_s=t_solve, time_check_s=t_check,
         time_other_s=max(wall - t_disc - t_solve - t_check, 0.0), wall_s=wall, check=report,
         solver=settings.solver, warm_start=warm_start is not None)
+
+
+def _diagnose_virtual_control(nu: np.ndarray, X: np.ndarray) -> str:
+    """Where the last subproblem still needed virtual control, in words.
+
+    Measured on the cold solves that do not converge (docs/benchmarks.md): the virtual control
+    sits on the quaternion's scalar part in the first interval. It inflates |q|, and the
+    dynamics rotate the thrust by C(q), which scales with |q|^2: the subproblem buys thrust
+    beyond T_max. Such problems converge with ~15 % more T_max: they are most likely
+    infeasible (the vehicle cannot stop in time), not a solver failure."""
+    state, interval = np.unravel_index(int(np.abs(nu).argmax()), nu.shape)
+    text = (f"the dynamics still need virtual control {abs(nu[state, interval]):.1e} on {ROW_NAMES[state]} "
+            f"in interval {interval + 1}")
+    q_norm2 = float(np.max(np.sum(X[6:10] ** 2, axis=0)))
+    if 6 <= state <= 9 and q_norm2 > 1.0 + 1e-3:
+        text += (f" (it inflates |q|^2 to {q_norm2:.3f}, i.e. {100 * (q_norm2 - 1):.0f} % more thrust than T_max: "
+                 f"the problem is likely infeasible)")
+    return text
 
 
 def _clip_thrust(U: np.ndarray, problem: Problem) -> np.ndarray:
