@@ -41,6 +41,22 @@ def test_store_holds_every_record(reference):
         np.testing.assert_array_equal(row, problem_to_vector(sample_problem(SEED, int(i))))
 
 
+def _thrust_to_weight(p) -> float:
+    return p.T_max / (p.m_wet * float(np.linalg.norm(p.g)))
+
+
+def test_info_counts_convergence_by_thrust_to_weight(reference):
+    """The rates recomputed from the sampler's own problems (T/W = T_max / (m_wet |g|))."""
+    by_tw = reference.info()["converged_by_thrust_to_weight"]
+    rec = reference.read(status=None, fields=["index", "status"])
+    for key, bound in ((">=1", 1.0), (">=1.05", 1.05)):
+        sel = [i for i in rec["index"] if _thrust_to_weight(sample_problem(SEED, int(i))) >= bound]
+        conv = [i for i in sel if rec["status"][i] == STATUS_CODES["converged"]]
+        assert by_tw[key]["n"] == len(sel) and by_tw[key]["n_converged"] == len(conv)
+        assert by_tw[key]["rate"] == (pytest.approx(len(conv) / len(sel)) if sel else None)
+    assert by_tw[">=1"]["n"] < N  # seed 3 has problems with T/W < 1
+
+
 def test_reader_filters_by_status(reference):
     conv = reference.read()  # converged by default
     assert len(conv["index"]) == reference.info()["n_converged"]

@@ -218,8 +218,21 @@ class TrajectoryStore:
             h.update(rows.tobytes())
         return h.hexdigest()
 
+    def _converged_by_thrust_to_weight(self, problems: np.ndarray, converged: np.ndarray) -> dict[str, dict]:
+        """Convergence rate among problems with T/W at least 1 and at least 1.05 (the optimizer
+        issue's target is stated for T/W >= 1.05): the large-sample check of `bench solve`."""
+        g = (self.meta.get("problem_template") or {}).get("g", [-1.0, 0.0, 0.0])
+        tw = _thrust_to_weight(problems, float(np.linalg.norm(g)))
+        out = {}
+        for bound in (1.0, 1.05):
+            sel = tw >= bound
+            n = int(sel.sum())
+            out[f">={bound:g}"] = {"n": n, "n_converged": int(converged[sel].sum()),
+                                   "rate": float(converged[sel].mean()) if n else None}
+        return out
+
     def info(self) -> dict[str, Any]:
-        rec = self.read(status=None, fields=["index", "status", "iterations", "t_f", "wall_s"])
+        rec = self.read(status=None, fields=["index", "problem", "status", "iterations", "t_f", "wall_s"])
         status = rec["status"]
         counts = {name: int(np.sum(status == code)) for name, code in STATUS_CODES.items()}
         conv = status == STATUS_CODES["converged"]
@@ -236,6 +249,7 @@ class TrajectoryStore:
             "t_f": _stats(rec["t_f"][conv]),
             "iterations": _stats(rec["iterations"][conv].astype(float)),
             "solve_wall_s": _stats(rec["wall_s"][conv]),
+            "converged_by_thrust_to_weight": self._converged_by_thrust_to_weight(rec["problem"], conv),
             "fingerprint": self.fingerprint(),
             "root_seed": self.meta.get("root_seed"),
             "K": self.meta.get("K"),
@@ -245,6 +259,12 @@ class TrajectoryStore:
             "created": self.meta.get("created"),
             "generation": self.meta.get("generation"),
         }
+
+
+def _thrust_to_weight(problems: np.ndarray, g_norm: float) -> np.ndarray:
+    """Maximum thrust-to-weight T_max / (m_wet |g|) of each problem row."""
+    col = {name: i for i, name in enumerate(PROBLEM_COLUMNS)}
+    return problems[:, col["T_max"]] / (problems[:, col["m_wet"]] * g_norm)
 
 
 def _stats(values: np.ndarray) -> dict[str, float | None]:
