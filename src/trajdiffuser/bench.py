@@ -108,16 +108,19 @@ def bench_solvers(n: int = 10, seed: int = 0, solvers: tuple[str, ...] = ("clara
     ref = solvers[0]
     gaps = {}
     for s in solvers[1:]:
-        pairs = [(a[2], b[2]) for a, b in zip(per_solver[ref], per_solver[s])
+        pairs = [(a[0], abs(a[2] - b[2])) for a, b in zip(per_solver[ref], per_solver[s])
                  if a[1] == "converged" and b[1] == "converged"]
         gaps[f"{s}_vs_{ref}"] = {"n_both_converged": len(pairs),
-                                 "max_abs_dt_f": max((abs(x - y) for x, y in pairs), default=None)}
+                                 "max_abs_dt_f": max((d for _, d in pairs), default=None),
+                                 "n_within_1e-4": sum(d <= 1e-4 for _, d in pairs),  # the optimizer issue's target
+                                 "abs_dt_f_by_index": {str(i): d for i, d in pairs}}
     return {
         "n": n, "seed": seed, "t_f_gaps": gaps,
         "solvers": {s: {"converged": sum(r[1] == "converged" for r in rows),
                         "n": len(rows),
                         "iterations_median": _stats([r[3] for r in rows if r[1] == "converged"])["median"],
-                        "wall_s_median": _stats([r[4] for r in rows if r[1] == "converged"])["median"]}
+                        "wall_s_median": _stats([r[4] for r in rows if r[1] == "converged"])["median"],
+                        "rows": [dict(zip(("index", "status", "t_f", "iterations", "wall_s"), r)) for r in rows]}
                     for s, rows in per_solver.items()},
         "machine": machine_info(), "version": __version__,
         "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
