@@ -229,3 +229,10 @@ def test_main_is_callable_in_process(capsys):
 
     assert main(["problem", "--seed", "0", "--index", "2"]) == 0
     assert Problem.from_json(capsys.readouterr().out) == sample_problem(0, 2)
+
+
+def test_land_help_states_the_sampling_default():
+    from trajdiffuser.guidance import DEFAULT_STEPS
+
+    out = subprocess.run([sys.executable, "-m", "trajdiffuser", "land", "--help"], capture_output=True, text=True)
+    assert f"{DEFAULT_STEPS} DDIM steps" in " ".join(out.stdout.split())

@@ -122,7 +122,7 @@ def test_ray_executor_writes_the_same_store(reference, tmp_path):
 def test_resume_with_other_arguments_is_refused(reference, tmp_path):
     with pytest.raises(StoreError, match="different root_seed"):
         generate(_config(reference.path, seed=SEED + 1))
-    with pytest.raises(StoreError, match="different settings"):
+    with pytest.raises(StoreError, match=r'different settings \(solver: store "clarabel", this run "ecos"\)'):
         generate(_config(reference.path, solver="ecos"))
     with pytest.raises(StoreError, match="different problem_template"):
         generate(_config(reference.path, stc_aoa=True))

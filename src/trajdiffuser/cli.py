@@ -221,7 +221,7 @@ def _add_land(sub, fmt) -> None:
     p.add_argument("--seed", type=int, default=0, help="sampling seed (default 0)")
     p.add_argument("--out", metavar="DIR", default="out/land", help="output folder (default out/land)")
     p.add_argument("--compare", action="store_true", help="also solve from a cold start and report both")
-    _add_compose_args(p, steps_default="10 DDIM steps")
+    _add_compose_args(p, steps_default="5 DDIM steps")  # guidance.DEFAULT_STEPS (not imported: it loads CVXPY)
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_land)
 

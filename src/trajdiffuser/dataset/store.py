@@ -141,9 +141,8 @@ class TrajectoryStore:
         for key in IDENTITY_KEYS:
             if _canonical(self.meta.get(key)) != _canonical(meta.get(key)):
                 raise StoreError(
-                    f"{self.path}: was generated with a different {key} ({_short(self.meta.get(key))}; "
-                    f"this run: {_short(meta.get(key))}). Resume with the original arguments or choose "
-                    f"another --out")
+                    f"{self.path}: was generated with a different {key} ({_difference(self.meta.get(key), meta.get(key))}). "
+                    f"Resume with the original arguments or choose another --out")
 
     # --- writing ------------------------------------------------------------------------
     def append(self, records: list[dict[str, Any]], extra_meta: dict[str, Any] | None = None) -> None:
@@ -278,6 +277,16 @@ def _stats(values: np.ndarray) -> dict[str, float | None]:
 
 def _canonical(value: Any) -> str:
     return json.dumps(value, sort_keys=True, default=str)
+
+
+def _difference(stored: Any, requested: Any) -> str:
+    """The differing entries of two metadata values, named (dicts such as the solver settings
+    differ in a field or two, which a truncated dump would hide)."""
+    if isinstance(stored, dict) and isinstance(requested, dict):
+        keys = sorted(k for k in set(stored) | set(requested)
+                      if _canonical(stored.get(k)) != _canonical(requested.get(k)))
+        return "; ".join(f"{k}: store {_short(stored.get(k))}, this run {_short(requested.get(k))}" for k in keys)
+    return f"store {_short(stored)}; this run {_short(requested)}"
 
 
 def _short(value: Any, limit: int = 80) -> str:
