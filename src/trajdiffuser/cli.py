@@ -523,15 +523,13 @@ def cmd_sample(args: argparse.Namespace) -> int:
         raise UserError(f"--sampler ddpm runs all {model.schedule.T} steps; use --sampler ddim for --steps {args.steps}")
     if problem is not None and problem.K != model.K:
         raise UserError(f"the model was trained with K = {model.K} nodes; the problem has K = {problem.K}")
-    compose, sampling = _compose_from_args(args)
-    if compose is None and sampling is None:
-        result = model.sample(problem, n=args.n, steps=args.steps, sampler=args.sampler, seed=args.seed)
-        extra = {}
-    else:
-        from .compose import build, describe, sample_composed
+    from .compose import describe, draw
 
-        energy = build(compose or {"energy": "model"}, model, problem, args.n).energy
-        result = sample_composed(model, energy, problem, args.n, sampling, seed=args.seed)
+    compose, sampling = _compose_from_args(args)
+    result = draw(model, problem, args.n, seed=args.seed, steps=args.steps, sampler=args.sampler,
+                  compose=compose, sampling=sampling)
+    extra = {}
+    if sampling is not None:  # composed or MCMC sampling (a composition always comes with its settings)
         extra = {"compose": describe(compose) if compose else None, "sampling": sampling.to_dict(),
                  "mcmc": result.stats or None}
     np.savez(args.out, z=result.z, t_f=result.t_f)
