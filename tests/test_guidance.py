@@ -24,6 +24,9 @@ class PerturbedSolutions:
     def __init__(self, solution, scales):
         self.solution, self.scales = solution, scales
 
+    def warm_up(self, problem=None, n=8):  # nothing to set up
+        pass
+
     def sample(self, problem, n, steps=None, sampler="ddim", seed=0):
         rng = np.random.default_rng(seed)
         z = np.stack([self.solution.z + s * rng.normal(size=self.solution.z.shape) for s in self.scales[:n]])
@@ -55,6 +58,15 @@ def test_land_warm_starts_from_the_best_sample(problem_and_solution):
     assert outcome.result.check.passed
     assert outcome.cold is not None and outcome.cold.converged
     assert outcome.result.iterations < outcome.cold.iterations
+
+
+def test_land_reports_start_up_apart_from_the_landing(problem_and_solution):
+    """Once-per-process work (model load, subproblem compile, kernel load) is startup_s; the
+    landing's wall_s holds its sampling and solves."""
+    problem, sol = problem_and_solution
+    s = land(problem, PerturbedSolutions(sol, [0.01]), LandSettings(samples=1)).summary()
+    assert s["startup_s"] > 0 and s["converged"]
+    assert s["sample_s"] + s["solve_s"] <= s["wall_s"] < s["sample_s"] + s["solve_s"] + 0.05
 
 
 def test_land_falls_back_to_a_cold_start(problem_and_solution):

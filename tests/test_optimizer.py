@@ -442,3 +442,15 @@ def test_thrust_limited_failure_is_explained():
     assert "more thrust than T_max" in r.reason
     stronger = solve(dataclasses.replace(p, T_max=1.15 * p.T_max))
     assert stronger.converged, stronger.reason
+
+
+def test_prepare_changes_no_result():
+    """optimizer.prepare only moves once-per-process work ahead; solves stay history-independent."""
+    from trajdiffuser.optimizer import prepare
+
+    p = sample_problem(SEED, 1)
+    before = solve(p)
+    prepare(p)
+    after = solve(p)
+    assert after.iterations == before.iterations and after.t_f == before.t_f
+    assert prepare(sample_problem(3, 0)) is None  # infeasible (T/W < 1): nothing to prepare

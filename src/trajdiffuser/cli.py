@@ -292,7 +292,8 @@ def format_land_summary(s: dict) -> str:
     rows = [("status", f"{s['status']} via {how}"), ("t_f", _fmt(s["t_f"])), ("final mass", _fmt(s["m_final"])),
             ("iterations", f"{s['iterations']} (all solves: {s['iterations_total']})"),
             ("sampling", f"{s['sample_s']:.3f} s for {s['samples']} samples"), ("solve", f"{s['solve_s']:.3f} s"),
-            ("wall", f"{s['wall_s']:.3f} s")]
+            ("wall", f"{s['wall_s']:.3f} s"),
+            ("start-up", f"{s['startup_s']:.3f} s, once per process (model load, subproblem compile, kernel load)")]
     how = s.get("sampling") or {}
     if how.get("compose") or how.get("sampler") not in (None, "ddim"):
         accept = f", MCMC acceptance {how['mean_accept']:.2f}" if how.get("mean_accept") is not None else ""

@@ -21,7 +21,7 @@ import numpy as np
 
 from .dynamics import Vehicle
 from .layout import Trajectory
-from .optimizer import Settings, SolveResult, solve
+from .optimizer import Settings, SolveResult, prepare, solve
 from .optimizer.check import node_violations
 from .optimizer.discretize import propagate_intervals
 from .problem import PAPER_DISTRIBUTION, Distribution, Problem
@@ -57,6 +57,7 @@ class LandResult:
     out_of_distribution_fields: list[str]
     cold: SolveResult | None = None  # with compare=True: a cold solve of the same problem
     sampling: dict[str, Any] = field(default_factory=dict)  # how the warm starts were drawn
+    startup_s: float = 0.0  # once per process, not in wall_s: model load, subproblem compile, kernel load
 
     @property
     def converged(self) -> bool:
@@ -67,7 +68,7 @@ class LandResult:
         out = {"status": r.status, "converged": r.converged, "iterations": r.iterations,
                "iterations_total": sum(t["iterations"] for t in self.tried) + (r.iterations if self.fallback else 0),
                "t_f": _num(r.t_f), "m_final": _num(r.m_final), "sample_s": self.sample_s, "solve_s": self.solve_s,
-               "wall_s": self.wall_s, "fallback": self.fallback, "samples": len(self.scores),
+               "wall_s": self.wall_s, "startup_s": self.startup_s, "fallback": self.fallback, "samples": len(self.scores),
                "tried": self.tried, "in_distribution": self.in_distribution,
                "out_of_distribution_fields": self.out_of_distribution_fields, "reason": r.reason,
                "check": r.check.to_dict() if r.check else None, "sampling": self.sampling}
@@ -87,15 +88,15 @@ def land(problem: Problem, model=None, settings: LandSettings = LandSettings(), 
     if reason is not None:  # refused before sampling, as the optimizer would
         r = solve(problem, settings=settings.solver)
         return LandResult(r, False, 0.0, r.wall_s, time.perf_counter() - t0, [], [], not ood, ood)
-    if model is None:
-        from .diffusion import TrajDiffuser
-
-        model = TrajDiffuser.load()
+    t_startup = time.perf_counter()
+    model = _start_up(problem, model, settings)
+    startup_s = time.perf_counter() - t_startup
+    t0 += startup_s  # once-per-process work is reported as startup_s, not in this landing's wall
     if problem.K != model.K:  # the model cannot draw this shape: straight to the cold start
         r = solve(problem, settings=settings.solver)
         cold = solve(problem, settings=settings.solver) if compare else None
         return LandResult(r, True, 0.0, r.wall_s, time.perf_counter() - t0 - (cold.wall_s if cold else 0.0),
-                          [], [], False, ood + ["K"], cold)
+                          [], [], False, ood + ["K"], cold, startup_s=startup_s)
     sample = draw_warm_starts(problem, model, settings)
     scores = np.array([warm_start_score(problem, z, t_f) for z, t_f in zip(sample.z, sample.t_f)])
     order = np.argsort(scores, kind="stable")
@@ -117,7 +118,20 @@ def land(problem: Problem, model=None, settings: LandSettings = LandSettings(), 
     cold = solve(problem, settings=settings.solver) if compare else None
     wall = time.perf_counter() - t0 - (cold.wall_s if cold is not None else 0.0)
     return LandResult(result, fallback, sample.wall_s, solve_s, wall, [float(scores[i]) for i in order], tried,
-                      not ood, ood, cold, sampling_summary(settings, sample))
+                      not ood, ood, cold, sampling_summary(settings, sample), startup_s)
+
+
+def _start_up(problem: Problem, model, settings: LandSettings):
+    """The model (loaded if None), with the once-per-process costs paid: the subproblem
+    compile and kernel load (optimizer.prepare) and torch's first-call set-up
+    (TrajDiffuser.warm_up). Each is a no-op the second time in a process."""
+    if model is None:
+        from .diffusion import TrajDiffuser
+
+        model = TrajDiffuser.load()
+    prepare(problem, settings.solver)
+    model.warm_up(problem, settings.samples)
+    return model
 
 
 def draw_warm_starts(problem: Problem, model, settings: LandSettings):

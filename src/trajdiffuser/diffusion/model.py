@@ -43,6 +43,7 @@ class TrajDiffuser:
         self.scaler = scaler
         self.schedule = schedule
         self.meta = meta or {}
+        self._warmed_up = False
 
     @property
     def K(self) -> int:
@@ -78,6 +79,14 @@ class TrajDiffuser:
         return lambda x: torch.where(mask, values, x)
 
     # --- sampling -----------------------------------------------------------------------
+    def warm_up(self, problem: Problem | None = None, n: int = 8) -> None:
+        """Pay torch's first-call set-up (allocator, oneDNN kernels: ~0.05-0.07 s here) with a
+        one-step sample of the batch size to come, once per model object, so that later
+        timings are the sampling's own."""
+        if not self._warmed_up:
+            self.sample(problem if problem is not None and problem.K == self.K else None, n=n, steps=1)
+            self._warmed_up = True
+
     def sample(self, problem: Problem | None = None, n: int = 1, steps: int | None = None,
                sampler: str = "ddim", seed: int = 0, return_scaled: bool = False) -> SampleResult:
         """n samples for `problem` (boundary conditions inpainted, limits as condition) or,

@@ -33,6 +33,7 @@ valleys the attitude profile keeps drifting by ~1e-3 long after t_f has settled.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 import time
@@ -45,7 +46,7 @@ from ..errors import GuessError, UserError
 from ..layout import ROW_NAMES, Trajectory, join
 from ..problem import Problem
 from .check import CheckReport, check_solution
-from .discretize import DEFAULT_SUBSTEPS, Discretization, discretize
+from .discretize import DEFAULT_SUBSTEPS, Discretization, discretize, propagate_intervals
 from .subproblem import SOLVERS, Structure, Subproblem, stc_value
 
 STATUSES = ("converged", "infeasible", "max_iterations", "solver_error", "time_limit")
@@ -145,6 +146,20 @@ def _num(x: float) -> float | None:
 def get_subproblem(structure: Structure) -> Subproblem:
     """The compiled SOCP for a structure, built once per process and reused."""
     return Subproblem(structure)
+
+
+def prepare(problem: Problem, settings: Settings = Settings()) -> None:
+    """Do the once-per-process work that the first solve of this problem's structure would
+    otherwise include, so that a later solve times only itself: compile its convex subproblem
+    (CVXPY, ~0.7 s), load the compiled kernels (numba's cache) and set up the first conic
+    solve and the check's integrator. Costs one SCvx iteration and one check after that."""
+    if problem.infeasibility_reason() is not None:
+        return
+    solve(problem, settings=dataclasses.replace(settings, max_iterations=1, check=False, time_limit_s=None))
+    guess = cold_start(problem)
+    check_solution(problem, guess.z, guess.t_f)
+    propagate_intervals(np.array(guess.x), np.array(guess.u), guess.t_f, Vehicle.from_problem(problem),
+                        settings.substeps)
 
 
 def cold_start(problem: Problem) -> Trajectory:
