@@ -88,10 +88,9 @@ def land(problem: Problem, model=None, settings: LandSettings = LandSettings(), 
     if reason is not None:  # refused before sampling, as the optimizer would
         r = solve(problem, settings=settings.solver)
         return LandResult(r, False, 0.0, r.wall_s, time.perf_counter() - t0, [], [], not ood, ood)
-    t_startup = time.perf_counter()
     model = _start_up(problem, model, settings)
-    startup_s = time.perf_counter() - t_startup
-    t0 += startup_s  # once-per-process work is reported as startup_s, not in this landing's wall
+    startup_s = time.perf_counter() - t0
+    t0 = time.perf_counter()  # the landing's own clock starts after the once-per-process work
     if problem.K != model.K:  # the model cannot draw this shape: straight to the cold start
         r = solve(problem, settings=settings.solver)
         cold = solve(problem, settings=settings.solver) if compare else None
