@@ -26,9 +26,10 @@ from .optimizer.check import node_violations
 from .optimizer.discretize import propagate_intervals
 from .problem import PAPER_DISTRIBUTION, Distribution, Problem
 
-# Defaults, measured on 24 held-out problems (docs/benchmarks.md): 8 samples with 10 DDIM steps
-# cost ~0.08 s; more samples or steps cost more time than they save in SCvx iterations; trying
-# a second candidate before the cold fallback rescues most bad first picks.
+# Defaults, measured on held-out problems (docs/benchmarks.md): the ranking gains more from
+# samples than from steps. 8 samples x 5 DDIM steps (~0.05 s) need the iterations of 8 x 10 at
+# half the sampling time; 3 steps cost an iteration, 4 samples three. Trying a second
+# candidate before the cold fallback rescues most bad first picks.
 DEFAULT_SAMPLES, DEFAULT_TRIES, DEFAULT_STEPS = 8, 2, 5
 
 
