@@ -208,7 +208,6 @@ def solve(problem: Problem, warm_start: Trajectory | None = None, settings: Sett
         if Xn is None:
             status, why = "solver_error", f"subproblem {it}: {cvx_status}"
             break
-        last_nu = nu
         s_stc = np.abs(sub.s.value) if problem.stc_aoa is not None else np.zeros(0)
         slack = float(max(np.abs(nu).max(), s_stc.max(initial=0.0)))
         model = sn + settings.w_merit * (np.abs(nu).sum() + s_stc.sum())  # L: J as the subproblem predicts it
@@ -232,7 +231,7 @@ def solve(problem: Problem, warm_start: Trajectory | None = None, settings: Sett
 
     X, U, sigma = cur.X, cur.U, cur.sigma
     if status == "max_iterations" and history and history[-1].nu_norm > settings.nu_tol:
-        why += "; " + _diagnose_virtual_control(last_nu, X)
+        why += "; " + _diagnose_virtual_control(nu, X)  # nu: the last subproblem's
     if status == "converged":
         U = _clip_thrust(U, problem)
     traj = Trajectory(join(X, U), sigma) if np.all(np.isfinite(X)) and sigma > 0 else None
