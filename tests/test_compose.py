@@ -17,7 +17,7 @@ from trajdiffuser.diffusion.networks import EnergyModel, NetConfig
 from trajdiffuser.diffusion.representation import N_CHANNELS, TrajectoryScaler
 from trajdiffuser.diffusion.samplers import sample_ddim
 from trajdiffuser.diffusion.schedule import cosine_schedule
-from trajdiffuser.optimizer.subproblem import stc_value
+from trajdiffuser.optimizer.socp import stc_value
 
 K = 20
 

@@ -19,7 +19,7 @@ from trajdiffuser.errors import GuessError, UserError
 from trajdiffuser.layout import Trajectory
 from trajdiffuser.optimizer import STATUSES, Settings, check_solution, cold_start, solve
 from trajdiffuser.optimizer.check import CONSTRAINT_TOL, TERMINAL_TOL, node_violations
-from trajdiffuser.optimizer.subproblem import stc_value
+from trajdiffuser.optimizer.socp import stc_value
 from trajdiffuser.problem import StcAoa, sample_problem
 
 from _reference import MIRROR_ROWS, angle_of_attack_deg, mirror_problem, propagate_foh
@@ -348,7 +348,7 @@ def test_history_and_time_split(solved, index, solver):
     assert all(t >= 0 for t in split) and r.time_discretize_s > 0 and r.time_solve_s > 0 and r.time_check_s > 0
     assert sum(split) == pytest.approx(r.wall_s, rel=1e-6, abs=1e-6)
     assert r.time_solve_s >= sum(h.subproblem_s for h in r.history) - 1e-9
-    assert sum(h.solver_s for h in r.history) <= r.time_solve_s  # the solver runs inside CVXPY's solve()
+    assert sum(h.solver_s for h in r.history) <= r.time_solve_s  # the conic solver runs inside the subproblem's solve
     summary = json.loads(json.dumps(r.summary()))
     assert {"status", "converged", "iterations", "t_f", "m_final", "wall_s"} <= set(summary)
     assert len(summary["history"]) == r.iterations

@@ -32,7 +32,8 @@ def _stats(values: list[float]) -> dict:
 def bench_solve(n: int = 50, seed: int = 0, solver: str = "clarabel", progress=None) -> dict:
     """Cold-start SCvx over problems 0..n-1 of `seed`: convergence, iterations, wall time, split.
 
-    The first solve of a process also compiles the CVXPY problem; that one-time cost is
+    The first solve of a process also builds the subproblem (and, for the CVXPY solvers,
+    compiles the CVXPY model); that one-time cost is
     measured separately (`compile_s`) and not counted in the per-solve times.
     """
     if n < 1:

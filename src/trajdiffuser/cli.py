@@ -22,7 +22,7 @@ from .jsonio import dumps as _dumps
 
 PROG = "trajdiffuser"
 EXIT_OK, EXIT_NOT_CONVERGED, EXIT_USER_ERROR = 0, 1, 2
-SOLVER_CHOICES = ("clarabel", "ecos", "qoco")
+SOLVER_CHOICES = ("clarabel", "clarabel-cvxpy", "ecos", "qoco")  # = optimizer.scvx.SOLVERS (tested); cvxpy loads lazily
 
 EXIT_CODES_EPILOG = """\
 exit codes:

@@ -19,7 +19,7 @@ violation returned is the logical AND as a minimum,
 whose negative part -stc = max(V_alpha - |v|, -c) is the satisfied amount of the paper's
 satisfaction logic "not triggered OR c <= 0" (Eq. statetrigenergyneg). It is piecewise smooth
 (kinks where s = c) and both branches are speeds, so one lambda weighs them alike. The cSTC
-form of the optimizer, h = -min(g, 0) c = relu(s) c (optimizer/subproblem.stc_value), has the
+form of the optimizer, h = -min(g, 0) c = relu(s) c (optimizer/socp.stc_value), has the
 same positive set and is available as form="cstc"; it is zero (no gradient, no satisfied
 amount) wherever the trigger is off. The quaternion is normalized first (samples are not unit).
 """

@@ -16,7 +16,7 @@ from scipy.integrate import solve_ivp
 
 from ..layout import CONTROL, STATE
 from ..problem import Problem
-from .subproblem import stc_value
+from .socp import stc_value
 
 TERMINAL_TOL = 1e-3  # terminal position and velocity error of the propagated trajectory
 CONSTRAINT_TOL = 1e-6  # node constraint violation

@@ -47,7 +47,8 @@ from ..layout import ROW_NAMES, Trajectory, join
 from ..problem import Problem
 from .check import CheckReport, check_solution
 from .discretize import DEFAULT_SUBSTEPS, Discretization, discretize, propagate_intervals
-from .subproblem import SOLVERS, Structure, Subproblem, stc_value
+from .conic import ClarabelSubproblem
+from .socp import SOLVERS, Structure, stc_value
 
 STATUSES = ("converged", "infeasible", "max_iterations", "solver_error", "time_limit")
 
@@ -99,7 +100,7 @@ class Iteration:
     w_tr: float  # trust-region weight used
     rho: float  # actual / predicted decrease of the penalized cost J (0 where nothing was predicted)
     solver_s: float  # time inside the conic solver
-    subproblem_s: float  # time in CVXPY's solve() (parameter mapping + solver + unpacking)
+    subproblem_s: float  # time to set up, solve and read the subproblem (with CVXPY: its mapping, unpacking)
     discretize_s: float
 
 
@@ -113,7 +114,7 @@ class SolveResult:
     reason: str = ""
     history: list[Iteration] = field(default_factory=list)
     time_discretize_s: float = 0.0
-    time_solve_s: float = 0.0  # CVXPY + conic solver
+    time_solve_s: float = 0.0  # setting up and solving the subproblems (conic solver, and CVXPY where used)
     time_check_s: float = 0.0
     time_other_s: float = 0.0
     wall_s: float = 0.0
@@ -143,15 +144,24 @@ def _num(x: float) -> float | None:
 
 
 @functools.lru_cache(maxsize=8)
-def get_subproblem(structure: Structure) -> Subproblem:
-    """The compiled SOCP for a structure, built once per process and reused."""
+def get_subproblem(structure: Structure, solver: str = "clarabel"):
+    """The subproblem for a structure, built once per process and reused: Clarabel's own
+    assembly for "clarabel", else the compiled CVXPY model (shared by its solvers)."""
+    return ClarabelSubproblem(structure) if solver == "clarabel" else _cvxpy_subproblem(structure)
+
+
+@functools.lru_cache(maxsize=8)
+def _cvxpy_subproblem(structure: Structure):
+    from .subproblem import Subproblem  # imports CVXPY (~1 s), only when a solver needs it
+
     return Subproblem(structure)
 
 
 def prepare(problem: Problem, settings: Settings = Settings()) -> None:
     """Do the once-per-process work that the first solve of this problem's structure would
-    otherwise include, so that a later solve times only itself: compile its convex subproblem
-    (CVXPY, ~0.7 s), load the compiled kernels (numba's cache) and set up the first conic
+    otherwise include, so that a later solve times only itself: build its convex subproblem
+    (Clarabel's own assembly: a few ms; the CVXPY model of the other solvers: import and
+    compile, ~2 s), load the compiled kernels (numba's cache) and set up the first conic
     solve and the check's integrator. Costs one SCvx iteration and one check after that."""
     if problem.infeasibility_reason() is not None:
         return
@@ -185,7 +195,7 @@ def solve(problem: Problem, warm_start: Trajectory | None = None, settings: Sett
         return SolveResult("infeasible", False, 0, math.nan, None, reason=reason, solver=settings.solver,
                            wall_s=time.perf_counter() - t_start, warm_start=warm_start is not None)
     guess = cold_start(problem) if warm_start is None else _fit_guess(problem, warm_start)
-    sub = get_subproblem(Structure(problem.K, problem.stc_aoa is not None))
+    sub = get_subproblem(Structure(problem.K, problem.stc_aoa is not None), settings.solver)
     sub.set_problem(problem)
 
     ev = _Evaluator(problem, Vehicle.from_problem(problem), settings)
@@ -202,13 +212,14 @@ def solve(problem: Problem, warm_start: Trajectory | None = None, settings: Sett
         sub.set_weights(settings.w_nu, w_tr, w_tr * settings.w_sigma_ratio, settings.w_reg)
         sub.set_iterate(cur.X, cur.U, cur.sigma, cur.disc)
         t0 = time.perf_counter()
-        cvx_status, Xn, Un, sn, nu = sub.solve(settings.solver)
+        sol = sub.solve(settings.solver)
         dt_solve = time.perf_counter() - t0
         ev.t_solve += dt_solve
-        if Xn is None:
-            status, why = "solver_error", f"subproblem {it}: {cvx_status}"
+        if not sol.solved:
+            status, why = "solver_error", f"subproblem {it}: {sol.status}"
             break
-        s_stc = np.abs(sub.s.value) if problem.stc_aoa is not None else np.zeros(0)
+        Xn, Un, sn, nu = sol.X, sol.U, sol.sigma, sol.nu
+        s_stc = np.abs(sol.s_stc)
         slack = float(max(np.abs(nu).max(), s_stc.max(initial=0.0)))
         model = sn + settings.w_merit * (np.abs(nu).sum() + s_stc.sum())  # L: J as the subproblem predicts it
         new = ev(Xn, Un, sn)
@@ -216,9 +227,8 @@ def solve(problem: Problem, warm_start: Trajectory | None = None, settings: Sett
         step = np.concatenate([(Xn - cur.X).ravel(), (Un - cur.U).ravel(), [sn - cur.sigma]])
         d_sigma = abs(sn - cur.sigma)
         size = float(max(np.abs(Xn - cur.X).max(), np.abs(Un - cur.U).max() / problem.T_max, d_sigma))
-        stats = sub.problem.solver_stats
-        history.append(Iteration(it, sn, float(sub.problem.value), slack, size, new.defect, w_tr, rho,
-                                 float(stats.solve_time or 0.0), dt_solve, new.discretize_s))
+        history.append(Iteration(it, sn, sol.cost, slack, size, new.defect, w_tr, rho, sol.solver_s, dt_solve,
+                                 new.discretize_s))
         cur = new
         if slack <= settings.nu_tol and d_sigma <= settings.opt_tol and new.defect <= settings.defect_tol:
             status, why = "converged", ""

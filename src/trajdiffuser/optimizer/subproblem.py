@@ -1,4 +1,7 @@
-"""The convex subproblem of SCvx (paper Eqs. cost_function .. trust_regions), built once.
+"""The convex subproblem of SCvx (paper Eqs. cost_function .. trust_regions) as a CVXPY model.
+
+This is the reference formulation, and the route for ECOS, QOCO and "clarabel-cvxpy"; the
+default solver, "clarabel", receives the same problem assembled by conic.py (tests compare).
 
 Everything that changes between iterations *or between problems of the same structure* is a
 CVXPY Parameter, so the problem is canonicalized once (DPP) and each iteration only
@@ -23,34 +26,28 @@ from __future__ import annotations
 
 import math
 import warnings
-from dataclasses import dataclass
 
 import cvxpy as cp
 import numpy as np
 
-from ..dynamics import dcm_inertial_from_body
 from ..layout import N_CONTROL, N_STATE
 from ..problem import Problem
 from .discretize import Discretization
+from .socp import CVXPY_SOLVER_NAMES, Structure, SubproblemSolution, stc_linearization
 
-SOLVERS = {"clarabel": cp.CLARABEL, "ecos": cp.ECOS, "qoco": "QOCO"}
+CVXPY_SOLVERS = dict(zip(CVXPY_SOLVER_NAMES, (cp.CLARABEL, cp.ECOS, "QOCO")))
 # Clarabel spends ~40 % of its time in iterative refinement, which this (deviation-form, well
 # scaled) subproblem does not need: off by default (13.2 -> 8.4 ms per solve, same iterates on
 # the tuning set). A solve that fails without it is retried with Clarabel's defaults.
 # ECOS's default tolerances (1e-8, relative) leave node constraint violations ~1e-6, at the
 # nonlinear check's limit; tighter ones cost about one interior-point iteration.
-SOLVER_OPTIONS: dict[str, dict] = {"clarabel": {"iterative_refinement_enable": False},
+SOLVER_OPTIONS: dict[str, dict] = {"clarabel-cvxpy": {"iterative_refinement_enable": False},
                                    "ecos": {"feastol": 1e-10, "abstol": 1e-10, "reltol": 1e-10}}
 
 
-@dataclass(frozen=True)
-class Structure:
-    K: int
-    stc_aoa: bool
-
-
 class Subproblem:
-    """One compiled SOCP per structure; `set_problem`, then `set_iterate` + `solve` per iteration."""
+    """One compiled SOCP per structure; `set_problem`, then `set_iterate` + `solve` per iteration.
+    Solved by ECOS, QOCO or Clarabel through CVXPY (`CVXPY_SOLVERS`)."""
 
     def __init__(self, structure: Structure) -> None:
         self.structure = structure
@@ -173,58 +170,23 @@ class Subproblem:
         try:
             with warnings.catch_warnings():  # "may be inaccurate": the status says it, and we act on it
                 warnings.simplefilter("ignore", UserWarning)
-                self.problem.solve(solver=SOLVERS[solver], warm_start=not self._fresh_solver_next, **options)
+                self.problem.solve(solver=CVXPY_SOLVERS[solver], warm_start=not self._fresh_solver_next, **options)
             status = self.problem.status
         except cp.error.SolverError as exc:
             status = f"solver_error: {exc}"
         self._fresh_solver_next = status != cp.OPTIMAL
         return status
 
-    def solve(self, solver: str) -> tuple[str, np.ndarray, np.ndarray, float, np.ndarray]:
-        """Solve; returns (cvxpy status, X, U, sigma, nu)."""
+    def solve(self, solver: str) -> SubproblemSolution:
         status = self._solve_once(solver, SOLVER_OPTIONS.get(solver, {}))
         if status != cp.OPTIMAL and SOLVER_OPTIONS.get(solver):
             status = self._solve_once(solver, {})  # a fresh solver with its own, more careful defaults
+        solver_s = float(self.problem.solver_stats.solve_time or 0.0) if self.problem.solver_stats else 0.0
         if status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE):
-            return status, None, None, math.nan, None
+            return SubproblemSolution.failed(status, solver_s)
         p = self.params
-        X = p["X_ref"].value + self.dX.value
-        U = p["U_ref"].value + self.dU.value
-        sigma = float(p["sigma_ref"].value + self.dsigma.value)
-        return status, X, U, sigma, self.nu.value
-
-
-# ---------------------------------------------------------------------------------------
-# the velocity-triggered angle-of-attack cSTC, h(v, q) = -min(g, 0) * c
-# ---------------------------------------------------------------------------------------
-
-def stc_value(X: np.ndarray, V_alpha: float, alpha_max: float) -> np.ndarray:
-    """h at every node (K,); h <= 0 means satisfied."""
-    v = X[3:6, :].T
-    speed = np.linalg.norm(v, axis=1)
-    g = V_alpha - speed
-    body_axis = dcm_inertial_from_body(X[6:10, :].T)[:, :, 0]  # C_{I<-B} e1, inertial
-    c = math.cos(alpha_max) * speed + np.sum(body_axis * v, axis=1)
-    return -np.minimum(g, 0.0) * c
-
-
-def stc_linearization(X: np.ndarray, V_alpha: float, alpha_max: float) -> tuple[np.ndarray, np.ndarray]:
-    """h and its gradient with respect to (v, q) at every node: H (7, K), h (K)."""
-    v = X[3:6, :].T
-    q = X[6:10, :].T
-    speed = np.maximum(np.linalg.norm(v, axis=1), 1e-9)
-    g = V_alpha - speed
-    a = dcm_inertial_from_body(q)[:, :, 0]
-    c = math.cos(alpha_max) * speed + np.sum(a * v, axis=1)
-    q0, q1, q2, q3 = q.T
-    da = np.stack([  # d a / d q_i, each (K, 3)
-        np.stack([q0, q3, -q2], 1), np.stack([q1, q2, q3], 1),
-        np.stack([-q2, q1, -q0], 1), np.stack([-q3, q0, q1], 1)], axis=1) * 2.0
-    dc_dv = math.cos(alpha_max) * v / speed[:, None] + a
-    dc_dq = np.einsum("kij,kj->ki", da, v)
-    dg_dv = -v / speed[:, None]
-    on = (g < 0).astype(float)[:, None]  # triggered
-    dh_dv = -on * (dg_dv * c[:, None] + g[:, None] * dc_dv)
-    dh_dq = -on * (g[:, None] * dc_dq)
-    H = np.hstack([dh_dv, dh_dq]).T
-    return H, -np.minimum(g, 0.0) * c
+        return SubproblemSolution(
+            status=status, X=p["X_ref"].value + self.dX.value, U=p["U_ref"].value + self.dU.value,
+            sigma=float(p["sigma_ref"].value + self.dsigma.value), nu=self.nu.value,
+            s_stc=self.s.value if self.structure.stc_aoa else np.zeros(0), cost=float(self.problem.value),
+            solver_s=solver_s)

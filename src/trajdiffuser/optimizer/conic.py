@@ -1,0 +1,284 @@
+"""The SCvx subproblem assembled directly in Clarabel's standard form (the default backend).
+
+It is the same SOCP as the CVXPY model in `subproblem.py`, term for term (see that module's
+docstring for the deviation form and the objective); a test solves both on the same iterates
+and compares. CVXPY stays the reference and drives ECOS and QOCO. Why Clarabel gets its own
+assembly: per subproblem, CVXPY's parameter mapping, validation and unpacking cost ~4-5 ms next
+to Clarabel's ~7.5 ms (profiled, docs/benchmarks.md). Here the sparsity patterns are fixed per
+structure, each iteration writes the numbers into them with one numpy gather, and Clarabel's
+data-update API keeps the KKT system's symbolic factorization between iterations.
+
+Clarabel's form:  minimize 1/2 x'Px + q'x  subject to  Ax + s = b,  s in cones.
+Variables x = [dX (14 per node) | dU (3 per node) | dsigma | nu (14 per interval) |
+               t >= |nu| | STC slack s (one per node, with the angle-of-attack cSTC) |
+               tau >= |U| (one per node)].
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import clarabel
+import numpy as np
+import scipy.sparse as sp
+
+from ..layout import N_CONTROL, N_STATE
+from ..problem import Problem
+from .discretize import Discretization
+from .socp import Structure, SubproblemSolution, stc_linearization
+
+# The words CVXPY uses for the same outcomes, so that both backends read alike in messages.
+_STATUS = {"Solved": "optimal", "AlmostSolved": "optimal_inaccurate", "PrimalInfeasible": "infeasible",
+           "AlmostPrimalInfeasible": "infeasible_inaccurate", "DualInfeasible": "unbounded",
+           "AlmostDualInfeasible": "unbounded_inaccurate", "MaxIterations": "user_limit", "MaxTime": "user_limit"}
+SIGMA_MIN = 1e-3  # the subproblem's lower bound on t_f (as in subproblem.py)
+
+
+def _settings(fast: bool) -> clarabel.DefaultSettings:
+    settings = clarabel.DefaultSettings()
+    settings.verbose = False
+    # Data updates need the problem as given: no presolve, no dropped structural zeros.
+    settings.presolve_enable = False
+    settings.input_sparse_dropzeros = False
+    # Iterative refinement costs ~40 % of the solve and this well-scaled deviation-form problem
+    # does not need it (subproblem.SOLVER_OPTIONS); a failed solve is retried with it on.
+    settings.iterative_refinement_enable = not fast
+    return settings
+
+
+class _Pattern:
+    """A sparse matrix whose entries are declared once, group by group, in a fixed order.
+    `compile` gives the CSC structure and the gather that turns values in declaration order
+    into CSC's data order; the entries are never summed (each (row, col) is declared once)."""
+
+    def __init__(self) -> None:
+        self._rows: list[np.ndarray] = []
+        self._cols: list[np.ndarray] = []
+        self._values: list[np.ndarray] = []
+        self.size = 0
+
+    def add(self, rows, cols, value: float = math.nan) -> slice:
+        """Declare entries (rows and cols broadcast together) with a constant value, or NaN
+        for entries that the iterate sets; returns their slice in declaration order."""
+        rows, cols = np.broadcast_arrays(np.asarray(rows, dtype=np.int64), np.asarray(cols, dtype=np.int64))
+        self._rows.append(rows.ravel())
+        self._cols.append(cols.ravel())
+        self._values.append(np.full(rows.size, value))
+        block = slice(self.size, self.size + rows.size)
+        self.size += rows.size
+        return block
+
+    def values(self) -> np.ndarray:
+        return np.concatenate(self._values)
+
+    def compile(self, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        rows, cols = np.concatenate(self._rows), np.concatenate(self._cols)
+        order = sp.csc_matrix((np.arange(1.0, rows.size + 1), (rows, cols)), shape=shape)
+        if order.nnz != rows.size:
+            raise AssertionError("a (row, col) entry was declared twice")
+        order.sort_indices()
+        return order.indices, order.indptr, (order.data - 1).astype(np.intp)
+
+
+@dataclass(frozen=True)
+class _Columns:
+    """Where each variable sits in x."""
+
+    X: np.ndarray  # (14, K)
+    U: np.ndarray  # (3, K)
+    sigma: int
+    nu: np.ndarray  # (14, K-1)
+    t: np.ndarray  # (14, K-1)
+    s: np.ndarray  # (K,), empty without the cSTC
+    tau: np.ndarray  # (K,) thrust magnitude bound, tau_k >= |U_k|
+    n: int
+
+    @staticmethod
+    def of(structure: Structure) -> "_Columns":
+        K, n = structure.K, structure.K - 1
+        X = np.arange(N_STATE * K).reshape(K, N_STATE).T  # node-major: one node's states are contiguous
+        U = N_STATE * K + np.arange(N_CONTROL * K).reshape(K, N_CONTROL).T
+        sigma = (N_STATE + N_CONTROL) * K
+        nu = sigma + 1 + np.arange(N_STATE * n).reshape(n, N_STATE).T
+        t = nu.max() + 1 + np.arange(N_STATE * n).reshape(n, N_STATE).T
+        s = t.max() + 1 + np.arange(K if structure.stc_aoa else 0)
+        tau = t.max() + 1 + s.size + np.arange(K)
+        return _Columns(X, U, sigma, nu, t, s, tau, int(tau.max() + 1))
+
+
+# final conditions on the state: r = 0, v = v_f, q's vector part = 0, omega = 0 (subproblem.py)
+_FINAL_STATES = np.array([0, 1, 2, 3, 4, 5, 7, 8, 9, 10, 11, 12])
+
+
+class ClarabelSubproblem:
+    """The interface of `subproblem.Subproblem`, solved by Clarabel without CVXPY."""
+
+    def __init__(self, structure: Structure) -> None:
+        self.structure = structure
+        K, n = structure.K, structure.K - 1
+        c = self.cols = _Columns.of(structure)
+        A = _Pattern()
+        row = 0
+
+        def rows(count: int) -> np.ndarray:
+            nonlocal row
+            out = np.arange(row, row + count)
+            row += count
+            return out
+
+        # --- zero cone: boundary conditions and the linearized dynamics ------------------
+        r_init = rows(N_STATE)
+        A.add(r_init, c.X[:, 0], 1.0)
+        r_final = rows(_FINAL_STATES.size + 2)
+        A.add(r_final, np.concatenate([c.X[_FINAL_STATES, -1], c.U[1:3, -1]]), 1.0)
+        r_dyn = rows(N_STATE * n).reshape(n, N_STATE)  # r_dyn[k, i]: state i of interval k
+        A.add(r_dyn, c.X[:, 1:].T, 1.0)  # + dx_{k+1}
+        self._A_dyn = A.add(r_dyn[:, :, None], c.X[:, :-1].T[:, None, :])  # - A_k dx_k
+        self._B_dyn = A.add(r_dyn[:, :, None], c.U[:, :-1].T[:, None, :])  # - B_k du_k
+        self._C_dyn = A.add(r_dyn[:, :, None], c.U[:, 1:].T[:, None, :])  # - C_k du_{k+1}
+        self._S_dyn = A.add(r_dyn, c.sigma)  # - S_k dsigma
+        A.add(r_dyn, c.nu.T, -1.0)  # - nu_k
+        n_zero = row
+        # --- nonnegative cone (Ax <= b) -----------------------------------------------------
+        r_mass, r_ground, r_tmin = rows(K), rows(K), rows(K)
+        A.add(r_mass, c.X[13], -1.0)
+        A.add(r_ground, c.X[0], -1.0)
+        self._tmin = A.add(r_tmin[:, None], c.U.T)  # -d_k . du_k <= d_k . U_ref,k - T_min
+        r_sigma = rows(1)
+        A.add(r_sigma, c.sigma, -1.0)
+        r_nu_pos, r_nu_neg = rows(N_STATE * n), rows(N_STATE * n)  # +-nu - t <= 0, in nu's order
+        A.add(r_nu_pos, c.nu.T.ravel(), 1.0)
+        A.add(r_nu_pos, c.t.T.ravel(), -1.0)
+        A.add(r_nu_neg, c.nu.T.ravel(), -1.0)
+        A.add(r_nu_neg, c.t.T.ravel(), -1.0)
+        if structure.stc_aoa:  # h_ref + H . (dv, dq) <= s,  s >= 0
+            r_stc, r_s = rows(K), rows(K)
+            self._stc = A.add(r_stc[:, None], c.X[3:10].T)
+            A.add(r_stc, c.s, -1.0)
+            A.add(r_s, c.s, -1.0)
+        # thrust magnitude tau_k >= |U_k| (one cone per node), then tau_k <= T_max and
+        # cos(delta) tau_k <= U_k,1: one cone instead of two measured 27 vs 31 interior-point
+        # iterations (CVXPY finds the same form)
+        r_tmax, r_gimbal = rows(K), rows(K)
+        A.add(r_tmax, c.tau, 1.0)
+        self._gimbal = A.add(r_gimbal, c.tau)  # + cos(delta) tau_k
+        A.add(r_gimbal, c.U[0], -1.0)  # - du_k,1 <= U_ref,k,1
+        n_nonneg = row - n_zero
+        r_thrust = rows(4 * K).reshape(K, 4)  # (tau_k, U_ref,k + du_k) in the second-order cone
+        A.add(r_thrust[:, 0], c.tau, -1.0)
+        A.add(r_thrust[:, 1:], c.U.T, -1.0)
+        self.n_rows = row
+        self.A_indices, self.A_indptr, self._A_gather = A.compile((row, c.n))
+        self.cones = ([clarabel.ZeroConeT(n_zero), clarabel.NonnegativeConeT(n_nonneg)]
+                      + [clarabel.SecondOrderConeT(4)] * K)
+
+        self._A_values = A.values()  # NaN where set_problem / set_iterate write
+
+        self.rows = {"init": r_init, "final": r_final, "dyn": r_dyn, "mass": r_mass, "ground": r_ground,
+                     "tmin": r_tmin, "sigma": r_sigma}
+        if structure.stc_aoa:
+            self.rows["stc"] = r_stc
+        self.rows.update(tmax=r_tmax, gimbal=r_gimbal, thrust=r_thrust)
+        self.b = np.zeros(row)
+        self.q = np.zeros(c.n)
+        self.q[c.sigma] = 1.0
+        self._P_cols = np.concatenate([c.X.T.ravel(), c.U.T.ravel(), [c.sigma]])  # the diagonal, sorted
+        self._P_values = np.zeros(self._P_cols.size)
+        self._cost_constant = 0.0
+        self._solver: clarabel.DefaultSolver | None = None
+
+    # --- parameters (the interface of subproblem.Subproblem) ----------------------------
+    def set_problem(self, problem: Problem) -> None:
+        self._solver = None  # each SCvx solve starts from a fresh solver: results never depend on history
+        self._problem = problem
+        self._x_init = problem.x0
+        self._v_f = np.array(problem.v_f)
+        self._cos_delta = max(math.cos(math.radians(problem.delta_max_deg)), 0.0)
+        self._A_values[self._gimbal] = self._cos_delta
+        self._stc_params = problem.stc_aoa
+
+    def set_weights(self, w_nu: float, w_tr: float, w_sigma: float, w_reg: float = 0.0) -> None:
+        c, K = self.cols, self.structure.K
+        self.q[c.t] = w_nu
+        self.q[c.s] = w_nu
+        P = np.full(self._P_cols.size, 2.0 * w_tr)
+        P[-1] = 2.0 * w_sigma
+        lateral = N_STATE * K + np.arange(N_CONTROL * K).reshape(K, N_CONTROL)[:, 1:]  # positions in P
+        P[lateral] += 2.0 * w_reg
+        self._P_values = P
+        self._w_reg = w_reg
+
+    def set_iterate(self, X: np.ndarray, U: np.ndarray, sigma: float, disc: Discretization) -> None:
+        self._X_ref, self._U_ref, self._sigma_ref = X, U, sigma
+        values, b, r, p = self._A_values, self.b, self.rows, self._problem
+        values[self._A_dyn] = -disc.A.ravel()
+        values[self._B_dyn] = -disc.B.ravel()
+        values[self._C_dyn] = -disc.C.ravel()
+        values[self._S_dyn] = -disc.S.ravel()
+        direction = U / np.maximum(np.linalg.norm(U, axis=0), 1e-9)
+        values[self._tmin] = -direction.T.ravel()
+
+        b[r["init"]] = self._x_init - X[:, 0]
+        target = np.zeros(N_STATE)
+        target[3:6] = self._v_f
+        b[r["final"]] = np.concatenate([target[_FINAL_STATES] - X[_FINAL_STATES, -1], -U[1:3, -1]])
+        b[r["dyn"].ravel()] = disc.defect.ravel()
+        b[r["mass"]] = X[13] - p.m_dry
+        b[r["ground"]] = X[0]
+        b[r["tmin"]] = np.sum(direction * U, axis=0) - p.T_min
+        b[r["sigma"]] = sigma - SIGMA_MIN
+        b[r["tmax"]] = p.T_max
+        b[r["gimbal"]] = U[0]
+        b[r["thrust"][:, 1:]] = U.T
+        if self.structure.stc_aoa:
+            stc = self._stc_params
+            H, h = stc_linearization(X, stc.V_alpha, math.radians(stc.alpha_max_deg))
+            values[self._stc] = H.T.ravel()
+            b[r["stc"]] = -h
+        # the thrust regularization w_reg |U_lat|^2 = w_reg |U_ref,lat + dU_lat|^2
+        lateral = self.cols.U[1:3]
+        self.q[lateral] = 2.0 * self._w_reg * U[1:3]
+        self._cost_constant = self._w_reg * float(np.sum(U[1:3] ** 2))
+
+    # --- solve --------------------------------------------------------------------------
+    def _matrices(self) -> tuple[sp.csc_matrix, sp.csc_matrix]:
+        nvar = self.cols.n
+        P = sp.csc_matrix((self._P_values, self._P_cols, np.searchsorted(self._P_cols, np.arange(nvar + 1))),
+                          shape=(nvar, nvar))
+        A = sp.csc_matrix((self._A_values[self._A_gather], self.A_indices, self.A_indptr), shape=(self.n_rows, nvar))
+        return P, A
+
+    def _solve_once(self, fast: bool):
+        """One Clarabel solve; returns (status, result, seconds inside Clarabel: set-up or data
+        update, and solve; its own `solve_time` also counts part of the set-up)."""
+        if self._solver is None or not fast:
+            P, A = self._matrices()
+            t0 = time.perf_counter()
+            solver = clarabel.DefaultSolver(P, self.q, A, self.b, self.cones, _settings(fast))
+        else:
+            solver = self._solver
+            A_values = self._A_values[self._A_gather]
+            t0 = time.perf_counter()
+            solver.update(P=self._P_values, q=self.q, A=A_values, b=self.b)
+        result = solver.solve()
+        seconds = time.perf_counter() - t0
+        status = _STATUS.get(str(result.status), f"solver_error: Clarabel {result.status}")
+        # keep the solver for the next iterate only after a clean solve (a failed one can leave
+        # its internal state unusable; subproblem.py saw that with CVXPY's cached solver)
+        self._solver = solver if (fast and status == "optimal") else None
+        return status, result, seconds
+
+    def solve(self, solver: str = "clarabel") -> SubproblemSolution:
+        status, result, seconds = self._solve_once(fast=True)
+        if status != "optimal":
+            status, result, more = self._solve_once(fast=False)
+            seconds += more
+        if status not in ("optimal", "optimal_inaccurate"):
+            return SubproblemSolution.failed(status, seconds)
+        x, c = np.asarray(result.x), self.cols
+        return SubproblemSolution(
+            status=status, X=self._X_ref + x[c.X], U=self._U_ref + x[c.U], sigma=float(self._sigma_ref + x[c.sigma]),
+            nu=x[c.nu], s_stc=x[c.s], cost=float(result.obj_val) + self._cost_constant,
+            solver_s=seconds)

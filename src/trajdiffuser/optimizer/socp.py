@@ -1,0 +1,83 @@
+"""What both subproblem backends share: the structure they are built for, the solution
+record they return, the solver names, and the angle-of-attack cSTC with its linearization.
+
+Free of CVXPY, so that the default backend (conic.py) starts without importing it (~1 s).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..dynamics import dcm_inertial_from_body
+
+# The solvers that subproblem.py's CVXPY model drives. The default, "clarabel", is Clarabel
+# without CVXPY (conic.py); "clarabel-cvxpy" is the same solver through the model (the reference).
+CVXPY_SOLVER_NAMES = ("clarabel-cvxpy", "ecos", "qoco")
+SOLVERS = ("clarabel", *CVXPY_SOLVER_NAMES)
+
+
+@dataclass(frozen=True)
+class Structure:
+    K: int
+    stc_aoa: bool
+
+
+@dataclass(frozen=True)
+class SubproblemSolution:
+    """What either backend (this CVXPY model or conic.ClarabelSubproblem) returns."""
+
+    status: str  # CVXPY's words: optimal, optimal_inaccurate, infeasible, ... or solver_error: ...
+    X: np.ndarray | None  # (14, K) the new state iterate, None if the solve failed
+    U: np.ndarray | None  # (3, K)
+    sigma: float  # t_f
+    nu: np.ndarray | None  # (14, K-1) virtual control
+    s_stc: np.ndarray | None  # (K,) STC slack, empty without the cSTC
+    cost: float  # the subproblem's objective
+    solver_s: float  # time inside the conic solver
+
+    @property
+    def solved(self) -> bool:
+        return self.X is not None
+
+    @staticmethod
+    def failed(status: str, solver_s: float = 0.0) -> "SubproblemSolution":
+        return SubproblemSolution(status, None, None, math.nan, None, None, math.nan, solver_s)
+
+
+# ---------------------------------------------------------------------------------------
+# the velocity-triggered angle-of-attack cSTC, h(v, q) = -min(g, 0) * c
+# ---------------------------------------------------------------------------------------
+
+def stc_value(X: np.ndarray, V_alpha: float, alpha_max: float) -> np.ndarray:
+    """h at every node (K,); h <= 0 means satisfied."""
+    v = X[3:6, :].T
+    speed = np.linalg.norm(v, axis=1)
+    g = V_alpha - speed
+    body_axis = dcm_inertial_from_body(X[6:10, :].T)[:, :, 0]  # C_{I<-B} e1, inertial
+    c = math.cos(alpha_max) * speed + np.sum(body_axis * v, axis=1)
+    return -np.minimum(g, 0.0) * c
+
+
+def stc_linearization(X: np.ndarray, V_alpha: float, alpha_max: float) -> tuple[np.ndarray, np.ndarray]:
+    """h and its gradient with respect to (v, q) at every node: H (7, K), h (K)."""
+    v = X[3:6, :].T
+    q = X[6:10, :].T
+    speed = np.maximum(np.linalg.norm(v, axis=1), 1e-9)
+    g = V_alpha - speed
+    a = dcm_inertial_from_body(q)[:, :, 0]
+    c = math.cos(alpha_max) * speed + np.sum(a * v, axis=1)
+    q0, q1, q2, q3 = q.T
+    da = np.stack([  # d a / d q_i, each (K, 3)
+        np.stack([q0, q3, -q2], 1), np.stack([q1, q2, q3], 1),
+        np.stack([-q2, q1, -q0], 1), np.stack([-q3, q0, q1], 1)], axis=1) * 2.0
+    dc_dv = math.cos(alpha_max) * v / speed[:, None] + a
+    dc_dq = np.einsum("kij,kj->ki", da, v)
+    dg_dv = -v / speed[:, None]
+    on = (g < 0).astype(float)[:, None]  # triggered
+    dh_dv = -on * (dg_dv * c[:, None] + g[:, None] * dc_dv)
+    dh_dq = -on * (g[:, None] * dc_dq)
+    H = np.hstack([dh_dv, dh_dq]).T
+    return H, -np.minimum(g, 0.0) * c
