@@ -94,7 +94,8 @@ def _warmup_problem() -> Problem:
                    m_wet=3.0, m_dry=1.0, T_min=0.3, T_max=6.0, delta_max_deg=30.0)
 
 
-def bench_solvers(n: int = 10, seed: int = 0, solvers: tuple[str, ...] = ("clarabel", "ecos", "qoco")) -> dict:
+def bench_solvers(n: int = 10, seed: int = 0,
+                  solvers: tuple[str, ...] = ("clarabel", "clarabel-cvxpy", "ecos", "qoco")) -> dict:
     """The same cold-start problems solved with each conic solver: t_f agreement and time."""
     per_solver: dict[str, list] = {s: [] for s in solvers}
     for s in solvers:

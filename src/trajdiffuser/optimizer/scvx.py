@@ -145,13 +145,15 @@ def _num(x: float) -> float | None:
 
 @functools.lru_cache(maxsize=8)
 def get_subproblem(structure: Structure, solver: str = "clarabel"):
-    """The subproblem for a structure, built once per process and reused: Clarabel's own
-    assembly for "clarabel", else the compiled CVXPY model (shared by its solvers)."""
-    return ClarabelSubproblem(structure) if solver == "clarabel" else _cvxpy_subproblem(structure)
+    """The subproblem for a structure and solver, built once per process and reused:
+    Clarabel's own assembly for "clarabel", else a compiled CVXPY model. Each CVXPY solver
+    gets its own model: CVXPY keeps the solving chain of the last solver only, so solvers
+    that took turns on one model would recompile it (~0.5 s) at every switch."""
+    return ClarabelSubproblem(structure) if solver == "clarabel" else _cvxpy_subproblem(structure, solver)
 
 
 @functools.lru_cache(maxsize=8)
-def _cvxpy_subproblem(structure: Structure):
+def _cvxpy_subproblem(structure: Structure, solver: str):
     from .subproblem import Subproblem  # imports CVXPY (~1 s), only when a solver needs it
 
     return Subproblem(structure)
