@@ -11,7 +11,7 @@ import pytest
 from trajdiffuser import cli
 from trajdiffuser.dynamics import Vehicle
 from trajdiffuser.optimizer import Settings, cold_start, solve
-from trajdiffuser.optimizer.conic import ClarabelSubproblem, _Pattern
+from trajdiffuser.optimizer.conic import NO_VIRTUAL_CONTROL, ClarabelSubproblem, _Assembly, _Pattern
 from trajdiffuser.optimizer.discretize import discretize
 from trajdiffuser.optimizer.socp import SOLVERS, Structure
 from trajdiffuser.optimizer.subproblem import Subproblem
@@ -60,6 +60,47 @@ def test_direct_backend_solves_the_cvxpy_model(converged, stc, w_reg):
             assert np.abs(va - vb).max(initial=0.0) <= X_TOL, f"{name}: {field} differs by {np.abs(va - vb).max():.2e}"
         assert a.sigma == pytest.approx(b.sigma, abs=X_TOL), name
         assert a.cost == pytest.approx(b.cost, rel=COST_RTOL, abs=1e-9), name
+
+
+def _set(sub, problem, X, U, sigma):
+    disc = discretize(X, U, sigma, Vehicle.from_problem(problem), Settings().substeps)
+    sub.set_problem(problem)
+    sub.set_weights(1e3, 3e-3, 3e-3, 0.0)
+    sub.set_iterate(X, U, sigma, disc)
+
+
+def test_without_virtual_control_the_solution_is_the_same(converged):
+    """The exact-penalty argument behind ClarabelSubproblem: about a late iterate, whose
+    linearized dynamics can be met without virtual control, the variant with the dynamics as
+    equalities has the penalized variant's solution."""
+    problem, result = converged
+    _, X, U, sigma = list(_iterates(problem, result))[1]
+    structure = Structure(problem.K, False)
+    penalized, exact = _Assembly(structure, True), _Assembly(structure, False)
+    for sub in (penalized, exact):
+        _set(sub, problem, X, U, sigma)
+    a, b = penalized.solve(), exact.solve(retry=False)
+    assert a.status == b.status == "optimal"
+    assert np.abs(a.nu).max() <= NO_VIRTUAL_CONTROL and not b.nu.any()
+    assert np.abs(a.X - b.X).max() <= X_TOL and np.abs(a.U - b.U).max() <= X_TOL
+    assert a.sigma == pytest.approx(b.sigma, abs=X_TOL)
+    assert exact.cols.n < penalized.cols.n / 2  # what makes it pay: no nu, no |nu| epigraph
+
+
+def test_an_iterate_that_needs_virtual_control_falls_back_to_the_penalized_form(converged):
+    """The cold start's linearized dynamics cannot be met without virtual control: with the
+    exact variant armed, the subproblem must still return the penalized solution."""
+    problem, result = converged
+    _, X, U, sigma = list(_iterates(problem, result))[0]
+    sub = ClarabelSubproblem(Structure(problem.K, False))
+    reference = _Assembly(Structure(problem.K, False), True)
+    for s in (sub, reference):
+        _set(s, problem, X, U, sigma)
+    sub._try_exact = True  # as after a solution without virtual control
+    got, want = sub.solve(), reference.solve()
+    assert got.solved and np.abs(got.nu).max() > 1e-3  # it needed virtual control ...
+    assert np.abs(got.nu - want.nu).max() <= X_TOL  # ... and got the penalized solution
+    assert not sub._try_exact  # and the next iterate starts penalized again
 
 
 def test_the_two_clarabel_routes_reach_the_same_solution(converged):

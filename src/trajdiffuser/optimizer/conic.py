@@ -16,6 +16,7 @@ Variables x = [dX (14 per node) | dU (3 per node) | dsigma | nu (14 per interval
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass
@@ -96,29 +97,37 @@ class _Columns:
     n: int
 
     @staticmethod
-    def of(structure: Structure) -> "_Columns":
+    def of(structure: Structure, virtual_control: bool) -> "_Columns":
         K, n = structure.K, structure.K - 1
-        X = np.arange(N_STATE * K).reshape(K, N_STATE).T  # node-major: one node's states are contiguous
-        U = N_STATE * K + np.arange(N_CONTROL * K).reshape(K, N_CONTROL).T
-        sigma = (N_STATE + N_CONTROL) * K
-        nu = sigma + 1 + np.arange(N_STATE * n).reshape(n, N_STATE).T
-        t = nu.max() + 1 + np.arange(N_STATE * n).reshape(n, N_STATE).T
-        s = t.max() + 1 + np.arange(K if structure.stc_aoa else 0)
-        tau = t.max() + 1 + s.size + np.arange(K)
-        return _Columns(X, U, sigma, nu, t, s, tau, int(tau.max() + 1))
+        n_vc = n if virtual_control else 0
+        count = 0
+
+        def take(rows: int, nodes: int) -> np.ndarray:  # node-major: one node's entries are contiguous
+            nonlocal count
+            out = count + np.arange(rows * nodes).reshape(nodes, rows).T
+            count += rows * nodes
+            return out
+
+        X, U, sigma = take(N_STATE, K), take(N_CONTROL, K), int(take(1, 1)[0, 0])
+        nu, t = take(N_STATE, n_vc), take(N_STATE, n_vc)
+        s = take(1, K if structure.stc_aoa else 0)[0]
+        tau = take(1, K)[0]
+        return _Columns(X, U, sigma, nu, t, s, tau, count)
 
 
 # final conditions on the state: r = 0, v = v_f, q's vector part = 0, omega = 0 (subproblem.py)
 _FINAL_STATES = np.array([0, 1, 2, 3, 4, 5, 7, 8, 9, 10, 11, 12])
 
 
-class ClarabelSubproblem:
-    """The interface of `subproblem.Subproblem`, solved by Clarabel without CVXPY."""
+class _Assembly:
+    """Clarabel's data and solver for one variant of the subproblem: with virtual control (the
+    model's form, always feasible) or without it (the linearized dynamics as equalities)."""
 
-    def __init__(self, structure: Structure) -> None:
+    def __init__(self, structure: Structure, virtual_control: bool = True) -> None:
         self.structure = structure
+        self.virtual_control = virtual_control
         K, n = structure.K, structure.K - 1
-        c = self.cols = _Columns.of(structure)
+        c = self.cols = _Columns.of(structure, virtual_control)
         A = _Pattern()
         row = 0
 
@@ -139,7 +148,8 @@ class ClarabelSubproblem:
         self._B_dyn = A.add(r_dyn[:, :, None], c.U[:, :-1].T[:, None, :])  # - B_k du_k
         self._C_dyn = A.add(r_dyn[:, :, None], c.U[:, 1:].T[:, None, :])  # - C_k du_{k+1}
         self._S_dyn = A.add(r_dyn, c.sigma)  # - S_k dsigma
-        A.add(r_dyn, c.nu.T, -1.0)  # - nu_k
+        if virtual_control:
+            A.add(r_dyn, c.nu.T, -1.0)  # - nu_k
         n_zero = row
         # --- nonnegative cone (Ax <= b) -----------------------------------------------------
         r_mass, r_ground, r_tmin = rows(K), rows(K), rows(K)
@@ -148,11 +158,12 @@ class ClarabelSubproblem:
         self._tmin = A.add(r_tmin[:, None], c.U.T)  # -d_k . du_k <= d_k . U_ref,k - T_min
         r_sigma = rows(1)
         A.add(r_sigma, c.sigma, -1.0)
-        r_nu_pos, r_nu_neg = rows(N_STATE * n), rows(N_STATE * n)  # +-nu - t <= 0, in nu's order
-        A.add(r_nu_pos, c.nu.T.ravel(), 1.0)
-        A.add(r_nu_pos, c.t.T.ravel(), -1.0)
-        A.add(r_nu_neg, c.nu.T.ravel(), -1.0)
-        A.add(r_nu_neg, c.t.T.ravel(), -1.0)
+        if virtual_control:
+            r_nu_pos, r_nu_neg = rows(N_STATE * n), rows(N_STATE * n)  # +-nu - t <= 0, in nu's order
+            A.add(r_nu_pos, c.nu.T.ravel(), 1.0)
+            A.add(r_nu_pos, c.t.T.ravel(), -1.0)
+            A.add(r_nu_neg, c.nu.T.ravel(), -1.0)
+            A.add(r_nu_neg, c.t.T.ravel(), -1.0)
         if structure.stc_aoa:  # h_ref + H . (dv, dq) <= s,  s >= 0
             r_stc, r_s = rows(K), rows(K)
             self._stc = A.add(r_stc[:, None], c.X[3:10].T)
@@ -189,7 +200,7 @@ class ClarabelSubproblem:
         self._cost_constant = 0.0
         self._solver: clarabel.DefaultSolver | None = None
 
-    # --- parameters (the interface of subproblem.Subproblem) ----------------------------
+    # --- parameters ---------------------------------------------------------------------
     def set_problem(self, problem: Problem) -> None:
         self._solver = None  # each SCvx solve starts from a fresh solver: results never depend on history
         self._problem = problem
@@ -270,15 +281,64 @@ class ClarabelSubproblem:
         self._solver = solver if (fast and status == "optimal") else None
         return status, result, seconds
 
-    def solve(self, solver: str = "clarabel") -> SubproblemSolution:
+    def solve(self, retry: bool = True) -> SubproblemSolution:
+        """Solve; a solve that is not clean is retried with Clarabel's careful defaults
+        (`retry`), and only a clean one is accepted without it."""
         status, result, seconds = self._solve_once(fast=True)
-        if status != "optimal":
+        if status != "optimal" and retry:
             status, result, more = self._solve_once(fast=False)
             seconds += more
-        if status not in ("optimal", "optimal_inaccurate"):
+        if status not in (("optimal", "optimal_inaccurate") if retry else ("optimal",)):
             return SubproblemSolution.failed(status, seconds)
         x, c = np.asarray(result.x), self.cols
+        nu = x[c.nu] if self.virtual_control else np.zeros((N_STATE, self.structure.K - 1))
         return SubproblemSolution(
             status=status, X=self._X_ref + x[c.X], U=self._U_ref + x[c.U], sigma=float(self._sigma_ref + x[c.sigma]),
-            nu=x[c.nu], s_stc=x[c.s], cost=float(result.obj_val) + self._cost_constant,
-            solver_s=seconds)
+            nu=nu, s_stc=x[c.s], cost=float(result.obj_val) + self._cost_constant, solver_s=seconds)
+
+
+# Below this the virtual control counts as none (solutions that need none carry ~1e-13).
+NO_VIRTUAL_CONTROL = 1e-8
+
+
+class ClarabelSubproblem:
+    """The interface of `subproblem.Subproblem`, solved by Clarabel without CVXPY.
+
+    The L1 penalty on the virtual control is exact: whenever the linearized dynamics can be
+    met without virtual control, the penalized subproblem's solution uses none and equals the
+    solution with the dynamics as hard equalities. That variant is less than half the size
+    (no nu, no |nu| epigraph: 1,900 -> 840 KKT rows at K = 20) and takes ~12 instead of ~22
+    interior-point iterations. So once a solution needs no virtual control, the next iterate
+    is solved without it; if that is infeasible (or not clean), the penalized form is solved
+    as before. The first subproblem of every SCvx solve is the penalized one."""
+
+    def __init__(self, structure: Structure) -> None:
+        self.structure = structure
+        self._penalized = _Assembly(structure, virtual_control=True)
+        self._exact = _Assembly(structure, virtual_control=False)
+        self._try_exact = False
+
+    def set_problem(self, problem: Problem) -> None:
+        self._penalized.set_problem(problem)
+        self._exact.set_problem(problem)
+        self._try_exact = False
+
+    def set_weights(self, w_nu: float, w_tr: float, w_sigma: float, w_reg: float = 0.0) -> None:
+        self._penalized.set_weights(w_nu, w_tr, w_sigma, w_reg)
+        self._exact.set_weights(w_nu, w_tr, w_sigma, w_reg)
+
+    def set_iterate(self, X: np.ndarray, U: np.ndarray, sigma: float, disc: Discretization) -> None:
+        self._iterate = (X, U, sigma, disc)  # written into the variant that solve() uses
+
+    def solve(self, solver: str = "clarabel") -> SubproblemSolution:
+        spent = 0.0
+        if self._try_exact:
+            self._exact.set_iterate(*self._iterate)
+            sol = self._exact.solve(retry=False)
+            if sol.solved:
+                return sol
+            spent = sol.solver_s
+        self._penalized.set_iterate(*self._iterate)
+        sol = self._penalized.solve()
+        self._try_exact = sol.solved and float(np.abs(sol.nu).max()) <= NO_VIRTUAL_CONTROL
+        return dataclasses.replace(sol, solver_s=sol.solver_s + spent)
