@@ -61,7 +61,7 @@ def test_land_warm_starts_from_the_best_sample(problem_and_solution):
 
 
 def test_land_reports_start_up_apart_from_the_landing(problem_and_solution):
-    """Once-per-process work (model load, subproblem compile, kernel load) is startup_s; the
+    """Once-per-process work (model load, subproblem set-up, kernel load) is startup_s; the
     landing's wall_s holds its sampling and solves."""
     problem, sol = problem_and_solution
     s = land(problem, PerturbedSolutions(sol, [0.01]), LandSettings(samples=1)).summary()

@@ -293,7 +293,7 @@ def format_land_summary(s: dict) -> str:
             ("iterations", f"{s['iterations']} (all solves: {s['iterations_total']})"),
             ("sampling", f"{s['sample_s']:.3f} s for {s['samples']} samples"), ("solve", f"{s['solve_s']:.3f} s"),
             ("wall", f"{s['wall_s']:.3f} s"),
-            ("start-up", f"{s['startup_s']:.3f} s, once per process (model load, subproblem compile, kernel load)")]
+            ("start-up", f"{s['startup_s']:.3f} s, once per process (model load, subproblem set-up, kernel load)")]
     how = s.get("sampling") or {}
     if how.get("compose") or how.get("sampler") not in (None, "ddim"):
         accept = f", MCMC acceptance {how['mean_accept']:.2f}" if how.get("mean_accept") is not None else ""

@@ -58,7 +58,7 @@ class LandResult:
     out_of_distribution_fields: list[str]
     cold: SolveResult | None = None  # with compare=True: a cold solve of the same problem
     sampling: dict[str, Any] = field(default_factory=dict)  # how the warm starts were drawn
-    startup_s: float = 0.0  # once per process, not in wall_s: model load, subproblem compile, kernel load
+    startup_s: float = 0.0  # once per process, not in wall_s: model load, subproblem set-up, kernel load
 
     @property
     def converged(self) -> bool:
@@ -123,7 +123,7 @@ def land(problem: Problem, model=None, settings: LandSettings = LandSettings(), 
 
 def _start_up(problem: Problem, model, settings: LandSettings):
     """The model (loaded if None), with the once-per-process costs paid: the subproblem
-    compile and kernel load (optimizer.prepare) and torch's first-call set-up
+    set-up and kernel load (optimizer.prepare) and torch's first-call set-up
     (TrajDiffuser.warm_up). Each is a no-op the second time in a process."""
     if model is None:
         from .diffusion import TrajDiffuser

@@ -12,6 +12,8 @@ Clarabel's form:  minimize 1/2 x'Px + q'x  subject to  Ax + s = b,  s in cones.
 Variables x = [dX (14 per node) | dU (3 per node) | dsigma | nu (14 per interval) |
                t >= |nu| | STC slack s (one per node, with the angle-of-attack cSTC) |
                tau >= |U| (one per node)].
+`ClarabelSubproblem` (below) also keeps a variant without nu and t, solved whenever the last
+solution needed no virtual control: the same solution for half the KKT system.
 """
 
 from __future__ import annotations
@@ -119,6 +121,18 @@ class _Columns:
 _FINAL_STATES = np.array([0, 1, 2, 3, 4, 5, 7, 8, 9, 10, 11, 12])
 
 
+class _Rows:
+    """Hands out consecutive constraint rows."""
+
+    def __init__(self) -> None:
+        self.count = 0
+
+    def take(self, n: int) -> np.ndarray:
+        out = np.arange(self.count, self.count + n)
+        self.count += n
+        return out
+
+
 class _Assembly:
     """Clarabel's data and solver for one variant of the subproblem: with virtual control (the
     model's form, always feasible) or without it (the linearized dynamics as equalities)."""
@@ -126,72 +140,18 @@ class _Assembly:
     def __init__(self, structure: Structure, virtual_control: bool = True) -> None:
         self.structure = structure
         self.virtual_control = virtual_control
-        K, n = structure.K, structure.K - 1
-        c = self.cols = _Columns.of(structure, virtual_control)
-        A = _Pattern()
-        row = 0
-
-        def rows(count: int) -> np.ndarray:
-            nonlocal row
-            out = np.arange(row, row + count)
-            row += count
-            return out
-
-        # --- zero cone: boundary conditions and the linearized dynamics ------------------
-        r_init = rows(N_STATE)
-        A.add(r_init, c.X[:, 0], 1.0)
-        r_final = rows(_FINAL_STATES.size + 2)
-        A.add(r_final, np.concatenate([c.X[_FINAL_STATES, -1], c.U[1:3, -1]]), 1.0)
-        r_dyn = rows(N_STATE * n).reshape(n, N_STATE)  # r_dyn[k, i]: state i of interval k
-        A.add(r_dyn, c.X[:, 1:].T, 1.0)  # + dx_{k+1}
-        self._A_dyn = A.add(r_dyn[:, :, None], c.X[:, :-1].T[:, None, :])  # - A_k dx_k
-        self._B_dyn = A.add(r_dyn[:, :, None], c.U[:, :-1].T[:, None, :])  # - B_k du_k
-        self._C_dyn = A.add(r_dyn[:, :, None], c.U[:, 1:].T[:, None, :])  # - C_k du_{k+1}
-        self._S_dyn = A.add(r_dyn, c.sigma)  # - S_k dsigma
-        if virtual_control:
-            A.add(r_dyn, c.nu.T, -1.0)  # - nu_k
-        n_zero = row
-        # --- nonnegative cone (Ax <= b) -----------------------------------------------------
-        r_mass, r_ground, r_tmin = rows(K), rows(K), rows(K)
-        A.add(r_mass, c.X[13], -1.0)
-        A.add(r_ground, c.X[0], -1.0)
-        self._tmin = A.add(r_tmin[:, None], c.U.T)  # -d_k . du_k <= d_k . U_ref,k - T_min
-        r_sigma = rows(1)
-        A.add(r_sigma, c.sigma, -1.0)
-        if virtual_control:
-            r_nu_pos, r_nu_neg = rows(N_STATE * n), rows(N_STATE * n)  # +-nu - t <= 0, in nu's order
-            A.add(r_nu_pos, c.nu.T.ravel(), 1.0)
-            A.add(r_nu_pos, c.t.T.ravel(), -1.0)
-            A.add(r_nu_neg, c.nu.T.ravel(), -1.0)
-            A.add(r_nu_neg, c.t.T.ravel(), -1.0)
-        if structure.stc_aoa:  # h_ref + H . (dv, dq) <= s,  s >= 0
-            r_stc, r_s = rows(K), rows(K)
-            self._stc = A.add(r_stc[:, None], c.X[3:10].T)
-            A.add(r_stc, c.s, -1.0)
-            A.add(r_s, c.s, -1.0)
-        # thrust magnitude tau_k >= |U_k| (one cone per node), then tau_k <= T_max and
-        # cos(delta) tau_k <= U_k,1: one cone instead of two measured 27 vs 31 interior-point
-        # iterations (CVXPY finds the same form)
-        r_tmax, r_gimbal = rows(K), rows(K)
-        A.add(r_tmax, c.tau, 1.0)
-        self._gimbal = A.add(r_gimbal, c.tau)  # + cos(delta) tau_k
-        A.add(r_gimbal, c.U[0], -1.0)  # - du_k,1 <= U_ref,k,1
-        n_nonneg = row - n_zero
-        r_thrust = rows(4 * K).reshape(K, 4)  # (tau_k, U_ref,k + du_k) in the second-order cone
-        A.add(r_thrust[:, 0], c.tau, -1.0)
-        A.add(r_thrust[:, 1:], c.U.T, -1.0)
-        self.n_rows = row
-        self.A_indices, self.A_indptr, self._A_gather = A.compile((row, c.n))
-        self.cones = ([clarabel.ZeroConeT(n_zero), clarabel.NonnegativeConeT(n_nonneg)]
-                      + [clarabel.SecondOrderConeT(4)] * K)
-
+        self.cols = _Columns.of(structure, virtual_control)
+        self.rows: dict[str, np.ndarray] = {}
+        A, rows = _Pattern(), _Rows()
+        n_zero = self._declare_equalities(A, rows)
+        n_nonneg = self._declare_inequalities(A, rows) - n_zero
+        self._declare_thrust_cones(A, rows)
+        self.n_rows = row = rows.count
+        self.A_indices, self.A_indptr, self._A_gather = A.compile((row, self.cols.n))
         self._A_values = A.values()  # NaN where set_problem / set_iterate write
-
-        self.rows = {"init": r_init, "final": r_final, "dyn": r_dyn, "mass": r_mass, "ground": r_ground,
-                     "tmin": r_tmin, "sigma": r_sigma}
-        if structure.stc_aoa:
-            self.rows["stc"] = r_stc
-        self.rows.update(tmax=r_tmax, gimbal=r_gimbal, thrust=r_thrust)
+        self.cones = ([clarabel.ZeroConeT(n_zero), clarabel.NonnegativeConeT(n_nonneg)]
+                      + [clarabel.SecondOrderConeT(4)] * structure.K)
+        c = self.cols
         self.b = np.zeros(row)
         self.q = np.zeros(c.n)
         self.q[c.sigma] = 1.0
@@ -199,6 +159,59 @@ class _Assembly:
         self._P_values = np.zeros(self._P_cols.size)
         self._cost_constant = 0.0
         self._solver: clarabel.DefaultSolver | None = None
+
+    def _declare_equalities(self, A: _Pattern, rows: _Rows) -> int:
+        """The zero cone: boundary conditions and the linearized dynamics. Returns its rows."""
+        c, n = self.cols, self.structure.K - 1
+        r = self.rows
+        r["init"] = rows.take(N_STATE)
+        A.add(r["init"], c.X[:, 0], 1.0)
+        r["final"] = rows.take(_FINAL_STATES.size + 2)
+        A.add(r["final"], np.concatenate([c.X[_FINAL_STATES, -1], c.U[1:3, -1]]), 1.0)
+        r["dyn"] = dyn = rows.take(N_STATE * n).reshape(n, N_STATE)  # dyn[k, i]: state i of interval k
+        A.add(dyn, c.X[:, 1:].T, 1.0)  # + dx_{k+1}
+        self._A_dyn = A.add(dyn[:, :, None], c.X[:, :-1].T[:, None, :])  # - A_k dx_k
+        self._B_dyn = A.add(dyn[:, :, None], c.U[:, :-1].T[:, None, :])  # - B_k du_k
+        self._C_dyn = A.add(dyn[:, :, None], c.U[:, 1:].T[:, None, :])  # - C_k du_{k+1}
+        self._S_dyn = A.add(dyn, c.sigma)  # - S_k dsigma
+        if self.virtual_control:
+            A.add(dyn, c.nu.T, -1.0)  # - nu_k
+        return rows.count
+
+    def _declare_inequalities(self, A: _Pattern, rows: _Rows) -> int:
+        """The nonnegative cone (Ax <= b). Returns the rows used so far."""
+        c, K, r = self.cols, self.structure.K, self.rows
+        r["mass"], r["ground"], r["tmin"] = rows.take(K), rows.take(K), rows.take(K)
+        A.add(r["mass"], c.X[13], -1.0)
+        A.add(r["ground"], c.X[0], -1.0)
+        self._tmin = A.add(r["tmin"][:, None], c.U.T)  # -d_k . du_k <= d_k . U_ref,k - T_min
+        r["sigma"] = rows.take(1)
+        A.add(r["sigma"], c.sigma, -1.0)
+        if self.virtual_control:  # +-nu - t <= 0, in nu's order
+            for sign in (1.0, -1.0):
+                r_nu = rows.take(c.nu.size)
+                A.add(r_nu, c.nu.T.ravel(), sign)
+                A.add(r_nu, c.t.T.ravel(), -1.0)
+        if self.structure.stc_aoa:  # h_ref + H . (dv, dq) <= s,  s >= 0
+            r["stc"], r_s = rows.take(K), rows.take(K)
+            self._stc = A.add(r["stc"][:, None], c.X[3:10].T)
+            A.add(r["stc"], c.s, -1.0)
+            A.add(r_s, c.s, -1.0)
+        # thrust magnitude tau_k >= |U_k| (a cone per node, below), then tau_k <= T_max and
+        # cos(delta) tau_k <= U_k,1 here: one cone instead of two measured 27 vs 31
+        # interior-point iterations (CVXPY finds the same form)
+        r["tmax"], r["gimbal"] = rows.take(K), rows.take(K)
+        A.add(r["tmax"], c.tau, 1.0)
+        self._gimbal = A.add(r["gimbal"], c.tau)  # + cos(delta) tau_k
+        A.add(r["gimbal"], c.U[0], -1.0)  # - du_k,1 <= U_ref,k,1
+        return rows.count
+
+    def _declare_thrust_cones(self, A: _Pattern, rows: _Rows) -> None:
+        """(tau_k, U_ref,k + du_k) in the second-order cone, one per node."""
+        c, K = self.cols, self.structure.K
+        self.rows["thrust"] = thrust = rows.take(4 * K).reshape(K, 4)
+        A.add(thrust[:, 0], c.tau, -1.0)
+        A.add(thrust[:, 1:], c.U.T, -1.0)
 
     # --- parameters ---------------------------------------------------------------------
     def set_problem(self, problem: Problem) -> None:
