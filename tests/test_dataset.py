@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -100,10 +101,7 @@ def test_ctrl_c_or_sigterm_commits_then_resumes(reference, tmp_path, sig):
     out = tmp_path / "data"
     proc = subprocess.Popen([sys.executable, "-m", "trajdiffuser", "generate", "--n", str(N), "--seed", str(SEED),
                              "--out", str(out), "--workers", "1"], stderr=subprocess.PIPE, text=True)
-    _wait_for_commits(out, at_least=0, proc=proc)  # store created
-    time.sleep(1.0)
-    proc.send_signal(sig)
-    _, err = proc.communicate(timeout=60)
+    err = _signal_after_first_solve(proc, sig)
     assert proc.returncode == 130, err
     assert "Run the same command to resume" in err
     assert main(["generate", "--n", str(N), "--seed", str(SEED), "--out", str(out)]) == 0
@@ -209,6 +207,20 @@ def test_data_info_json_and_plot(reference, tmp_path, capsys):
     assert main(["data", "plot", str(reference.path), "--out", str(png), "--n", "50"]) == 0
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert main(["data", "plot", str(reference.path), "--out", str(tmp_path / "no" / "x.png")]) == 2
+
+
+def _signal_after_first_solve(proc: subprocess.Popen, sig: int) -> str:
+    """Send `sig` as soon as the progress (one stderr line per finished problem when stderr is
+    not a terminal) shows a finished problem, so that the signal lands mid-run however fast
+    the machine (a fixed delay did not: a fast run had finished before it); returns stderr."""
+    seen = []
+    for line in proc.stderr:
+        seen.append(line)
+        if re.search(rf" [1-9][0-9]*/{N},", line):
+            proc.send_signal(sig)
+            break
+    _, rest = proc.communicate(timeout=60)
+    return "".join(seen) + rest
 
 
 def _wait_for_commits(out: Path, at_least: int, proc: subprocess.Popen, timeout: float = 90.0) -> None:
