@@ -96,11 +96,19 @@ def test_resume_after_sigkill_equals_uninterrupted(reference, tmp_path):
     assert store.fingerprint() == reference.fingerprint()
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
-def test_ctrl_c_or_sigterm_commits_then_resumes(reference, tmp_path, sig):
+def _ignore_sigint() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # as a non-interactive shell's `cmd &` leaves it
+
+
+@pytest.mark.parametrize("sig,started_with_sigint_ignored", [
+    (signal.SIGINT, False), (signal.SIGTERM, False),
+    (signal.SIGINT, True),  # e.g. launched in the background from a script: `kill -INT` must still stop it
+], ids=["sigint", "sigterm", "sigint-inherited-ignored"])
+def test_ctrl_c_or_sigterm_commits_then_resumes(reference, tmp_path, sig, started_with_sigint_ignored):
     out = tmp_path / "data"
     proc = subprocess.Popen([sys.executable, "-m", "trajdiffuser", "generate", "--n", str(N), "--seed", str(SEED),
-                             "--out", str(out), "--workers", "1"], stderr=subprocess.PIPE, text=True)
+                             "--out", str(out), "--workers", "1"], stderr=subprocess.PIPE, text=True,
+                            preexec_fn=_ignore_sigint if started_with_sigint_ignored else None)
     err = _signal_after_first_solve(proc, sig)
     assert proc.returncode == 130, err
     assert "Run the same command to resume" in err

@@ -1,5 +1,6 @@
-"""Graceful stops for long runs: SIGTERM (what `kill` and cluster schedulers send) is turned
-into KeyboardInterrupt, so generation and training commit their work before they exit."""
+"""Graceful stops for long runs: SIGTERM (what `kill` and cluster schedulers send) and SIGINT
+(Ctrl-C, `kill -INT`) raise KeyboardInterrupt, so generation and training commit their work
+before they exit."""
 
 from __future__ import annotations
 
@@ -8,18 +9,22 @@ import threading
 from contextlib import contextmanager
 
 
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
 @contextmanager
-def sigterm_as_interrupt():
-    """Within the block, SIGTERM raises KeyboardInterrupt (main thread only; elsewhere a no-op)."""
+def stop_signals_as_interrupt():
+    """Within the block, SIGTERM and SIGINT raise KeyboardInterrupt (main thread only;
+    elsewhere a no-op). SIGINT is set too because a process started in the background by a
+    non-interactive shell inherits it ignored (POSIX), and Python then leaves it ignored: such
+    a run would not stop on `kill -INT`."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-
-    def handler(signum, frame):
-        raise KeyboardInterrupt
-
-    previous = signal.signal(signal.SIGTERM, handler)
+    previous = {sig: signal.signal(sig, _interrupt) for sig in (signal.SIGTERM, signal.SIGINT)}
     try:
         yield
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)

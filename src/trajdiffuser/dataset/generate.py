@@ -17,7 +17,7 @@ from .. import __version__
 from ..dynamics import DragPD
 from ..optimizer import Settings
 from ..problem import PAPER_DISTRIBUTION, Problem, StcAoa
-from ..signals import sigterm_as_interrupt
+from ..signals import stop_signals_as_interrupt
 from .executors import make_executor
 from .records import DRAG_ROWS, PROBLEM_VECTOR_FIELDS, STATUS_CODES, STATUS_NAMES, Task
 from .store import StoreError, TrajectoryStore
@@ -138,7 +138,7 @@ def generate(config: GenerateConfig, progress: ProgressFn | None = None, task_fn
     if progress:
         progress(0, len(tasks), summary.counts)
     try:
-        with sigterm_as_interrupt():
+        with stop_signals_as_interrupt():
             for record in (executor.run(tasks) if tasks else ()):
                 writer.add(record)
                 summary.n_solved += 1

@@ -28,7 +28,7 @@ import torch
 from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
 from .. import __version__
-from ..signals import sigterm_as_interrupt
+from ..signals import stop_signals_as_interrupt
 from ..errors import UserError
 from ..layout import GROUPS
 from .checkpoint import ModelError, save_model, write_json_atomic
@@ -232,7 +232,7 @@ class Trainer:
         t0, step0 = time.perf_counter(), self.step
         stop = cfg.steps if stop_after is None else min(cfg.steps, self.step + stop_after)
         try:
-            with sigterm_as_interrupt():
+            with stop_signals_as_interrupt():
                 self._loop(stop, window, progress)
                 if self.step == step0:  # nothing to train: still write the checkpoint with this code
                     self.save()
