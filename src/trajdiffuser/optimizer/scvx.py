@@ -154,6 +154,7 @@ def get_subproblem(structure: Structure, solver: str = "clarabel"):
 
 @functools.lru_cache(maxsize=8)
 def _cvxpy_subproblem(structure: Structure, solver: str):
+    """`solver` is only the cache key: one compiled model per (structure, solver)."""
     from .subproblem import Subproblem  # imports CVXPY (~1 s), only when a solver needs it
 
     return Subproblem(structure)
