@@ -157,6 +157,8 @@ class _Assembly:
         self.q[c.sigma] = 1.0
         self._P_cols = np.concatenate([c.X.T.ravel(), c.U.T.ravel(), [c.sigma]])  # the diagonal, sorted
         self._P_values = np.zeros(self._P_cols.size)
+        K = structure.K  # where the lateral thrust components sit in P's diagonal (w_reg)
+        self._P_lateral = N_STATE * K + np.arange(N_CONTROL * K).reshape(K, N_CONTROL)[:, 1:]
         self._cost_constant = 0.0
         self._solver: clarabel.DefaultSolver | None = None
 
@@ -218,19 +220,19 @@ class _Assembly:
         self._solver = None  # each SCvx solve starts from a fresh solver: results never depend on history
         self._problem = problem
         self._x_init = problem.x0
-        self._v_f = np.array(problem.v_f)
-        self._cos_delta = max(math.cos(math.radians(problem.delta_max_deg)), 0.0)
-        self._A_values[self._gimbal] = self._cos_delta
+        self._final_target = np.zeros(N_STATE)
+        self._final_target[3:6] = problem.v_f
+        self._A_values[self._gimbal] = max(math.cos(math.radians(problem.delta_max_deg)), 0.0)
+        self.b[self.rows["tmax"]] = problem.T_max
         self._stc_params = problem.stc_aoa
 
     def set_weights(self, w_nu: float, w_tr: float, w_sigma: float, w_reg: float = 0.0) -> None:
-        c, K = self.cols, self.structure.K
+        c = self.cols
         self.q[c.t] = w_nu
         self.q[c.s] = w_nu
         P = np.full(self._P_cols.size, 2.0 * w_tr)
         P[-1] = 2.0 * w_sigma
-        lateral = N_STATE * K + np.arange(N_CONTROL * K).reshape(K, N_CONTROL)[:, 1:]  # positions in P
-        P[lateral] += 2.0 * w_reg
+        P[self._P_lateral] += 2.0 * w_reg
         self._P_values = P
         self._w_reg = w_reg
 
@@ -245,15 +247,12 @@ class _Assembly:
         values[self._tmin] = -direction.T.ravel()
 
         b[r["init"]] = self._x_init - X[:, 0]
-        target = np.zeros(N_STATE)
-        target[3:6] = self._v_f
-        b[r["final"]] = np.concatenate([target[_FINAL_STATES] - X[_FINAL_STATES, -1], -U[1:3, -1]])
+        b[r["final"]] = np.concatenate([self._final_target[_FINAL_STATES] - X[_FINAL_STATES, -1], -U[1:3, -1]])
         b[r["dyn"].ravel()] = disc.defect.ravel()
         b[r["mass"]] = X[13] - p.m_dry
         b[r["ground"]] = X[0]
         b[r["tmin"]] = np.sum(direction * U, axis=0) - p.T_min
         b[r["sigma"]] = sigma - SIGMA_MIN
-        b[r["tmax"]] = p.T_max
         b[r["gimbal"]] = U[0]
         b[r["thrust"][:, 1:]] = U.T
         if self.structure.stc_aoa:
