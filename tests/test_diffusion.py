@@ -11,7 +11,7 @@ import torch
 
 from trajdiffuser.cli import main
 from trajdiffuser.diffusion import ModelError, TrajDiffuser
-from trajdiffuser.diffusion.networks import EnergyModel, NetConfig
+from trajdiffuser.diffusion.networks import NATIVE_CONV_MAX_BATCH, EnergyModel, NetConfig, convolution_backend
 from trajdiffuser.diffusion.representation import N_CHANNELS, TrajectoryScaler, boundary_mask
 from trajdiffuser.diffusion.samplers import ddim_timesteps
 from trajdiffuser.diffusion.schedule import cosine_schedule
@@ -63,6 +63,24 @@ def test_eps_is_the_gradient_of_the_energy(arch):
         fd = (net.energy(xp, t, c)[b] - net.energy(xm, t, c)[b]) / (2 * h)
         sigma = math.sqrt(1 - cosine_schedule(1000).alpha_bar[t[b]].item())  # eps = grad E / sigma_t
         assert eps[b, i, k].item() == pytest.approx(fd.item() / sigma, rel=1e-4, abs=1e-7)
+
+
+def test_small_batches_run_without_onednn_to_the_same_eps():
+    """Small CPU batches switch oneDNN off for speed: eps must not change beyond float round-off,
+    and the global flag must be restored."""
+    torch.manual_seed(0)
+    net = EnergyModel(NetConfig("unet1d", **{**TINY_NET, "dims": tuple(TINY_NET["dims"])}))
+    x = torch.randn(NATIVE_CONV_MAX_BATCH + 4, N_CHANNELS, 20)
+    t, c = torch.randint(0, 1000, (x.shape[0],)), torch.randn(x.shape[0], 5)
+    was = torch.backends.mkldnn.enabled
+    small = net.eps(x[:NATIVE_CONV_MAX_BATCH], t[:NATIVE_CONV_MAX_BATCH], c[:NATIVE_CONV_MAX_BATCH])
+    assert torch.backends.mkldnn.enabled == was
+    large = net.eps(x, t, c)[:NATIVE_CONV_MAX_BATCH]  # above the threshold: oneDNN as configured
+    assert torch.allclose(small, large, rtol=1e-4, atol=1e-5)
+    with convolution_backend(x[:1]):
+        assert not torch.backends.mkldnn.enabled
+    with convolution_backend(x):
+        assert torch.backends.mkldnn.enabled == was
 
 
 def test_training_loss_falls(trained):

@@ -27,6 +27,7 @@ Backbones (both take x (N, 18, K), t (N,) step indices, c (N, 5) condition):
 
 from __future__ import annotations
 
+import contextlib
 import math
 from dataclasses import asdict, dataclass
 
@@ -204,6 +205,27 @@ class UNet2d(nn.Module):
 
 BACKBONES = {"unet1d": UNet1d, "unet2d": UNet2d}
 
+# On CPU, oneDNN's convolutions carry a fixed cost per call that dominates for the few samples
+# a warm start draws, while ATen's own kernels fall off a cliff for larger batches (measured,
+# docs/benchmarks.md "Sampling speed": 8 samples x 5 DDIM steps 0.049 vs 0.061 s, 100 samples
+# x 20 steps 9x slower without oneDNN). So small CPU batches run without it.
+NATIVE_CONV_MAX_BATCH = 8
+
+
+@contextlib.contextmanager
+def convolution_backend(x: torch.Tensor):
+    """Run the network on x with oneDNN off for CPU batches of at most NATIVE_CONV_MAX_BATCH
+    samples (the same numbers to float round-off, faster); leaves every other flag alone."""
+    if x.device.type != "cpu" or x.shape[0] > NATIVE_CONV_MAX_BATCH:
+        yield
+        return
+    mkldnn = torch.backends.mkldnn
+    was_enabled = mkldnn.set_flags(_enabled=False, _fp32_precision=None)[0]
+    try:
+        yield
+    finally:
+        mkldnn.set_flags(_enabled=was_enabled, _fp32_precision=None)
+
 
 class EnergyModel(nn.Module):
     """E_theta(x, t, c) = 1/2 |h_theta(x, t, c)|^2 and eps_theta = grad E / sigma_t."""
@@ -226,7 +248,7 @@ class EnergyModel(nn.Module):
 
     def eps(self, x: torch.Tensor, t: torch.Tensor, c: torch.Tensor, create_graph: bool = False) -> torch.Tensor:
         """grad_x E / sigma_t: the predicted noise. create_graph=True for training (double backprop)."""
-        with torch.enable_grad():
+        with torch.enable_grad(), convolution_backend(x):
             x = x if x.requires_grad else x.detach().requires_grad_(True)
             energy = self.energy(x, t, c).sum()
             (grad,) = torch.autograd.grad(energy, x, create_graph=create_graph)
