@@ -11,7 +11,7 @@ import torch
 
 from trajdiffuser.cli import main
 from trajdiffuser.diffusion import ModelError, TrajDiffuser
-from trajdiffuser.diffusion.networks import NATIVE_CONV_MAX_BATCH, EnergyModel, NetConfig, convolution_backend
+from trajdiffuser.diffusion.networks import SMALL_BATCH, EnergyModel, NetConfig, cpu_kernels_for
 from trajdiffuser.diffusion.representation import N_CHANNELS, TrajectoryScaler, boundary_mask
 from trajdiffuser.diffusion.samplers import ddim_timesteps
 from trajdiffuser.diffusion.schedule import cosine_schedule
@@ -66,20 +66,20 @@ def test_eps_is_the_gradient_of_the_energy(arch):
 
 
 def test_small_batches_run_without_onednn_to_the_same_eps():
-    """Small CPU batches switch oneDNN off for speed: eps must not change beyond float round-off,
-    and the global flag must be restored."""
+    """Small CPU batches switch oneDNN off and run in one thread for speed: eps must not change
+    beyond float round-off, and the global settings must be restored."""
     torch.manual_seed(0)
     net = EnergyModel(NetConfig("unet1d", **{**TINY_NET, "dims": tuple(TINY_NET["dims"])}))
-    x = torch.randn(NATIVE_CONV_MAX_BATCH + 4, N_CHANNELS, 20)
+    x = torch.randn(SMALL_BATCH + 4, N_CHANNELS, 20)
     t, c = torch.randint(0, 1000, (x.shape[0],)), torch.randn(x.shape[0], 5)
-    was = torch.backends.mkldnn.enabled
-    small = net.eps(x[:NATIVE_CONV_MAX_BATCH], t[:NATIVE_CONV_MAX_BATCH], c[:NATIVE_CONV_MAX_BATCH])
-    assert torch.backends.mkldnn.enabled == was
-    large = net.eps(x, t, c)[:NATIVE_CONV_MAX_BATCH]  # above the threshold: oneDNN as configured
+    was, threads = torch.backends.mkldnn.enabled, torch.get_num_threads()
+    small = net.eps(x[:SMALL_BATCH], t[:SMALL_BATCH], c[:SMALL_BATCH])
+    assert torch.backends.mkldnn.enabled == was and torch.get_num_threads() == threads
+    large = net.eps(x, t, c)[:SMALL_BATCH]  # above the threshold: oneDNN as configured
     assert torch.allclose(small, large, rtol=1e-4, atol=1e-5)
-    with convolution_backend(x[:1]):
-        assert not torch.backends.mkldnn.enabled
-    with convolution_backend(x):
+    with cpu_kernels_for(x[:1]):
+        assert not torch.backends.mkldnn.enabled and torch.get_num_threads() == 1
+    with cpu_kernels_for(x):
         assert torch.backends.mkldnn.enabled == was
 
 

@@ -223,14 +223,20 @@ def _warm_summary(rows: list[dict], key: str) -> dict:
     return out
 
 
-def bench_sample(model=None, repeats: int = 5, ddpm: bool = True, seed: int = 0) -> dict:
+def bench_sample(model=None, repeats: int = 9, ddpm: bool = True, seed: int = 0) -> dict:
     """Sampling wall time of conditioned samples: 1 and 100 with DDIM (20 steps), 100 with
-    DDPM (1000 steps); the median of `repeats` runs (DDPM: one run), after one warm-up."""
+    DDPM (1000 steps); the median of `repeats` runs (DDPM: one run), after a warm-up of each
+    batch size. The first few calls of a process are slower (allocator, kernels, caches:
+    ~0.10-0.12 s instead of ~0.07 s for one sample here); `ddim20_n1_first_s` is the first
+    20-step call after a one-step warm-up, as `land` makes it."""
     from .diffusion import TrajDiffuser
 
     model = model or TrajDiffuser.load()
     problem = _warmup_problem()
-    model.sample(problem, n=4, steps=20)  # warm-up (allocator, oneDNN kernels)
+    model.sample(problem, n=1, steps=1)
+    first = model.sample(problem, n=1, steps=20, seed=seed).wall_s
+    for n, warm_up_steps in ((1, 40), (100, 2)):
+        model.sample(problem, n=n, steps=warm_up_steps)
     out = {"model": {"arch": model.config.arch, "dims": list(model.config.dims),
                      "parameters": model.net.n_parameters()},
            "torch_threads": __import__("torch").get_num_threads(), "machine": machine_info(),
@@ -238,6 +244,7 @@ def bench_sample(model=None, repeats: int = 5, ddpm: bool = True, seed: int = 0)
     for n in (1, 100):
         times = [model.sample(problem, n=n, steps=20, seed=seed + r).wall_s for r in range(repeats)]
         out[f"ddim20_n{n}_s"] = float(np.median(times))
+    out["ddim20_n1_first_s"] = first
     if ddpm:
         out["ddpm1000_n100_s"] = model.sample(problem, n=100, sampler="ddpm", seed=seed).wall_s
     return out

@@ -206,24 +206,30 @@ class UNet2d(nn.Module):
 BACKBONES = {"unet1d": UNet1d, "unet2d": UNet2d}
 
 # On CPU, oneDNN's convolutions carry a fixed cost per call that dominates for the few samples
-# a warm start draws, while ATen's own kernels fall off a cliff for larger batches (measured,
-# docs/benchmarks.md "Sampling speed": 8 samples x 5 DDIM steps 0.049 vs 0.061 s, 100 samples
-# x 20 steps 9x slower without oneDNN). So small CPU batches run without it.
-NATIVE_CONV_MAX_BATCH = 8
+# a warm start draws, while ATen's own kernels fall off a cliff between 12 and 16 samples, and
+# work this small gains nothing from a second thread but waits for it. Measured
+# (scripts/conv_backend.py, docs/benchmarks.md "Sampling speed"): 8 samples x 5 DDIM steps
+# 0.043 s instead of 0.069 s, 1 sample 0.026 instead of 0.043 s; 16 samples 6x slower, 100 9x.
+# So batches of up to 8 samples on the CPU run on ATen's kernels in one thread.
+SMALL_BATCH = 8
+SMALL_BATCH_THREADS = 1
 
 
 @contextlib.contextmanager
-def convolution_backend(x: torch.Tensor):
-    """Run the network on x with oneDNN off for CPU batches of at most NATIVE_CONV_MAX_BATCH
-    samples (the same numbers to float round-off, faster); leaves every other flag alone."""
-    if x.device.type != "cpu" or x.shape[0] > NATIVE_CONV_MAX_BATCH:
+def cpu_kernels_for(x: torch.Tensor):
+    """Run the network on x with oneDNN off and SMALL_BATCH_THREADS threads for CPU batches of
+    at most SMALL_BATCH samples (the same numbers to float round-off, faster); every other
+    setting is left alone, and both are restored on exit."""
+    if x.device.type != "cpu" or x.shape[0] > SMALL_BATCH:
         yield
         return
-    mkldnn = torch.backends.mkldnn
+    mkldnn, threads = torch.backends.mkldnn, torch.get_num_threads()
     was_enabled = mkldnn.set_flags(_enabled=False, _fp32_precision=None)[0]
+    torch.set_num_threads(min(SMALL_BATCH_THREADS, threads))
     try:
         yield
     finally:
+        torch.set_num_threads(threads)
         mkldnn.set_flags(_enabled=was_enabled, _fp32_precision=None)
 
 
@@ -248,7 +254,7 @@ class EnergyModel(nn.Module):
 
     def eps(self, x: torch.Tensor, t: torch.Tensor, c: torch.Tensor, create_graph: bool = False) -> torch.Tensor:
         """grad_x E / sigma_t: the predicted noise. create_graph=True for training (double backprop)."""
-        with torch.enable_grad(), convolution_backend(x):
+        with torch.enable_grad(), cpu_kernels_for(x):
             x = x if x.requires_grad else x.detach().requires_grad_(True)
             energy = self.energy(x, t, c).sum()
             (grad,) = torch.autograd.grad(energy, x, create_graph=create_graph)
