@@ -191,6 +191,24 @@ def test_warm_start_from_solution(solved, index, solver):
     assert abs(w.t_f - r.t_f) <= T_F_TOL, f"t_f {r.t_f:.7f} -> {w.t_f:.7f}"
 
 
+def test_warm_start_tries_the_exact_subproblem_first(solved):
+    """A warm start solves its first subproblem without virtual control when it can (the L1
+    penalty is exact, so the iterates are the same) and falls back to the penalized form when
+    the linearization needs virtual control (here: the straight-line guess given as a warm
+    start, which must then retrace the cold solve)."""
+    p, r = solved(0, "clarabel")
+    rng = np.random.default_rng(0)
+    guess = Trajectory(r.trajectory.z * (1 + 0.01 * rng.standard_normal(r.trajectory.z.shape)), r.t_f * 1.01)
+    on, off = (solve(p, warm_start=guess, settings=Settings(warm_exact_first=flag)) for flag in (True, False))
+    assert on.converged and off.converged
+    assert on.iterations == off.iterations and abs(on.t_f - off.t_f) <= 1e-6
+    assert on.history[0].nu_norm == 0.0  # solved by the exact form, which has no virtual control at all
+    same_weights = Settings(w_tr_warm=Settings().w_tr)
+    retraced = solve(p, warm_start=cold_start(p), settings=same_weights)
+    assert retraced.history[0].nu_norm > 1e-3  # the exact form was infeasible: penalized, with virtual control
+    assert retraced.iterations == r.iterations and abs(retraced.t_f - r.t_f) <= 1e-9
+
+
 # ---------------------------------------------------------------------------------------
 # stationarity, shown against a reference stationary point
 # ---------------------------------------------------------------------------------------

@@ -322,7 +322,10 @@ class ClarabelSubproblem:
     (no nu, no |nu| epigraph: 1,900 -> 840 KKT rows at K = 20) and takes ~12 instead of ~22
     interior-point iterations. So once a solution needs no virtual control, the next iterate
     is solved without it; if that is infeasible (or not clean), the penalized form is solved
-    as before. The first subproblem of every SCvx solve is the penalized one."""
+    as before. The first subproblem of a cold solve is the penalized one (the straight-line
+    guess always needs virtual control); a warm start may ask to try the exact form first
+    (`set_problem(..., exact_first=True)`): the first subproblem about a good guess
+    usually needs none."""
 
     def __init__(self, structure: Structure) -> None:
         self.structure = structure
@@ -330,10 +333,10 @@ class ClarabelSubproblem:
         self._exact = _Assembly(structure, virtual_control=False)
         self._try_exact = False
 
-    def set_problem(self, problem: Problem) -> None:
+    def set_problem(self, problem: Problem, exact_first: bool = False) -> None:
         self._penalized.set_problem(problem)
         self._exact.set_problem(problem)
-        self._try_exact = False
+        self._try_exact = exact_first
 
     def set_weights(self, w_nu: float, w_tr: float, w_sigma: float, w_reg: float = 0.0) -> None:
         self._penalized.set_weights(w_nu, w_tr, w_sigma, w_reg)

@@ -73,6 +73,7 @@ class Settings:
     w_tr_growth: float = 1.6  # ... (the paper's w_Delta^i), so that every solve ends
     w_sigma_ratio: float = 1.0  # proximal weight on (t_f - t_f,ref)^2, relative to w_tr
     w_reg: float = 0.0  # optional regularization weight on |T_lateral|^2 (smoother thrust)
+    warm_exact_first: bool = True  # warm start: try the first subproblem without virtual control
     nu_tol: float = 1e-6
     opt_tol: float = 1e-5  # stationarity: |t_f change| of the last step, seconds
     defect_tol: float = 1e-6
@@ -199,7 +200,7 @@ def solve(problem: Problem, warm_start: Trajectory | None = None, settings: Sett
                            wall_s=time.perf_counter() - t_start, warm_start=warm_start is not None)
     guess = cold_start(problem) if warm_start is None else _fit_guess(problem, warm_start)
     sub = get_subproblem(Structure(problem.K, problem.stc_aoa is not None), settings.solver)
-    sub.set_problem(problem)
+    sub.set_problem(problem, exact_first=warm_start is not None and settings.warm_exact_first)
 
     ev = _Evaluator(problem, Vehicle.from_problem(problem), settings)
     cur = ev(np.array(guess.x), np.array(guess.u), guess.t_f)

@@ -126,7 +126,9 @@ class Subproblem:
         assert self.problem.is_dcp(dpp=True), "subproblem must be DPP"
 
     # --- parameters -------------------------------------------------------------------
-    def set_problem(self, problem: Problem) -> None:
+    def set_problem(self, problem: Problem, exact_first: bool = False) -> None:
+        """(`exact_first` is for the Clarabel assembly's hard-dynamics variant; this model has
+        only the penalized form.)"""
         self._fresh_solver_next = True
         p = self.params
         p["x_init"].value = problem.x0
