@@ -18,7 +18,7 @@ import pytest
 from trajdiffuser.errors import GuessError, UserError
 from trajdiffuser.layout import Trajectory
 from trajdiffuser.optimizer import STATUSES, Settings, check_solution, cold_start, solve
-from trajdiffuser.optimizer.check import CONSTRAINT_TOL, TERMINAL_TOL, node_violations
+from trajdiffuser.optimizer.check import CONSTRAINT_TOL, TERMINAL_TOL, node_violations, propagate
 from trajdiffuser.optimizer.socp import stc_value
 from trajdiffuser.problem import StcAoa, sample_problem
 
@@ -117,6 +117,15 @@ def test_independent_propagation(solved, index, solver):
     assert np.linalg.norm(Xp[3:6, -1] - np.array(p.v_f)) <= TERMINAL_TOL
     assert np.abs(Xp - z[:14]).max() <= TERMINAL_TOL
     assert abs(np.linalg.norm(Xp[6:10, -1]) - 1.0) <= 1e-8
+
+
+def test_check_propagation_matches_the_reference_integrator(solved):
+    """The check's propagation (LSODA) and the tests' own (DOP853, independently written
+    dynamics) reach the same nodes to integrator tolerance."""
+    for index in (0, 1):
+        p, r = solved(index, "clarabel")
+        z = r.trajectory.z
+        assert np.abs(propagate(p, z, r.t_f) - propagate_foh(p, z, r.t_f)).max() <= 1e-7
 
 
 @pytest.mark.parametrize("index,solver", PROBLEM_SOLVER)

@@ -12,7 +12,7 @@ import math
 from dataclasses import asdict, dataclass
 
 import numpy as np
-from scipy.integrate import solve_ivp
+from scipy.integrate import odeint, solve_ivp
 
 from ..layout import CONTROL, STATE
 from ..problem import Problem
@@ -37,7 +37,12 @@ class CheckReport:
 
 
 def propagate(problem: Problem, z: np.ndarray, t_f: float) -> np.ndarray:
-    """States at the nodes (14 x K) from the initial state under the FOH controls of z."""
+    """States at the nodes (14 x K) from the initial state under the FOH controls of z, one
+    interval at a time (the thrust's kinks are at the nodes).
+
+    LSODA (ODEPACK, scipy's odeint) at RTOL / ATOL: 1.5-2.5x faster here than DOP853 through
+    solve_ivp, whose stepping runs in Python, and the same nodes to 4e-9 (docs/benchmarks.md).
+    An interval LSODA does not finish is integrated again with DOP853."""
     K = z.shape[1]
     U = z[CONTROL]
     dt = t_f / (K - 1)
@@ -46,9 +51,12 @@ def propagate(problem: Problem, z: np.ndarray, t_f: float) -> np.ndarray:
     out = np.empty((14, K))
     out[:, 0] = x
     for k in range(K - 1):
-        u0, du = U[:, k].tolist(), (U[:, k + 1] - U[:, k]).tolist()
-        sol = solve_ivp(rhs, (0.0, dt), x, method="DOP853", rtol=RTOL, atol=ATOL, args=(u0, du, dt))
-        x = sol.y[:, -1]
+        args = (U[:, k].tolist(), (U[:, k + 1] - U[:, k]).tolist(), dt)
+        y, info = odeint(rhs, x, [0.0, dt], args=args, rtol=RTOL, atol=ATOL, tfirst=True, mxstep=20000,
+                         full_output=True)
+        if info["message"] != "Integration successful.":
+            y = solve_ivp(rhs, (0.0, dt), x, method="DOP853", rtol=RTOL, atol=ATOL, args=args).y.T
+        x = y[-1]
         out[:, k + 1] = x
     return out
 
