@@ -30,6 +30,7 @@ def main() -> None:
     problems = [sample_problem(2, i) for i in range(5)]
     batches = [int(b) for b in args.batches.split(",")]
     defaults = networks.SMALL_BATCH, networks.SMALL_BATCH_THREADS
+    # (SMALL_BATCH, SMALL_BATCH_THREADS); SMALL_BATCH 0 leaves every batch on oneDNN with torch's threads
     variants = {"onednn": (0, 1), "native_2_threads": (10**9, 2), "native_1_thread": (10**9, 1)}
     times: dict[tuple[int, str], list[float]] = {}
     for rnd in range(args.rounds + 1):  # round 0 warms up every shape and variant

@@ -128,6 +128,18 @@ def test_check_propagation_matches_the_reference_integrator(solved):
         assert np.abs(propagate(p, z, r.t_f) - propagate_foh(p, z, r.t_f)).max() <= 1e-7
 
 
+def test_check_propagation_falls_back_to_dop853(solved, monkeypatch, recwarn):
+    """Intervals LSODA does not finish (here: a step budget of 1) are integrated by DOP853,
+    silently and to the same nodes."""
+    import trajdiffuser.optimizer.check as check
+
+    p, r = solved(1, "clarabel")
+    z = r.trajectory.z
+    monkeypatch.setattr(check, "LSODA_MAX_STEPS", 1)
+    assert np.abs(propagate(p, z, r.t_f) - propagate_foh(p, z, r.t_f)).max() <= 1e-7
+    assert not [w for w in recwarn if "ODEint" in str(w.category)]
+
+
 @pytest.mark.parametrize("index,solver", PROBLEM_SOLVER)
 def test_node_constraints(solved, index, solver):
     p, r = solved(index, solver)

@@ -9,10 +9,11 @@ discretization nor the vectorized equations of motion, so an error there cannot 
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import asdict, dataclass
 
 import numpy as np
-from scipy.integrate import odeint, solve_ivp
+from scipy.integrate import ODEintWarning, odeint, solve_ivp
 
 from ..layout import CONTROL, STATE
 from ..problem import Problem
@@ -21,6 +22,7 @@ from .socp import stc_value
 TERMINAL_TOL = 1e-3  # terminal position and velocity error of the propagated trajectory
 CONSTRAINT_TOL = 1e-6  # node constraint violation
 RTOL, ATOL = 1e-10, 1e-10  # integrator tolerances
+LSODA_MAX_STEPS = 20000  # per interval; an interval that needs more is integrated by DOP853
 
 
 @dataclass(frozen=True)
@@ -52,8 +54,10 @@ def propagate(problem: Problem, z: np.ndarray, t_f: float) -> np.ndarray:
     out[:, 0] = x
     for k in range(K - 1):
         args = (U[:, k].tolist(), (U[:, k + 1] - U[:, k]).tolist(), dt)
-        y, info = odeint(rhs, x, [0.0, dt], args=args, rtol=RTOL, atol=ATOL, tfirst=True, mxstep=20000,
-                         full_output=True)
+        with warnings.catch_warnings():  # an unfinished interval is handled below, not warned about
+            warnings.simplefilter("ignore", ODEintWarning)
+            y, info = odeint(rhs, x, [0.0, dt], args=args, rtol=RTOL, atol=ATOL, tfirst=True, mxstep=LSODA_MAX_STEPS,
+                             full_output=True)
         if info["message"] != "Integration successful.":
             y = solve_ivp(rhs, (0.0, dt), x, method="DOP853", rtol=RTOL, atol=ATOL, args=args).y.T
         x = y[-1]
