@@ -13,6 +13,7 @@ def test_small_report_regenerates_everything(tmp_path, capsys):
     results = json.loads((out / "report.json").read_text())
     assert set(results) >= {"solve", "warmstart", "samples", "optimality", "runtime", "machine", "model"}
     assert results["warmstart"]["warm"]["converged_rate"] is not None
+    assert results["warmstart"]["ratios"]["wall_paired_median"] > 0
     assert results["model"]["dataset"]["root_seed"] == 1  # the shipped model; held-out seed is 2
     html = (out / "report.html").read_text()
     for heading in ("Does the warm start pay?", "Sample quality", "Degree of optimality", "Runtime"):

@@ -200,6 +200,9 @@ def bench_warmstart(n: int = 50, seed: int = 2, model=None, samples: int = 8, pr
     if c["iterations_median"] and w["iterations_median"] is not None:
         report["ratios"] = {"iterations": w["iterations_median"] / c["iterations_median"],
                             "wall": w["wall_median_s"] / c["wall_median_s"]}
+        if both:  # per problem, cold and warm in the same minute: steadier on a machine whose speed drifts
+            report["ratios"]["wall_paired_median"] = float(np.median([r["warm"]["wall_s"] / r["cold"]["wall_s"]
+                                                                      for r in both]))
     report["rows"] = rows
     return report
 

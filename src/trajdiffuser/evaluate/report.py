@@ -163,6 +163,8 @@ def _warm_section(r: dict[str, Any]) -> Section:
             ["land end to end, median [s]", None, h["wall_median_s"], "<= 0.3 s",
              bool(h["wall_median_s"] is not None and h["wall_median_s"] <= 0.3)],
             ["fallbacks to cold start", None, h.get("fallbacks"), "", None]]
+    if "wall_paired_median" in ratios:
+        rows.insert(3, ["warm / cold wall per problem, median", None, ratios["wall_paired_median"], "(reported)", None])
     extra = ""
     if "t_f_warm_vs_cold" in w:
         t = w["t_f_warm_vs_cold"]
