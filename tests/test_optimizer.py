@@ -31,29 +31,6 @@ SOLVERS = ("clarabel", "ecos")
 T_F_TOL = 1e-4  # agreement of t_f between independent routes to the same optimum
 MIRROR_Z_TOL = 1e-3  # agreement of the mirrored trajectory
 
-# ---------------------------------------------------------------------------------------
-# Known limitation: a few cold solves do not reach a stationary point within
-# Settings.freeze_after iterations (the iterates keep zigzagging); the paper's growing trust
-# region then freezes them, and the returned t_f depends on the solver path (ECOS vs Clarabel).
-# Earlier (geometric w_tr growth from the first iteration) every solve ended that way.
-# Cases marked with it fail for that reason (numbers measured at the time of writing; strict:
-# a fix makes them XPASS, then drop the mark).
-# ---------------------------------------------------------------------------------------
-NOT_STATIONARY = ("SCvx ended at a frozen, non-stationary point (the trust region of the "
-                  "fallback after Settings.freeze_after iterations): t_f depends on the solver path")
-
-
-def xfail_not_stationary(measured: str):
-    return pytest.mark.xfail(strict=True, reason=f"{NOT_STATIONARY}; measured {measured}")
-
-
-def cases(values, known: dict):
-    """pytest.params of `values`, with the xfail marks of `known` (value -> measured text)."""
-    return [pytest.param(*(v if isinstance(v, tuple) else (v,)),
-                         marks=[xfail_not_stationary(known[v])] if v in known else [])
-            for v in values]
-
-
 PROBLEM_SOLVER = [(i, s) for i in INDICES for s in SOLVERS]
 
 
@@ -167,12 +144,10 @@ def test_node_constraints(solved, index, solver):
 # independent routes to the same t_f
 # ---------------------------------------------------------------------------------------
 
-# Problem 2 was such a case until only steps that make J more than twice as bad as predicted
-# shrink the region (Settings.rho_shrink = -2; it was -1): now 22 iterations to the stationary
-# 2.5503 with either solver. With that setting Clarabel's path for problem 3 zigzags instead.
-@pytest.mark.parametrize("index", cases(INDICES, {
-    3: "t_f(ecos) - t_f(clarabel) = -1.6e-4 (Clarabel: 32 iterations, frozen after 25)",
-}))
+# Problem 3 was a strict xfail here until frozen points were polished (Settings.polish_*):
+# Clarabel froze at 6.59968 after 32 iterations (frozen after 25), 1.6e-4 above ECOS's 6.59952;
+# its polish now reaches 6.59953. (Problem 2 was such a case until rho_shrink = -2.)
+@pytest.mark.parametrize("index", INDICES)
 def test_solvers_agree_on_t_f(solved, index):
     _, rc = solved(index, "clarabel")
     _, re = solved(index, "ecos")
@@ -201,15 +176,36 @@ def test_mirror_map_is_a_symmetry_of_the_check(solved):
     assert cm.terminal_position_error == pytest.approx(r.check.terminal_position_error, rel=1e-6, abs=1e-12)
 
 
-@pytest.mark.parametrize("index,solver", cases(PROBLEM_SOLVER, {
-    (3, "clarabel"): "the restart leaves the frozen t_f 6.59968 and ends at 6.62276 (42 iterations)",
-}))
+# Problem 3 with Clarabel: its polished point (6.59953) is stationary only to the stopping
+# tolerance, and a restart with the warm-start weight zigzags away from it (strict: drop the mark
+# when it passes).
+ZIGZAG = pytest.mark.xfail(strict=True, reason=(
+    "problem 3 lies in a zigzag region: the restart from the polished 6.59953 with w_tr_warm ends at "
+    "6.60351 after 52 iterations (the 6.59968 frozen point before polishing ended at 6.62276)"))
+
+
+@pytest.mark.parametrize("index,solver", [pytest.param(i, s, marks=[ZIGZAG] if (i, s) == (3, "clarabel") else [])
+                                          for i, s in PROBLEM_SOLVER])
 def test_warm_start_from_solution(solved, index, solver):
     p, r = solved(index, solver)
     w = solve(p, warm_start=r.trajectory, settings=Settings(solver=solver))
     assert w.converged and w.warm_start is True
     assert w.iterations <= 2, f"{w.iterations} iterations, t_f {r.t_f:.7f} -> {w.t_f:.7f}"
     assert abs(w.t_f - r.t_f) <= T_F_TOL, f"t_f {r.t_f:.7f} -> {w.t_f:.7f}"
+
+
+def test_frozen_point_is_polished(solved):
+    """Problem 3 runs past freeze_after with Clarabel and froze at a non-stationary 6.59968; the
+    polish restarts it and keeps the lower, checked t_f, counting both runs' iterations."""
+    p, r = solved(3, "clarabel")
+    frozen = solve(p, settings=Settings(polish_iterations=0))
+    assert frozen.converged and not frozen.polished and frozen.iterations >= Settings().freeze_after + 2
+    assert r.converged and r.polished and r.check.passed
+    assert r.t_f < frozen.t_f - 1e-4
+    assert frozen.iterations < r.iterations <= frozen.iterations + Settings().polish_iterations
+    assert len(r.history) == r.iterations
+    _, quick = solved(1, "clarabel")  # a solve that ends before the freeze is not touched
+    assert not quick.polished and quick.iterations < Settings().freeze_after
 
 
 def test_warm_start_tries_the_exact_subproblem_first(solved):
@@ -282,7 +278,7 @@ def test_qoco(solved):
     assert r.converged, r.reason
     assert r.check.passed and r.solver == "qoco"
     assert max(node_violations(p, r.trajectory.z).values()) <= CONSTRAINT_TOL
-    assert abs(r.t_f - rc.t_f) <= 0.05 * rc.t_f  # same basin; the tight comparison is the xfail above
+    assert abs(r.t_f - rc.t_f) <= 0.05 * rc.t_f  # same basin (QOCO's paths differ more than ECOS's)
 
 
 def test_warm_start_with_wrong_K_raises(solved):

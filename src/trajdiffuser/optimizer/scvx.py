@@ -20,7 +20,10 @@ L1 merit function a rejection test (Mao et al.'s ratio test) also rejects the go
 Newton steps near the solution (the Maratos effect) and was measured to cost iterations and
 convergences (docs/benchmarks.md). After freeze_after iterations the paper's rule takes over
 (w_tr grows by w_tr_growth per iteration), so that the few problems that keep zigzagging still
-end, at a frozen point.
+end, at a frozen point. Such a point can lie above the stationary t_f (by up to ~5e-3 s
+measured), so a solve that converged under the freeze is polished: SCvx restarts from it with
+a fresh, moderate trust region for at most polish_iterations iterations, and the polished
+result is kept if it converges (nonlinear check included) to a lower t_f.
 
 Stopping rule (all three at once, after a subproblem solve):
   * virtual control   max |nu| (and STC slack)                 <= nu_tol     (1e-6)
@@ -74,6 +77,8 @@ class Settings:
     w_sigma_ratio: float = 1.0  # proximal weight on (t_f - t_f,ref)^2, relative to w_tr
     w_reg: float = 0.0  # optional regularization weight on |T_lateral|^2 (smoother thrust)
     warm_exact_first: bool = True  # warm start: try the first subproblem without virtual control
+    polish_iterations: int = 12  # a solve that converged under the freeze restarts from its point for
+    polish_w_tr: float = 1e-2  # ... at most this many iterations with this first weight (0: off)
     nu_tol: float = 1e-6
     opt_tol: float = 1e-5  # stationarity: |t_f change| of the last step, seconds
     defect_tol: float = 1e-6
@@ -86,6 +91,9 @@ class Settings:
             raise UserError(f"solver '{self.solver}' is not known (allowed: {', '.join(SOLVERS)})")
         if self.max_iterations < 1:
             raise UserError(f"max_iterations must be >= 1, got {self.max_iterations}")
+        if self.polish_iterations < 0 or not self.polish_w_tr > 0:
+            raise UserError(f"polish_iterations must be >= 0 (0: off) and polish_w_tr > 0, got "
+                            f"{self.polish_iterations} and {self.polish_w_tr}")
         if self.time_limit_s is not None and not self.time_limit_s > 0:
             raise UserError(f"time_limit_s must be > 0 seconds or None, got {self.time_limit_s}")
 
@@ -122,6 +130,7 @@ class SolveResult:
     check: CheckReport | None = None
     solver: str = "clarabel"
     warm_start: bool = False
+    polished: bool = False  # the frozen point was restarted and the restart reached a lower t_f
 
     @property
     def m_final(self) -> float:
@@ -132,7 +141,7 @@ class SolveResult:
         return {
             "status": self.status, "converged": self.converged, "iterations": self.iterations,
             "t_f": _num(self.t_f), "m_final": _num(self.m_final), "wall_s": self.wall_s,
-            "reason": self.reason, "solver": self.solver, "warm_start": self.warm_start,
+            "reason": self.reason, "solver": self.solver, "warm_start": self.warm_start, "polished": self.polished,
             "time_split_s": {"discretize": self.time_discretize_s, "solve": self.time_solve_s,
                              "check": self.time_check_s, "other": self.time_other_s},
             "check": self.check.to_dict() if self.check else None,
@@ -192,7 +201,33 @@ def cold_start(problem: Problem) -> Trajectory:
 
 
 def solve(problem: Problem, warm_start: Trajectory | None = None, settings: Settings = Settings()) -> SolveResult:
-    """Solve the landing problem by SCvx from a cold start or from `warm_start`."""
+    """Solve the landing problem by SCvx from a cold start or from `warm_start` (and polish a
+    point that converged under the freeze; see the module docstring)."""
+    result = _scvx(problem, warm_start, settings)
+    # the weight of iteration i comes from the update after i - 1, frozen once i - 1 > freeze_after
+    froze = result.iterations >= settings.freeze_after + 2
+    if result.converged and froze and settings.polish_iterations > 0:
+        result = _polish(problem, result, settings)
+    return result
+
+
+def _polish(problem: Problem, frozen: SolveResult, settings: Settings) -> SolveResult:
+    """Restart from a frozen converged point; keep the restart only if it converges lower.
+    The result counts the iterations and time of both runs either way."""
+    restart = _scvx(problem, frozen.trajectory, dataclasses.replace(
+        settings, w_tr_warm=settings.polish_w_tr, max_iterations=settings.polish_iterations))
+    better = restart.converged and restart.t_f < frozen.t_f
+    kept = restart if better else frozen
+    return dataclasses.replace(
+        kept, iterations=frozen.iterations + restart.iterations, history=frozen.history + restart.history,
+        time_discretize_s=frozen.time_discretize_s + restart.time_discretize_s,
+        time_solve_s=frozen.time_solve_s + restart.time_solve_s, time_check_s=frozen.time_check_s + restart.time_check_s,
+        time_other_s=frozen.time_other_s + restart.time_other_s, wall_s=frozen.wall_s + restart.wall_s,
+        warm_start=frozen.warm_start, polished=better)
+
+
+def _scvx(problem: Problem, warm_start: Trajectory | None, settings: Settings) -> SolveResult:
+    """One SCvx run from the cold start or from `warm_start`."""
     t_start = time.perf_counter()
     reason = problem.infeasibility_reason()
     if reason is not None:
