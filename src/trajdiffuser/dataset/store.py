@@ -141,7 +141,7 @@ class TrajectoryStore:
         for key in IDENTITY_KEYS:
             if _canonical(self.meta.get(key)) != _canonical(meta.get(key)):
                 raise StoreError(
-                    f"{self.path}: was generated with a different '{key}' ({_difference(self.meta.get(key), meta.get(key))}). "
+                    f"{self.path}: was generated with a different {key} ({_difference(self.meta.get(key), meta.get(key))}). "
                     f"Resume with the original arguments or choose another --out")
 
     # --- writing ------------------------------------------------------------------------
