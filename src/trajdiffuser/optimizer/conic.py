@@ -85,6 +85,18 @@ class _Pattern:
         return order.indices, order.indptr, (order.data - 1).astype(np.intp)
 
 
+class _Indices:
+    """Hands out consecutive indices: constraint rows, or variable columns."""
+
+    def __init__(self) -> None:
+        self.count = 0
+
+    def take(self, n: int) -> np.ndarray:
+        out = np.arange(self.count, self.count + n)
+        self.count += n
+        return out
+
+
 @dataclass(frozen=True)
 class _Columns:
     """Where each variable sits in x."""
@@ -102,35 +114,20 @@ class _Columns:
     def of(structure: Structure, virtual_control: bool) -> "_Columns":
         K, n = structure.K, structure.K - 1
         n_vc = n if virtual_control else 0
-        count = 0
+        columns = _Indices()
 
         def take(rows: int, nodes: int) -> np.ndarray:  # node-major: one node's entries are contiguous
-            nonlocal count
-            out = count + np.arange(rows * nodes).reshape(nodes, rows).T
-            count += rows * nodes
-            return out
+            return columns.take(rows * nodes).reshape(nodes, rows).T
 
         X, U, sigma = take(N_STATE, K), take(N_CONTROL, K), int(take(1, 1)[0, 0])
         nu, t = take(N_STATE, n_vc), take(N_STATE, n_vc)
         s = take(1, K if structure.stc_aoa else 0)[0]
         tau = take(1, K)[0]
-        return _Columns(X, U, sigma, nu, t, s, tau, count)
+        return _Columns(X, U, sigma, nu, t, s, tau, columns.count)
 
 
 # final conditions on the state: r = 0, v = v_f, q's vector part = 0, omega = 0 (subproblem.py)
 _FINAL_STATES = np.array([0, 1, 2, 3, 4, 5, 7, 8, 9, 10, 11, 12])
-
-
-class _Rows:
-    """Hands out consecutive constraint rows."""
-
-    def __init__(self) -> None:
-        self.count = 0
-
-    def take(self, n: int) -> np.ndarray:
-        out = np.arange(self.count, self.count + n)
-        self.count += n
-        return out
 
 
 class _Assembly:
@@ -142,7 +139,7 @@ class _Assembly:
         self.virtual_control = virtual_control
         self.cols = _Columns.of(structure, virtual_control)
         self.rows: dict[str, np.ndarray] = {}
-        A, rows = _Pattern(), _Rows()
+        A, rows = _Pattern(), _Indices()
         n_zero = self._declare_equalities(A, rows)
         n_nonneg = self._declare_inequalities(A, rows) - n_zero
         self._declare_thrust_cones(A, rows)
@@ -162,7 +159,7 @@ class _Assembly:
         self._cost_constant = 0.0
         self._solver: clarabel.DefaultSolver | None = None
 
-    def _declare_equalities(self, A: _Pattern, rows: _Rows) -> int:
+    def _declare_equalities(self, A: _Pattern, rows: _Indices) -> int:
         """The zero cone: boundary conditions and the linearized dynamics. Returns its rows."""
         c, n = self.cols, self.structure.K - 1
         r = self.rows
@@ -180,7 +177,7 @@ class _Assembly:
             A.add(dyn, c.nu.T, -1.0)  # - nu_k
         return rows.count
 
-    def _declare_inequalities(self, A: _Pattern, rows: _Rows) -> int:
+    def _declare_inequalities(self, A: _Pattern, rows: _Indices) -> int:
         """The nonnegative cone (Ax <= b). Returns the rows used so far."""
         c, K, r = self.cols, self.structure.K, self.rows
         r["mass"], r["ground"], r["tmin"] = rows.take(K), rows.take(K), rows.take(K)
@@ -208,7 +205,7 @@ class _Assembly:
         A.add(r["gimbal"], c.U[0], -1.0)  # - du_k,1 <= U_ref,k,1
         return rows.count
 
-    def _declare_thrust_cones(self, A: _Pattern, rows: _Rows) -> None:
+    def _declare_thrust_cones(self, A: _Pattern, rows: _Indices) -> None:
         """(tau_k, U_ref,k + du_k) in the second-order cone, one per node."""
         c, K = self.cols, self.structure.K
         self.rows["thrust"] = thrust = rows.take(4 * K).reshape(K, 4)
