@@ -164,7 +164,7 @@ def bench_generate(n: int = 200, seed: int = 0, solver: str = "clarabel", worker
     return report
 
 
-def bench_warmstart(n: int = 50, seed: int = 2, model=None, samples: int = 8, progress=None) -> dict:
+def bench_warmstart(n: int = 50, seed: int = 2, model=None, samples: int | None = None, progress=None) -> dict:
     """Cold SCvx vs `land` (TrajDiffuser warm start, sampling included) on problems 0..n-1 of
     `seed`, which must not be the seed the model was trained on."""
     from .diffusion import TrajDiffuser
@@ -188,7 +188,9 @@ def bench_warmstart(n: int = 50, seed: int = 2, model=None, samples: int = 8, pr
                                       fallback=warm.fallback, sample_s=warm.sample_s)})
         if progress is not None:
             progress(i + 1, n)
-    report = {"n": n, "seed": seed, "samples": samples, "trained_on_seed": trained_seed, "version": __version__,
+    how = LandSettings(samples=samples).resolved(model)
+    report = {"n": n, "seed": seed, "samples": how.samples, "sampler": how.sampler, "steps": how.steps,
+              "trained_on_seed": trained_seed, "version": __version__,
               "machine": machine_info(), "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
               "cold": _warm_summary(rows, "cold"), "warm": _warm_summary(rows, "warm")}
     both = [r for r in rows if r["cold"]["converged"] and r["warm"]["converged"]]

@@ -81,6 +81,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_generate(sub, fmt)
     _add_data(sub, fmt)
     _add_train(sub, fmt)
+    _add_distill(sub, fmt)
     _add_sample(sub, fmt)
     _add_evaluate(sub, fmt)
     _add_report(sub, fmt)
@@ -214,28 +215,34 @@ def _add_land(sub, fmt) -> None:
                                    "the next best), and fall back to a cold start if none converges. Writes "
                                    "DIR/solution.npz, DIR/report.json, DIR/problem.json and DIR/trajectory.png.")
     p.add_argument("problem", metavar="PROBLEM.json", help="problem file (see README: problem-file format)")
-    p.add_argument("--samples", type=_positive_int, default=8, help="warm starts to draw (default 8)")
+    p.add_argument("--samples", type=_positive_int,
+                   help="warm starts to draw (default 16 with the distilled sampler, 8 with DDIM)")
     p.add_argument("--tries", type=_positive_int, default=2, help="best samples tried before the cold fallback (default 2)")
     p.add_argument("--model", metavar="MODEL_DIR", help="model directory (default: the shipped model)")
     p.add_argument("--solver", choices=SOLVER_CHOICES, default="clarabel", help="conic solver (default clarabel)")
     p.add_argument("--seed", type=int, default=0, help="sampling seed (default 0)")
     p.add_argument("--out", metavar="DIR", default="out/land", help="output folder (default out/land)")
     p.add_argument("--compare", action="store_true", help="also solve from a cold start and report both")
-    _add_compose_args(p, steps_default="5 DDIM steps")  # guidance.DEFAULT_STEPS (not imported: it loads CVXPY)
+    _add_compose_args(p, steps_default="5 DDIM steps", land=True)  # guidance.DEFAULT_STEPS (not imported: it loads CVXPY)
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_land)
 
 
-SAMPLER_CHOICES = ("ddim", "ddpm", "reverse", "ula", "mala", "hmc")
+SAMPLER_CHOICES = ("ddim", "ddpm", "distilled", "reverse", "ula", "mala", "hmc")
 
 
-def _add_compose_args(p: argparse.ArgumentParser, steps_default: str = "ddim 20, ddpm 1000, MCMC 50 levels") -> None:
+def _add_compose_args(p: argparse.ArgumentParser, steps_default: str = "ddim 20, ddpm 1000, MCMC 50 levels",
+                      land: bool = False) -> None:
     p.add_argument("--compose", metavar="SPEC",
                    help="sample a composed energy (C-TrajDiffuser): product:stc_aoa, negation:stc_aoa, product:drag, product:dynamics, "
                         "op:term[,term] or a .json/.toml spec file (README: composition)")
-    p.add_argument("--sampler", choices=SAMPLER_CHOICES, default="ddim",
-                   help="ddim (default) / ddpm reverse diffusion; reverse = ddim on the composed energy; "
-                        "ula / mala / hmc = annealed MCMC (Du et al. 2023)")
+    default = "auto" if land else "ddim"
+    p.add_argument("--sampler", choices=(("auto",) if land else ()) + SAMPLER_CHOICES, default=default,
+                   help=("auto (default): the model's distilled one-step sampler if it has one, else ddim; " if land
+                         else "ddim (default); ")
+                        + "ddim / ddpm reverse diffusion; distilled = one network pass (trajdiffuser distill; "
+                          "conditioned only); reverse = ddim on the composed energy; "
+                          "ula / mala / hmc = annealed MCMC (Du et al. 2023)")
     p.add_argument("--steps", type=_positive_int, help=f"reverse steps or MCMC levels (default: {steps_default})")
     p.add_argument("--mcmc-steps", type=_nonneg_int, default=4, help="MCMC steps per level (default 4)")
     p.add_argument("--step-size", type=float, default=0.05, help="MCMC step size factor (default 0.05)")
@@ -249,10 +256,13 @@ def _compose_from_args(args: argparse.Namespace):
     from .compose import SamplerSettings, parse_spec
 
     compose = parse_spec(args.compose) if args.compose else None
-    if compose is None and args.sampler in ("ddim", "ddpm"):
+    if compose is None and args.sampler in ("auto", "ddim", "ddpm", "distilled"):
         return None, None
+    if args.sampler == "distilled":
+        raise UserError("--sampler distilled: the distilled sampler is not an energy and cannot sample a "
+                        "composition (--compose); use reverse, ula, mala or hmc")
     method = "ddpm" if args.sampler == "ddpm" else "ddim"
-    sampler = "reverse" if args.sampler in ("ddim", "ddpm", "reverse") else args.sampler
+    sampler = "reverse" if args.sampler in ("auto", "ddim", "ddpm", "reverse") else args.sampler
     return compose, SamplerSettings(sampler=sampler, steps=args.steps, method=method, mcmc_steps=args.mcmc_steps,
                                     step_size=args.step_size, step_scale=args.step_scale, leapfrog=args.leapfrog)
 
@@ -295,9 +305,10 @@ def format_land_summary(s: dict) -> str:
             ("wall", f"{s['wall_s']:.3f} s"),
             ("start-up", f"{s['startup_s']:.3f} s, once per process (model load, subproblem set-up, kernel load)")]
     how = s.get("sampling") or {}
-    if how.get("compose") or how.get("sampler") not in (None, "ddim"):
+    if how.get("sampler"):
         accept = f", MCMC acceptance {how['mean_accept']:.2f}" if how.get("mean_accept") is not None else ""
-        rows.append(("warm starts", f"{how.get('compose') or 'model alone'}, {how['sampler']} x {how['steps']}{accept}"))
+        steps = " (one network pass)" if how["sampler"] == "distilled" else f" x {how['steps']}"
+        rows.append(("warm starts", f"{how.get('compose') or 'model alone'}, {how['sampler']}{steps}{accept}"))
     if not s["in_distribution"]:
         rows.append(("note", "out of the training distribution: " + ", ".join(s["out_of_distribution_fields"])))
     if s.get("cold"):
@@ -491,6 +502,55 @@ def cmd_train(args: argparse.Namespace) -> int:
             summary = trainer.run(progress)
     except TrainInterrupted as exc:
         print(f"{PROG}: interrupted at step {exc.step}; checkpoint saved in {args.out}. "
+              f"Resume with the same command plus --resume.", file=sys.stderr)
+        return 130
+    print(_dumps(summary) if args.json else _table(list(_flatten(summary))))
+    return EXIT_OK
+
+
+def _add_distill(sub, fmt) -> None:
+    p = sub.add_parser("distill", formatter_class=fmt, epilog=EXIT_CODES_EPILOG,
+                       help="distill the model's few-step DDIM sampler into a one-step sampler for warm starts",
+                       description="Draw (start noise, DDIM sample) pairs from the teacher for the problems of DATA "
+                                   "(resumable by chunk), then train a student network to map one to the other "
+                                   "(EMA, validation on the store's validation problems, exact --resume). Writes "
+                                   "OUT/student.{json,safetensors}; in TEACHER/distilled (the default OUT) "
+                                   "`land` and `sample --sampler distilled` find it.")
+    p.add_argument("--data", metavar="DATA", required=True, help="the teacher's training store (its problems)")
+    p.add_argument("--model", metavar="MODEL_DIR", help="the teacher (default: the shipped model)")
+    p.add_argument("--out", metavar="DIR", help="output directory (default: MODEL_DIR/distilled)")
+    p.add_argument("--teacher-steps", type=_positive_int, default=5, help="DDIM steps of the teacher (default 5, land's)")
+    p.add_argument("--noises", type=_positive_int, default=8, help="start noises per problem (default 8)")
+    p.add_argument("--problems", type=_positive_int, help="use the store's first N feasible problems (default: all)")
+    p.add_argument("--steps", type=_positive_int, default=20000, help="total optimizer steps (default 20000)")
+    p.add_argument("--batch", type=_positive_int, default=256, help="batch size (default 256)")
+    p.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (default 1e-3)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the pairs and of training (default 0)")
+    p.add_argument("--resume", action="store_true", help="continue the run in OUT exactly where it stopped")
+    p.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="device (default cpu)")
+    p.add_argument("--json", action="store_true", help="print the final summary as one JSON object")
+    p.set_defaults(func=cmd_distill)
+
+
+def cmd_distill(args: argparse.Namespace) -> int:
+    from .diffusion.distill import DistillConfig, Distiller
+    from .diffusion.train import TrainInterrupted
+    from .progress import LossProgress, StepsProgress
+
+    if not args.lr > 0:
+        raise UserError(f"--lr must be > 0, got {args.lr}")
+    config = DistillConfig(data=args.data, teacher=args.model, out=args.out, teacher_steps=args.teacher_steps,
+                           noises=args.noises, problems=args.problems, steps=args.steps, batch=args.batch,
+                           lr=args.lr, seed=args.seed, device=args.device)
+    distiller = Distiller(config, resume=args.resume)
+    try:
+        with StepsProgress("teacher pairs") as progress:
+            distiller.make_pairs(progress)
+        with LossProgress("distill", start=distiller.step, total=config.steps) as progress:
+            summary = distiller.run(progress)
+    except (KeyboardInterrupt, TrainInterrupted) as exc:
+        where = f"at step {exc.step}" if isinstance(exc, TrainInterrupted) else "while drawing the teacher pairs"
+        print(f"{PROG}: interrupted {where}; what finished is saved in {distiller.out}. "
               f"Resume with the same command plus --resume.", file=sys.stderr)
         return 130
     print(_dumps(summary) if args.json else _table(list(_flatten(summary))))
@@ -698,7 +758,7 @@ def _add_bench(sub, fmt) -> None:
                                      "included) of cold starts and of `land`.")
     _add_sample_args(w, n_default=50, seed_default=2)  # the shipped model is trained on seed 1
     w.add_argument("--model", metavar="MODEL_DIR", help="model directory (default: the shipped model)")
-    w.add_argument("--samples", type=_positive_int, default=8, help="warm starts drawn per problem (default 8)")
+    w.add_argument("--samples", type=_positive_int, help="warm starts drawn per problem (default: land's)")
     w.set_defaults(func=cmd_bench_warmstart)
     sm = kinds.add_parser("sample", formatter_class=fmt, epilog=EXIT_CODES_EPILOG,
                           help="TrajDiffuser sampling time: 1 and 100 samples (DDIM 20), 100 (DDPM 1000)",

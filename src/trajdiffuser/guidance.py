@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -26,23 +26,41 @@ from .optimizer.check import node_violations
 from .optimizer.discretize import propagate_intervals
 from .problem import PAPER_DISTRIBUTION, Distribution, Problem
 
-# Defaults, measured on held-out problems (docs/benchmarks.md): the ranking gains more from
-# samples than from steps. 8 samples x 5 DDIM steps (~0.05 s) need the iterations of 8 x 10 at
-# half the sampling time; 3 steps cost an iteration, 4 samples three. Trying a second
-# candidate before the cold fallback rescues most bad first picks.
-DEFAULT_SAMPLES, DEFAULT_TRIES, DEFAULT_STEPS = 8, 2, 5
+# Defaults, measured on held-out problems (docs/benchmarks.md). With the model's distilled
+# one-step sampler (diffusion/distill.py) a draw is one forward pass: 16 samples cost ~0.01 s and
+# rank as well as 8 DDIM draws of 5 steps (~0.045 s). Without one: 8 samples x 5 DDIM steps need
+# the iterations of 8 x 10 at half the sampling time; 3 steps cost an iteration, 4 samples three.
+# Trying a second candidate before the cold fallback rescues most bad first picks.
+DEFAULT_SAMPLES = {"distilled": 16, "ddim": 8, "ddpm": 8}
+DEFAULT_TRIES, DEFAULT_STEPS = 2, 5
 
 
 @dataclass(frozen=True)
 class LandSettings:
-    samples: int = DEFAULT_SAMPLES  # warm starts drawn from the model
+    samples: int | None = None  # warm starts drawn from the model (None: DEFAULT_SAMPLES of the sampler)
     tries: int = DEFAULT_TRIES  # best-ranked samples tried before the cold fallback
-    steps: int | None = DEFAULT_STEPS  # reverse (DDIM) steps
-    sampler: str = "ddim"  # ddim | ddpm for the model alone; composed sampling: see `sampling`
+    steps: int | None = DEFAULT_STEPS  # reverse (DDIM) steps; the distilled sampler has one
+    # auto: the model's distilled sampler if it has one, else ddim; or ddim | ddpm | distilled.
+    # Composed sampling: see `sampling`
+    sampler: str = "auto"
     seed: int = 0
     solver: Settings = field(default_factory=Settings)
     compose: dict | None = None  # a composition spec (compose/spec.py): sample that energy instead
     sampling: Any = None  # compose.SamplerSettings for composed or MCMC sampling (None: reverse DDIM, `steps`)
+
+    def resolved(self, model) -> "LandSettings":
+        """These settings with `sampler`, `samples` and `steps` made concrete for `model`."""
+        composed = self.compose is not None or self.sampling is not None
+        sampler = self.sampler
+        if sampler == "auto":
+            has_student = getattr(model, "student", None) is not None
+            sampler = "distilled" if has_student and not composed else "ddim"
+        if sampler == "distilled" and composed:
+            raise ValueError("the distilled sampler is not an energy and cannot sample a composition; "
+                             "use the reverse or an MCMC sampler")
+        samples = self.samples or DEFAULT_SAMPLES.get(sampler, DEFAULT_SAMPLES["ddim"])
+        steps = None if sampler == "distilled" else self.steps
+        return replace(self, sampler=sampler, samples=samples, steps=steps)
 
 
 @dataclass
@@ -89,7 +107,9 @@ def land(problem: Problem, model=None, settings: LandSettings = LandSettings(), 
     if reason is not None:  # refused before sampling, as the optimizer would
         r = solve(problem, settings=settings.solver)
         return LandResult(r, False, 0.0, r.wall_s, time.perf_counter() - t0, [], [], not ood, ood)
-    model = _start_up(problem, model, settings)
+    model = model if model is not None else _load_shipped_model()
+    settings = settings.resolved(model)
+    _start_up(problem, model, settings)
     startup_s = time.perf_counter() - t0
     t0 = time.perf_counter()  # the landing's own clock starts after the once-per-process work
     if problem.K != model.K:  # the model cannot draw this shape: straight to the cold start
@@ -121,17 +141,18 @@ def land(problem: Problem, model=None, settings: LandSettings = LandSettings(), 
                       not ood, ood, cold, sampling_summary(settings, sample), startup_s)
 
 
-def _start_up(problem: Problem, model, settings: LandSettings):
-    """The model (loaded if None), with the once-per-process costs paid: the subproblem
-    set-up and kernel load (optimizer.prepare) and torch's first-call set-up
-    (TrajDiffuser.warm_up). Each is a no-op the second time in a process."""
-    if model is None:
-        from .diffusion import TrajDiffuser
+def _load_shipped_model():
+    from .diffusion import TrajDiffuser
 
-        model = TrajDiffuser.load()
+    return TrajDiffuser.load()
+
+
+def _start_up(problem: Problem, model, settings: LandSettings) -> None:
+    """Pay the once-per-process costs: the subproblem set-up and kernel load
+    (optimizer.prepare) and torch's first-call set-up (TrajDiffuser.warm_up). Each is a
+    no-op the second time in a process."""
     prepare(problem, settings.solver)
     model.warm_up(problem, settings.samples)
-    return model
 
 
 def draw_warm_starts(problem: Problem, model, settings: LandSettings):

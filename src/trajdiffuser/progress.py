@@ -77,3 +77,31 @@ class LossProgress:
             self._last_logged = step
             eta = (total - step) / rate if rate > 0 else float("nan")
             print(f"{self.label}: step {step}/{total}, {info}, ETA {eta:.0f} s", file=sys.stderr, flush=True)
+
+
+class StepsProgress:
+    """Callable progress(done, total) for runs of equal chunks of work; use as a context manager."""
+
+    def __init__(self, label: str, unit: str = "chunks") -> None:
+        self.console = Console(stderr=True)
+        self.live = self.console.is_terminal
+        self._bar = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn(unit),
+                             TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(), console=self.console,
+                             disable=not self.live)
+        self.label, self._task, self._last_logged = label, None, -1
+
+    def __enter__(self) -> "StepsProgress":
+        self._bar.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._bar.stop()
+
+    def __call__(self, done: int, total: int) -> None:
+        if self._task is None:
+            self._task = self._bar.add_task(self.label, total=total)
+        self._bar.update(self._task, completed=done, total=total)
+        decile = done * 10 // max(total, 1)
+        if not self.live and (decile != self._last_logged or done == total):
+            self._last_logged = decile
+            print(f"{self.label}: {done}/{total}", file=sys.stderr, flush=True)

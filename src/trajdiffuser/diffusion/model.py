@@ -3,6 +3,7 @@
     model = TrajDiffuser.load()                     # the shipped checkpoint (or a MODEL_DIR)
     z, t_f = model.sample(problem, n=16, steps=20)  # physical units: (16, 17, K), (16,)
     z, t_f = model.sample(None, n=16)               # unconditional, as in the paper
+    z, t_f = model.sample(problem, n=16, sampler="distilled")  # one network pass (distill.py)
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from typing import Callable
 import numpy as np
 import torch
 
+from ..errors import UserError
 from ..problem import Problem
 from .networks import EnergyModel, NetConfig
 from ..layout import N_ROWS, N_STATE
@@ -22,7 +24,7 @@ from .representation import N_CHANNELS, TrajectoryScaler, boundary_mask, final_v
 from .samplers import SAMPLERS
 from .schedule import NoiseSchedule, cosine_schedule
 
-DEFAULT_STEPS = {"ddim": 20, "ddpm": 1000}
+DEFAULT_STEPS = {"ddim": 20, "ddpm": 1000, "distilled": 1}
 
 
 @dataclass
@@ -38,11 +40,12 @@ class SampleResult:
 
 class TrajDiffuser:
     def __init__(self, net: EnergyModel, scaler: TrajectoryScaler, schedule: NoiseSchedule,
-                 meta: dict | None = None) -> None:
+                 meta: dict | None = None, student=None) -> None:
         self.net = net.eval()
         self.scaler = scaler
         self.schedule = schedule
         self.meta = meta or {}
+        self.student = student  # distill.DistilledSampler or None: the one-step "distilled" sampler
         self._warmed_up = False
 
     @property
@@ -84,15 +87,17 @@ class TrajDiffuser:
         one-step sample of the batch size to come, once per model object, so that later
         timings are the sampling's own."""
         if not self._warmed_up:
-            self.sample(problem if problem is not None and problem.K == self.K else None, n=n, steps=1)
+            problem = problem if problem is not None and problem.K == self.K else None
+            self.sample(problem, n=n, steps=1)
+            if self.student is not None and problem is not None:
+                self.sample(problem, n=n, sampler="distilled")
             self._warmed_up = True
 
     def sample(self, problem: Problem | None = None, n: int = 1, steps: int | None = None,
                sampler: str = "ddim", seed: int = 0, return_scaled: bool = False) -> SampleResult:
         """n samples for `problem` (boundary conditions inpainted, limits as condition) or,
         with problem None, unconditional ones. Deterministic for a given seed."""
-        if sampler not in SAMPLERS:
-            raise ValueError(f"sampler '{sampler}' is not known (allowed: {', '.join(SAMPLERS)})")
+        self._check_sampler(sampler, problem, steps)
         if n < 1:
             raise ValueError(f"n must be >= 1, got {n}")
         if problem is not None and problem.K != self.K:
@@ -101,13 +106,32 @@ class TrajDiffuser:
         t0 = time.perf_counter()
         generator = torch.Generator().manual_seed(int(seed))
         x = torch.randn((n, N_CHANNELS, self.K), generator=generator)
-        x = SAMPLERS[sampler](self.eps_fn(self.condition(problem, n)), x, self.schedule, steps=steps,
-                              generator=generator, inpaint=self.inpainter(problem, n),
-                              clip_x0=self.scaler.clip_x0())
+        cond, inpaint = self.condition(problem, n), self.inpainter(problem, n)
+        if sampler == "distilled":
+            x = self.student.draw(x, cond, inpaint or (lambda v: v), self.scaler.clip_x0())
+        else:
+            x = SAMPLERS[sampler](self.eps_fn(cond), x, self.schedule, steps=steps, generator=generator,
+                                  inpaint=inpaint, clip_x0=self.scaler.clip_x0())
         z, t_f = self.scaler.decode(x)
         if problem is not None:
             impose_boundary(z, problem)
         return SampleResult(z, t_f, time.perf_counter() - t0, sampler, steps, problem is not None)
+
+
+    def _check_sampler(self, sampler: str, problem: Problem | None, steps: int | None) -> None:
+        allowed = [*SAMPLERS, "distilled"]
+        if sampler not in allowed:
+            raise ValueError(f"sampler '{sampler}' is not known (allowed: {', '.join(allowed)})")
+        if sampler != "distilled":
+            return
+        if self.student is None:
+            raise UserError("sampler 'distilled': this model has no distilled sampler (MODEL_DIR/distilled; "
+                             "make one with `trajdiffuser distill`)")
+        if problem is None:
+            raise UserError("sampler 'distilled' draws conditioned samples only (it was distilled for warm "
+                             "starts); give a problem, or use ddim / ddpm")
+        if steps not in (None, 1):
+            raise UserError(f"sampler 'distilled' takes one step, got steps={steps}")
 
 
 def impose_boundary(z: np.ndarray, problem: Problem) -> None:

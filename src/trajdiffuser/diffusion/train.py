@@ -204,12 +204,7 @@ class Trainer:
         return float(loss.detach())
 
     def learning_rate(self, step: int) -> float:
-        cfg = self.config
-        warmup = min(500, cfg.steps // 10 + 1)
-        if step < warmup:
-            return cfg.lr * (step + 1) / warmup
-        progress = min((step - warmup) / max(cfg.steps - warmup, 1), 1.0)
-        return cfg.lr * (cfg.lr_min_fraction + (1 - cfg.lr_min_fraction) * 0.5 * (1 + math.cos(math.pi * progress)))
+        return cosine_lr(step, self.config.steps, self.config.lr, self.config.lr_min_fraction)
 
     def validation_loss(self) -> float:
         """EMA network on a fixed subset of held-out problems with fixed noise (comparable over time)."""
@@ -261,58 +256,86 @@ class Trainer:
 
     # --- checkpoints --------------------------------------------------------------------
     def save(self) -> None:
-        from safetensors.torch import save_file
-
         self.out.mkdir(parents=True, exist_ok=True)
         meta = {"dataset": {"path": str(self.config.data), **self.store_identity,
                             "n_train": len(self.train.x), "n_val": len(self.val.x)},
                 "train": {"step": self.step, "val_loss": self.history[-1]["val_loss"] if self.history else None,
                           "config": asdict(self.config)}}
         save_model(self.out, self.ema.module, self.scaler, meta)
-        tensors = {f"net.{k}": v.detach().cpu().contiguous() for k, v in self.net.state_dict().items()}
-        tensors.update({f"ema.{k}": v.detach().cpu().contiguous() for k, v in self.ema.state_dict().items()})
-        opt_state = self.opt.state_dict()
-        for i, s in opt_state["state"].items():
-            for name, value in s.items():
-                tensors[f"adam.{i}.{name}"] = torch.as_tensor(value).detach().cpu().contiguous()
-        tmp = self.out / (TRAIN_WEIGHTS + ".tmp")
-        save_file(tensors, str(tmp))
-        tmp.replace(self.out / TRAIN_WEIGHTS)
-        write_json_atomic(self.out / TRAIN_JSON, {
-            "format": "trajdiffuser.train_state", "code_version": __version__, "step": self.step,
-            "dataset_fingerprint": self.fingerprint, "net": self.net_cfg.to_dict(), "config": asdict(self.config),
-            "param_groups": opt_state["param_groups"], "history": self.history})
+        save_training_state(self.out, self.net, self.ema, self.opt, {
+            "step": self.step, "dataset_fingerprint": self.fingerprint, "net": self.net_cfg.to_dict(),
+            "config": asdict(self.config), "history": self.history})
         plot_loss_curve(self.history, self.out / "loss.png")
 
     def _read_state(self) -> dict[str, Any] | None:
-        from .checkpoint import read_weights
-
-        path = self.out / TRAIN_JSON
-        if not path.is_file():
-            return None
-        try:
-            doc = json.loads(path.read_text())
-        except json.JSONDecodeError as exc:
-            raise ModelError(f"{path}: corrupt training state ({exc})") from None
-        if doc.get("format") != "trajdiffuser.train_state":
-            raise ModelError(f"{path}: not a trajdiffuser training state")
-        return {"json": doc, "tensors": read_weights(self.out / TRAIN_WEIGHTS)}
+        return read_training_state(self.out)
 
     def _restore(self, state: dict[str, Any]) -> None:
-        doc, tensors = state["json"], state["tensors"]
-        pick = lambda prefix: {k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}  # noqa: E731
-        self.net.load_state_dict(pick("net."))
-        self.ema.load_state_dict(pick("ema."))
-        adam: dict[int, dict[str, torch.Tensor]] = {}
-        for key, value in pick("adam.").items():
-            i, name = key.split(".", 1)
-            adam.setdefault(int(i), {})[name] = value
-        self.opt.load_state_dict({"state": adam, "param_groups": doc["param_groups"]})
-        self.step = int(doc["step"])
-        self.history = list(doc["history"])
+        restore_training_state(state, self.net, self.ema, self.opt)
+        self.step = int(state["json"]["step"])
+        self.history = list(state["json"]["history"])
 
 
-def plot_loss_curve(history: list[dict[str, float]], path: Path) -> None:
+# --- pieces shared with the distillation trainer (distill.py) ------------------------------
+
+def cosine_lr(step: int, total: int, lr: float, min_fraction: float) -> float:
+    """Linear warm-up (500 steps, or a tenth of a short run), then cosine decay to lr * min_fraction."""
+    warmup = min(500, total // 10 + 1)
+    if step < warmup:
+        return lr * (step + 1) / warmup
+    progress = min((step - warmup) / max(total - warmup, 1), 1.0)
+    return lr * (min_fraction + (1 - min_fraction) * 0.5 * (1 + math.cos(math.pi * progress)))
+
+
+def save_training_state(out: Path, net: torch.nn.Module, ema: AveragedModel, opt: torch.optim.Optimizer,
+                        doc: dict[str, Any]) -> None:
+    """Raw weights, EMA and Adam moments (safetensors) plus `doc` and the optimizer's param
+    groups (JSON), each written atomically: what an exact resume needs."""
+    from safetensors.torch import save_file
+
+    tensors = {f"net.{k}": v.detach().cpu().contiguous() for k, v in net.state_dict().items()}
+    tensors.update({f"ema.{k}": v.detach().cpu().contiguous() for k, v in ema.state_dict().items()})
+    opt_state = opt.state_dict()
+    for i, s in opt_state["state"].items():
+        for name, value in s.items():
+            tensors[f"adam.{i}.{name}"] = torch.as_tensor(value).detach().cpu().contiguous()
+    tmp = out / (TRAIN_WEIGHTS + ".tmp")
+    save_file(tensors, str(tmp))
+    tmp.replace(out / TRAIN_WEIGHTS)
+    write_json_atomic(out / TRAIN_JSON, {"format": "trajdiffuser.train_state", "code_version": __version__, **doc,
+                                         "param_groups": opt_state["param_groups"]})
+
+
+def read_training_state(out: Path) -> dict[str, Any] | None:
+    """{"json": doc, "tensors": ...} of a run in `out`, or None if it holds none."""
+    from .checkpoint import read_weights
+
+    path = out / TRAIN_JSON
+    if not path.is_file():
+        return None
+    try:
+        doc = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise ModelError(f"{path}: corrupt training state ({exc})") from None
+    if doc.get("format") != "trajdiffuser.train_state":
+        raise ModelError(f"{path}: not a trajdiffuser training state")
+    return {"json": doc, "tensors": read_weights(out / TRAIN_WEIGHTS)}
+
+
+def restore_training_state(state: dict[str, Any], net: torch.nn.Module, ema: AveragedModel,
+                           opt: torch.optim.Optimizer) -> None:
+    tensors = state["tensors"]
+    pick = lambda prefix: {k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}  # noqa: E731
+    net.load_state_dict(pick("net."))
+    ema.load_state_dict(pick("ema."))
+    adam: dict[int, dict[str, torch.Tensor]] = {}
+    for key, value in pick("adam.").items():
+        i, name = key.split(".", 1)
+        adam.setdefault(int(i), {})[name] = value
+    opt.load_state_dict({"state": adam, "param_groups": state["json"]["param_groups"]})
+
+
+def plot_loss_curve(history: list[dict[str, float]], path: Path, ylabel: str = "denoising loss") -> None:
     from matplotlib.figure import Figure
 
     if not history:
@@ -324,7 +347,7 @@ def plot_loss_curve(history: list[dict[str, float]], path: Path) -> None:
     ax.plot(steps, [h["val_loss"] for h in history], label="validation (EMA, held-out problems)")
     ax.set_yscale("log")
     ax.set_xlabel("step")
-    ax.set_ylabel("denoising loss")
+    ax.set_ylabel(ylabel)
     ax.grid(True, alpha=0.3)
     ax.legend()
     tmp = path.with_suffix(".tmp.png")

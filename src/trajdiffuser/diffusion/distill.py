@@ -1,0 +1,371 @@
+"""One-step distillation of TrajDiffuser's few-step sampler, for the warm starts of `land`.
+
+Why: the energy parameterization makes every network evaluation a forward and a backward
+pass, and DDIM needs several: 8 warm starts x 5 steps cost ~0.045 s on the 2-core CPU, as much
+as a warm-started solve saves over a cold one (docs/benchmarks.md, "Does the warm start pay?").
+
+What: a student network S (the teacher's backbone, read as an image-to-image map, no energy)
+learns the teacher's deterministic DDIM map from the start noise to the sample, for the
+problem's condition and boundary values (knowledge distillation, Luhman & Luhman 2021):
+
+    S(inpaint(x_T), c)  ~  DDIM_teacher(x_T; c, boundary values)     (scaled image space)
+
+so a draw is one forward pass without gradients. The pairs come from the problems of the
+teacher's training store (problems whose index is a multiple of `val_every_index` are the
+validation set, as in training), `noises` start noises each.
+
+The student is not an energy: composition (compose/) still samples the teacher. Its samples
+are judged like the teacher's, by the warm starts they give (`bench warmstart`).
+
+TEACHER_DIR/distilled/ (DISTILLED_DIR)
+    student.json, student.safetensors   EMA weights, network config, the teacher's weights
+                                        hash, the teacher map (DDIM steps), training summary
+    pairs/chunk_NNNNN.npz   (distillation only) teacher pairs, one file per chunk of problems:
+                            an interrupted run keeps every finished chunk
+    train_state.*, loss.png (distillation only) for an exact --resume
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+from torch import nn
+from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
+
+from .. import __version__
+from ..errors import UserError
+from ..signals import stop_signals_as_interrupt
+from .checkpoint import MODEL_WEIGHTS, SHIPPED_MODEL, ModelError, read_weights, write_json_atomic
+from .networks import BACKBONES, NetConfig, cpu_kernels_for
+from .representation import N_CHANNELS, limits_of
+from .samplers import sample_ddim
+from .train import (TrainInterrupted, _device, cosine_lr, plot_loss_curve, read_training_state,
+                    restore_training_state, save_training_state)
+
+DISTILLED_DIR = "distilled"
+STUDENT_JSON, STUDENT_WEIGHTS = "student.json", "student.safetensors"
+FORMAT = "trajdiffuser.distilled"
+FORMAT_VERSION = 1
+
+
+@dataclass(frozen=True)
+class DistillConfig:
+    data: str  # the teacher's training store: its problems are the conditions
+    teacher: str | None = None  # MODEL_DIR of the energy model (None: the shipped one)
+    out: str | None = None  # None: TEACHER/distilled, where TrajDiffuser.load finds it
+    teacher_steps: int = 5  # DDIM steps of the teacher map (land's default)
+    noises: int = 8  # start noises per problem
+    problems: int | None = None  # the store's first N feasible problems (None: all)
+    steps: int = 20000
+    batch: int = 256
+    lr: float = 1e-3
+    lr_min_fraction: float = 0.05
+    ema_decay: float = 0.999
+    val_every_index: int = 20
+    val_size: int = 2048
+    eval_every: int = 250
+    checkpoint_every: int = 500
+    chunk: int = 64  # problems per pair file
+    seed: int = 0
+    device: str = "cpu"
+
+    # what the pairs depend on: a resumed run must agree on all of these
+    def pair_identity(self) -> dict[str, Any]:
+        return {"teacher_steps": self.teacher_steps, "noises": self.noises, "problems": self.problems,
+                "chunk": self.chunk, "seed": self.seed, "val_every_index": self.val_every_index}
+
+
+class DistilledSampler:
+    """The student: one forward pass from start noise to sample (scaled image space)."""
+
+    def __init__(self, net: nn.Module, meta: dict[str, Any]) -> None:
+        self.net = net.eval()
+        self.meta = meta
+
+    @property
+    def teacher_steps(self) -> int:
+        return int(self.meta["teacher"]["steps"])
+
+    def draw(self, x_T: torch.Tensor, cond: torch.Tensor, inpaint, clip_x0) -> torch.Tensor:
+        with torch.no_grad(), cpu_kernels_for(x_T):
+            x0 = student_forward(self.net, inpaint(x_T), cond)
+        return inpaint(clip_x0(x0))
+
+
+def student_forward(net: nn.Module, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+    """The backbone at a fixed time input: the student has one step."""
+    return net(x, torch.zeros(x.shape[0], dtype=torch.long, device=x.device), cond)
+
+
+def build_student(cfg: NetConfig) -> nn.Module:
+    return BACKBONES[cfg.arch](cfg)
+
+
+def weights_sha256(model_dir: Path) -> str:
+    return hashlib.sha256((model_dir / MODEL_WEIGHTS).read_bytes()).hexdigest()
+
+
+# --- checkpoints ----------------------------------------------------------------------------
+
+def save_student(out: Path, net: nn.Module, cfg: NetConfig, meta: dict[str, Any]) -> None:
+    from safetensors.torch import save_file
+
+    out.mkdir(parents=True, exist_ok=True)
+    tmp = out / (STUDENT_WEIGHTS + ".tmp")
+    save_file({k: v.detach().cpu().contiguous() for k, v in net.state_dict().items()}, str(tmp))
+    tmp.replace(out / STUDENT_WEIGHTS)
+    write_json_atomic(out / STUDENT_JSON, {"format": FORMAT, "format_version": FORMAT_VERSION,
+                                           "code_version": __version__, "net": cfg.to_dict(), **meta})
+
+
+def load_student(model_dir: Path) -> DistilledSampler | None:
+    """The distilled sampler of the model in `model_dir`, or None if it has none. One whose
+    teacher weights differ from the model's is refused: it would draw another model's samples."""
+    out = model_dir / DISTILLED_DIR
+    path = out / STUDENT_JSON
+    if not path.is_file():
+        return None
+    try:
+        doc = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ModelError(f"{path}: corrupt distilled-sampler description ({exc})") from None
+    if not isinstance(doc, dict) or doc.get("format") != FORMAT or doc.get("format_version") != FORMAT_VERSION:
+        raise ModelError(f"{path}: not a trajdiffuser distilled sampler of format version {FORMAT_VERSION}")
+    teacher = doc.get("teacher") or {}
+    if teacher.get("sha256") != weights_sha256(model_dir):
+        raise ModelError(f"{out}: was distilled from other teacher weights than {model_dir / MODEL_WEIGHTS}; "
+                         f"run `trajdiffuser distill` again or remove {out}")
+    try:
+        cfg = NetConfig.from_dict(doc["net"])
+        net = build_student(cfg)
+        net.load_state_dict(read_weights(out / STUDENT_WEIGHTS), strict=True)
+    except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise ModelError(f"{out}: the weights do not match the distilled sampler's description ({first})") from None
+    return DistilledSampler(net, doc)
+
+
+# --- the teacher's pairs --------------------------------------------------------------------
+
+def teacher_pairs(teacher, problems: list, noises: int, steps: int, generator: torch.Generator) -> dict[str, np.ndarray]:
+    """`noises` (start noise, teacher sample) pairs per problem, scaled, float32; the boundary
+    values and conditions the teacher saw are kept with them."""
+    reps = [p for p in problems for _ in range(noises)]
+    scaler = teacher.scaler
+    cond = scaler.condition(limits_of(reps))
+    mask, values = scaler.boundary(reps)
+    x_T = torch.randn((len(reps), N_CHANNELS, teacher.K), generator=generator)
+    x0 = sample_ddim(teacher.eps_fn(cond), x_T, teacher.schedule, steps=steps, generator=generator,
+                     inpaint=lambda x: torch.where(mask, values, x), clip_x0=scaler.clip_x0())
+    return {"x_T": x_T.numpy(), "cond": cond.numpy(), "values": values.numpy(), "x0": x0.detach().numpy()}
+
+
+def _save_npz_atomic(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        np.savez(f, **arrays)
+    tmp.replace(path)
+
+
+@dataclass
+class Pairs:
+    x_T: torch.Tensor
+    cond: torch.Tensor
+    values: torch.Tensor
+    x0: torch.Tensor
+
+    def __len__(self) -> int:
+        return len(self.x_T)
+
+    def take(self, idx) -> "Pairs":
+        return Pairs(self.x_T[idx], self.cond[idx], self.values[idx], self.x0[idx])
+
+
+# --- the distillation run -------------------------------------------------------------------
+
+class Distiller:
+    """Makes the teacher's pairs (resumable by chunk), then trains the student to
+    config.steps with EMA, validation and exact resume, like diffusion/train.py's Trainer."""
+
+    def __init__(self, config: DistillConfig, resume: bool = False) -> None:
+        from .checkpoint import load_model
+        from ..dataset import TrajectoryStore
+
+        self.config = config
+        self.teacher_dir = Path(config.teacher) if config.teacher is not None else SHIPPED_MODEL
+        self.teacher = load_model(self.teacher_dir)
+        self.out = Path(config.out) if config.out is not None else self.teacher_dir / DISTILLED_DIR
+        store = TrajectoryStore.open(config.data)
+        self.identity = {"teacher_sha256": weights_sha256(self.teacher_dir), "dataset_fingerprint": store.fingerprint(),
+                         **config.pair_identity()}
+        state = read_training_state(self.out) if resume else None
+        if state is None and (self.out / "train_state.json").exists():
+            raise UserError(f"{self.out}: holds a distillation run already; pass --resume to continue it, "
+                            f"or choose another --out")
+        if state is not None:
+            self._check_same_run(state["json"].get("identity", {}))
+        self.index, self.problems = self._feasible_problems(store)
+        self.device = _device(config.device)
+        self.cfg = self.teacher.config
+        torch.manual_seed(config.seed)
+        self.net = build_student(self.cfg).to(self.device)
+        self.ema = AveragedModel(self.net, multi_avg_fn=get_ema_multi_avg_fn(config.ema_decay), use_buffers=True)
+        self.opt = torch.optim.AdamW(self.net.parameters(), lr=config.lr)
+        self.mask = torch.as_tensor(self.teacher.scaler.boundary(self.problems[:1])[0], device=self.device)
+        self.step = 0
+        self.history: list[dict[str, float]] = []
+        self.train: Pairs | None = None
+        self.val: Pairs | None = None
+        if state is not None:
+            restore_training_state(state, self.net, self.ema, self.opt)
+            self.step, self.history = int(state["json"]["step"]), list(state["json"]["history"])
+
+    def _check_same_run(self, stored: dict[str, Any]) -> None:
+        differ = [k for k, v in self.identity.items() if stored.get(k) != v]
+        if differ:
+            raise UserError(f"{self.out}: the run there was made with other "
+                            + ", ".join(f"{k} ({stored.get(k)!r}, now {self.identity[k]!r})" for k in differ)
+                            + "; use the same teacher, data and pair settings, or another --out")
+
+    def _feasible_problems(self, store) -> tuple[np.ndarray, list]:
+        index = store.read(None, fields=["index"])["index"]
+        problems = store.problems(None)
+        keep = [i for i, p in enumerate(problems) if p.infeasibility_reason() is None and p.K == self.teacher.K]
+        if self.config.problems is not None:
+            keep = keep[: self.config.problems]
+        if len(keep) < 2:
+            raise UserError(f"{self.config.data}: needs at least 2 feasible problems with K = {self.teacher.K}, has {len(keep)}")
+        return index[keep], [problems[i] for i in keep]
+
+    # --- pairs ---------------------------------------------------------------------------
+    @property
+    def n_chunks(self) -> int:
+        return -(-len(self.problems) // self.config.chunk)
+
+    def _chunk_path(self, c: int) -> Path:
+        return self.out / "pairs" / f"chunk_{c:05d}.npz"
+
+    def make_pairs(self, progress: Callable[[int, int], None] | None = None) -> None:
+        """Every chunk of teacher pairs not on disk yet (each chunk from its own seeded
+        generator, so the pairs do not depend on where a run was interrupted)."""
+        cfg = self.config
+        (self.out / "pairs").mkdir(parents=True, exist_ok=True)
+        self._write_identity_if_new()
+        with stop_signals_as_interrupt():
+            for c in range(self.n_chunks):
+                path = self._chunk_path(c)
+                if not path.is_file():
+                    sl = slice(c * cfg.chunk, (c + 1) * cfg.chunk)
+                    g = torch.Generator().manual_seed(cfg.seed * 1_000_003 + c)
+                    arrays = teacher_pairs(self.teacher, self.problems[sl], cfg.noises, cfg.teacher_steps, g)
+                    arrays["index"] = np.repeat(self.index[sl], cfg.noises)
+                    _save_npz_atomic(path, arrays)
+                if progress:
+                    progress(c + 1, self.n_chunks)
+
+    def _write_identity_if_new(self) -> None:
+        path = self.out / "pairs" / "identity.json"
+        if path.is_file():
+            self._check_same_run(json.loads(path.read_text()))
+        else:
+            write_json_atomic(path, self.identity)
+
+    def load_pairs(self) -> None:
+        parts = []
+        for c in range(self.n_chunks):
+            try:
+                with np.load(self._chunk_path(c), allow_pickle=False) as f:
+                    parts.append({k: f[k] for k in ("x_T", "cond", "values", "x0", "index")})
+            except (OSError, ValueError, KeyError) as exc:
+                raise ModelError(f"{self._chunk_path(c)}: unreadable teacher pairs ({exc}); remove it and "
+                                 f"rerun to regenerate it") from None
+        arrays = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+        is_val = arrays.pop("index") % self.config.val_every_index == 0
+        if is_val.all() or not is_val.any():  # tiny runs: keep at least one pair of each
+            is_val = np.zeros(len(is_val), bool)
+            is_val[0] = True
+        tensors = {k: torch.as_tensor(v, device=self.device) for k, v in arrays.items()}
+        every = Pairs(**tensors)
+        self.train = every.take(torch.as_tensor(~is_val, device=self.device))
+        self.val = every.take(torch.as_tensor(is_val, device=self.device))
+
+    # --- training ------------------------------------------------------------------------
+    def loss_on(self, net: nn.Module, pairs: Pairs) -> torch.Tensor:
+        """Mean squared error to the teacher's sample over the entries that are not inpainted."""
+        x = torch.where(self.mask, pairs.values, pairs.x_T)
+        pred = student_forward(net, x, pairs.cond)
+        weight = (~self.mask).float().expand_as(pred)
+        return ((pred - pairs.x0) ** 2 * weight).sum() / weight.sum()
+
+    def train_step(self) -> float:
+        cfg = self.config
+        g = torch.Generator().manual_seed(cfg.seed * 1_000_003 + self.step)
+        idx = torch.randint(0, len(self.train), (cfg.batch,), generator=g).to(self.device)
+        self.net.train()
+        loss = self.loss_on(self.net, self.train.take(idx))
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(self.net.parameters(), 1.0)
+        for group in self.opt.param_groups:
+            group["lr"] = cosine_lr(self.step, cfg.steps, cfg.lr, cfg.lr_min_fraction)
+        self.opt.step()
+        self.ema.update_parameters(self.net)
+        self.step += 1
+        return float(loss.detach())
+
+    def validation_loss(self) -> float:
+        n = min(self.config.val_size, len(self.val))
+        net = self.ema.module.eval()
+        with torch.no_grad():
+            return sum(float(self.loss_on(net, self.val.take(slice(s, min(s + 512, n))))) * (min(s + 512, n) - s)
+                       for s in range(0, n, 512)) / n
+
+    def run(self, progress: Callable[[int, int, float, float | None], None] | None = None,
+            stop_after: int | None = None) -> dict[str, Any]:
+        """Train to config.steps (or `stop_after` more steps), checkpointing; needs the pairs."""
+        if self.train is None:
+            self.load_pairs()
+        cfg = self.config
+        t0, step0 = time.perf_counter(), self.step
+        stop = cfg.steps if stop_after is None else min(cfg.steps, self.step + stop_after)
+        window: list[float] = []
+        try:
+            with stop_signals_as_interrupt():
+                while self.step < stop:
+                    window.append(self.train_step())
+                    if self.step % cfg.eval_every == 0 or self.step == cfg.steps:
+                        self.history.append({"step": self.step, "train_loss": float(np.mean(window)),
+                                             "val_loss": self.validation_loss(), "wall_s": time.perf_counter() - t0})
+                        window.clear()
+                    if self.step % cfg.checkpoint_every == 0 or self.step == stop:
+                        self.save()
+                    if progress:
+                        progress(self.step, cfg.steps, window[-1] if window else self.history[-1]["train_loss"],
+                                 self.history[-1]["val_loss"] if self.history else None)
+                if self.step == step0:
+                    self.save()
+        except KeyboardInterrupt:
+            self.save()
+            raise TrainInterrupted(self.step) from None
+        return {"step": self.step, "steps_per_s": (self.step - step0) / max(time.perf_counter() - t0, 1e-9),
+                "val_loss": self.history[-1]["val_loss"] if self.history else None, "pairs_train": len(self.train),
+                "pairs_val": len(self.val), "out": str(self.out)}
+
+    def save(self) -> None:
+        meta = {"teacher": {"sha256": self.identity["teacher_sha256"], "sampler": "ddim",
+                            "steps": self.config.teacher_steps, "path": str(self.teacher_dir)},
+                "dataset": {"path": str(self.config.data), "fingerprint": self.identity["dataset_fingerprint"],
+                            "problems": len(self.problems)},
+                "train": {"step": self.step, "val_loss": self.history[-1]["val_loss"] if self.history else None,
+                          "config": asdict(self.config)}}
+        save_student(self.out, self.ema.module, self.cfg, meta)
+        save_training_state(self.out, self.net, self.ema, self.opt, {
+            "step": self.step, "identity": self.identity, "config": asdict(self.config), "history": self.history})
+        plot_loss_curve(self.history, self.out / "loss.png", ylabel="distillation loss (scaled MSE)")

@@ -1,0 +1,165 @@
+"""The distilled one-step sampler: teacher pairs, training, resume, checkpoints, use in land."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from test_diffusion import _config
+from trajdiffuser.cli import main
+from trajdiffuser.diffusion import ModelError, TrajDiffuser
+from trajdiffuser.diffusion.distill import DISTILLED_DIR, DistillConfig, Distiller
+from trajdiffuser.diffusion.samplers import sample_ddim
+from trajdiffuser.diffusion.train import Trainer
+from trajdiffuser.errors import UserError
+from trajdiffuser.guidance import LandSettings, land
+from trajdiffuser.problem import sample_problem
+
+
+@pytest.fixture(scope="module")
+def teacher(small_store, tmp_path_factory):
+    out = tmp_path_factory.mktemp("teacher") / "m"
+    Trainer(_config(small_store, out, steps=40)).run()
+    return out
+
+
+def _distill_config(small_store, teacher_dir, out=None, **kw) -> DistillConfig:
+    base = dict(data=str(small_store.path), teacher=str(teacher_dir), out=None if out is None else str(out),
+                teacher_steps=3, noises=4, chunk=3, steps=60, batch=16, lr=3e-3, eval_every=10,
+                checkpoint_every=10, val_every_index=4)
+    return DistillConfig(**{**base, **kw})
+
+
+@pytest.fixture(scope="module")
+def distilled(small_store, teacher, tmp_path_factory):
+    """A copy of the teacher with its distilled sampler in the default place (TEACHER/distilled)."""
+    model_dir = tmp_path_factory.mktemp("distilled") / "m"
+    shutil.copytree(teacher, model_dir)
+    distiller = Distiller(_distill_config(small_store, model_dir))
+    distiller.make_pairs()
+    distiller.run()
+    return model_dir, distiller
+
+
+def test_distillation_loss_falls(distilled):
+    _, distiller = distilled
+    hist = distiller.history
+    assert len(hist) == 6
+    assert hist[-1]["train_loss"] < 0.8 * hist[0]["train_loss"]
+    assert hist[-1]["val_loss"] < hist[0]["val_loss"]
+    assert (distiller.out / "loss.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_pairs_are_the_teachers_ddim_samples(distilled):
+    model_dir, distiller = distilled
+    teacher = TrajDiffuser.load(model_dir)
+    with np.load(distiller.out / "pairs" / "chunk_00000.npz") as f:
+        x_T, cond, values, x0 = (torch.as_tensor(f[k]) for k in ("x_T", "cond", "values", "x0"))
+        index = f["index"]
+    assert len(x_T) == 3 * 4 and list(index) == sorted(index)  # 3 problems x 4 noises, in index order
+    mask = distiller.mask
+    again = sample_ddim(teacher.eps_fn(cond), x_T, teacher.schedule, steps=3,
+                        inpaint=lambda x: torch.where(mask, values, x), clip_x0=teacher.scaler.clip_x0())
+    torch.testing.assert_close(again, x0, rtol=0, atol=1e-5)
+    assert torch.equal(x0[:, mask], values[:, mask])  # the boundary values are inpainted
+
+
+def test_interrupted_pairs_resume_by_chunk(distilled):
+    _, distiller = distilled
+    path = distiller.out / "pairs" / "chunk_00001.npz"
+    before = path.read_bytes()
+    path.unlink()  # as if the run was killed before this chunk was written
+    distiller.make_pairs()
+    assert path.read_bytes() == before
+
+
+def test_resume_is_exact(small_store, teacher, tmp_path):
+    straight = Distiller(_distill_config(small_store, teacher, tmp_path / "a", steps=20))
+    straight.make_pairs()
+    straight.run()
+    first = Distiller(_distill_config(small_store, teacher, tmp_path / "b", steps=20))
+    first.make_pairs()
+    first.run(stop_after=10)
+    resumed = Distiller(_distill_config(small_store, teacher, tmp_path / "b", steps=20), resume=True)
+    assert resumed.step == 10
+    resumed.run()
+    for (name, a), b in zip(straight.net.state_dict().items(), resumed.net.state_dict().values()):
+        assert torch.equal(a, b), name
+    with pytest.raises(UserError, match="pass --resume"):
+        Distiller(_distill_config(small_store, teacher, tmp_path / "b", steps=20))
+    with pytest.raises(UserError, match="teacher_steps"):
+        Distiller(_distill_config(small_store, teacher, tmp_path / "b", steps=20, teacher_steps=4), resume=True)
+
+
+def test_distilled_samples_shapes_determinism_and_boundary(distilled):
+    model = TrajDiffuser.load(distilled[0])
+    assert model.student is not None and model.student.teacher_steps == 3
+    problem = sample_problem(3, 1)
+    a = model.sample(problem, n=3, sampler="distilled", seed=7)
+    b = model.sample(problem, n=3, sampler="distilled", seed=7)
+    c = model.sample(problem, n=3, sampler="distilled", seed=8)
+    assert a.z.shape == (3, 17, 20) and a.t_f.shape == (3,) and a.steps == 1
+    np.testing.assert_array_equal(a.z, b.z)
+    assert not np.allclose(a.z, c.z)
+    np.testing.assert_array_equal(a.z[:, :14, 0], np.broadcast_to(problem.x0, (3, 14)))
+    np.testing.assert_array_equal(a.z[:, 0:3, -1], 0.0)
+    with pytest.raises(UserError, match="conditioned samples only"):
+        model.sample(None, n=2, sampler="distilled")
+    with pytest.raises(UserError, match="one step"):
+        model.sample(problem, n=2, sampler="distilled", steps=5)
+
+
+def test_a_model_without_a_student_says_how_to_make_one(teacher):
+    model = TrajDiffuser.load(teacher)
+    assert model.student is None
+    with pytest.raises(UserError, match="trajdiffuser distill"):
+        model.sample(sample_problem(3, 1), n=2, sampler="distilled")
+
+
+def test_a_stale_or_corrupt_student_is_refused(distilled, tmp_path):
+    stale = tmp_path / "stale"
+    shutil.copytree(distilled[0], stale)
+    weights = stale / "model.safetensors"
+    data = bytearray(weights.read_bytes())
+    data[-1] ^= 1  # other teacher weights than the student was distilled from
+    weights.write_bytes(bytes(data))
+    with pytest.raises(ModelError, match="other teacher weights"):
+        TrajDiffuser.load(stale)
+    corrupt = tmp_path / "corrupt"
+    shutil.copytree(distilled[0], corrupt)
+    (corrupt / DISTILLED_DIR / "student.safetensors").write_bytes(b"\x00garbage" * 10)
+    with pytest.raises(ModelError, match="corrupt weights"):
+        TrajDiffuser.load(corrupt)
+
+
+def test_land_uses_the_distilled_sampler_when_the_model_has_one(distilled, teacher):
+    problem = sample_problem(3, 1)
+    outcome = land(problem, TrajDiffuser.load(distilled[0]))
+    assert outcome.sampling["sampler"] == "distilled" and outcome.sampling["samples"] == 16
+    assert len(outcome.scores) == 16
+    assert outcome.converged and outcome.result.check.passed
+    ddim = land(problem, TrajDiffuser.load(distilled[0]), LandSettings(sampler="ddim"))
+    assert ddim.sampling["sampler"] == "ddim" and ddim.sampling["steps"] == 5 and len(ddim.scores) == 8
+    without = land(problem, TrajDiffuser.load(teacher))
+    assert without.sampling["sampler"] == "ddim"
+    with pytest.raises(ValueError, match="cannot sample a composition"):
+        LandSettings(sampler="distilled", compose={"energy": "model"}).resolved(TrajDiffuser.load(distilled[0]))
+
+
+def test_distill_cli_and_resume(small_store, teacher, tmp_path, capsys):
+    out = tmp_path / "cli_student"
+    args = ["distill", "--data", str(small_store.path), "--model", str(teacher), "--out", str(out),
+            "--teacher-steps", "2", "--noises", "2", "--steps", "4", "--batch", "4", "--json"]
+    assert main(args) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["step"] == 4 and (out / "student.safetensors").is_file()
+    assert main(args) == 2
+    assert "pass --resume" in capsys.readouterr().err
+    assert main(args[:-5] + ["--steps", "6", "--batch", "4", "--resume", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["step"] == 6
+    assert main(["sample", "--model", str(teacher), "--problem", "none.json", "--sampler", "distilled",
+                 "--n", "2", "--out", str(tmp_path / "s.npz")]) == 2
