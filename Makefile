@@ -13,6 +13,8 @@ MODEL_DIR  := data/models/unet1d-seed1
 # --scaler-from keeps the scaled space the shipped drag model was trained in (fitted on the first
 # seed-1 dataset), so a retrained default still composes with it.
 TRAIN_ARGS := --arch unet1d --batch 100 --steps 14000 --seed 0 --scaler-from src/trajdiffuser/models/default
+# Its one-step distilled sampler (land's warm starts): teacher pairs ~5 min, training ~35 min.
+DISTILL_ARGS := --steps 20000 --batch 256 --seed 0
 # The shipped 3-DoF drag model (for --compose product:drag): minutes; trained in the shipped
 # model's scaled space (train's --scaler-from defaults to it).
 DRAG_DATA      := data/drag-seed1
@@ -45,6 +47,11 @@ model: dataset
 	$(VENV)/bin/trajdiffuser train --data $(DATA) --out $(MODEL_DIR) $(TRAIN_ARGS) \
 		$$(test -f $(MODEL_DIR)/train_state.json && echo --resume)
 	cp $(MODEL_DIR)/model.json $(MODEL_DIR)/model.safetensors src/trajdiffuser/models/default/
+	$(VENV)/bin/trajdiffuser distill --data $(DATA) --model $(MODEL_DIR) $(DISTILL_ARGS) \
+		$$(test -f $(MODEL_DIR)/distilled/train_state.json && echo --resume)
+	mkdir -p src/trajdiffuser/models/default/distilled
+	cp $(MODEL_DIR)/distilled/student.json $(MODEL_DIR)/distilled/student.safetensors \
+		src/trajdiffuser/models/default/distilled/
 
 drag-model: install
 	$(VENV)/bin/trajdiffuser generate --dynamics drag3dof --n 20000 --seed 1 --out $(DRAG_DATA) --workers 2

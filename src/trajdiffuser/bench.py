@@ -233,7 +233,8 @@ def bench_sample(model=None, repeats: int = 9, ddpm: bool = True, seed: int = 0)
     DDPM (1000 steps); the median of `repeats` runs (DDPM: one run), after a warm-up of each
     batch size. The first few calls of a process are slower (allocator, kernels, caches:
     ~0.10-0.12 s instead of ~0.07 s for one sample here); `ddim20_n1_first_s` is the first
-    20-step call after a one-step warm-up, as `land` makes it."""
+    20-step call after a one-step warm-up, as `land` makes it. With a distilled sampler
+    (MODEL_DIR/distilled) also 1, 16 and 100 of its one-pass samples."""
     from .diffusion import TrajDiffuser
 
     model = model or TrajDiffuser.load()
@@ -250,6 +251,11 @@ def bench_sample(model=None, repeats: int = 9, ddpm: bool = True, seed: int = 0)
         times = [model.sample(problem, n=n, steps=20, seed=seed + r).wall_s for r in range(repeats)]
         out[f"ddim20_n{n}_s"] = float(np.median(times))
     out["ddim20_n1_first_s"] = first
+    if model.student is not None:  # the one-step sampler land uses: 16 warm starts, and the same sizes
+        for n in (1, 16, 100):
+            model.sample(problem, n=n, sampler="distilled")
+            times = [model.sample(problem, n=n, sampler="distilled", seed=seed + r).wall_s for r in range(repeats)]
+            out[f"distilled_n{n}_s"] = float(np.median(times))
     if ddpm:
         out["ddpm1000_n100_s"] = model.sample(problem, n=100, sampler="ddpm", seed=seed).wall_s
     return out

@@ -223,9 +223,15 @@ def _add_land(sub, fmt) -> None:
     p.add_argument("--seed", type=int, default=0, help="sampling seed (default 0)")
     p.add_argument("--out", metavar="DIR", default="out/land", help="output folder (default out/land)")
     p.add_argument("--compare", action="store_true", help="also solve from a cold start and report both")
+    _add_project_arg(p, "each tried sample before its solve (default 0)")
     _add_compose_args(p, steps_default="5 DDIM steps", land=True)  # guidance.DEFAULT_STEPS (not imported: it loads CVXPY)
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_land)
+
+
+def _add_project_arg(p: argparse.ArgumentParser, what: str) -> None:
+    p.add_argument("--project", type=_nonneg_int, default=0, metavar="N",
+                   help=f"Gauss-Newton steps onto the nonlinear dynamics for {what}")
 
 
 SAMPLER_CHOICES = ("ddim", "ddpm", "distilled", "reverse", "ula", "mala", "hmc")
@@ -281,6 +287,7 @@ def cmd_land(args: argparse.Namespace) -> int:
     if problem.K != model.K and (compose is not None or sampling is not None):
         raise UserError(f"--compose / --sampler: the model was trained with K = {model.K} nodes; the problem has K = {problem.K}")
     settings = LandSettings(samples=args.samples, tries=args.tries, seed=args.seed, solver=Settings(solver=args.solver),
+                            project=args.project,
                             steps=args.steps or LandSettings.steps, sampler=args.sampler if sampling is None else "ddim",
                             compose=compose, sampling=sampling)
     outcome = land(problem, model, settings, compare=args.compare)
@@ -568,6 +575,7 @@ def _add_sample(sub, fmt) -> None:
     p.add_argument("--problem", metavar="P.json", help="problem to condition on")
     p.add_argument("--n", type=_positive_int, default=16, help="number of samples (default 16)")
     _add_compose_args(p)
+    _add_project_arg(p, "each sample, after sampling (needs --problem; default 0)")
     p.add_argument("--seed", type=int, default=0, help="sampling seed (default 0)")
     p.add_argument("--out", metavar="SAMPLES.npz", required=True, help="where to write the samples")
     p.add_argument("--json", action="store_true", help="print one JSON object (n, wall_s, ...)")
@@ -588,7 +596,7 @@ def cmd_sample(args: argparse.Namespace) -> int:
 
     compose, sampling = _compose_from_args(args)
     result = draw(model, problem, args.n, seed=args.seed, steps=args.steps, sampler=args.sampler,
-                  compose=compose, sampling=sampling)
+                  compose=compose, sampling=sampling, project=args.project)
     extra = {}
     if sampling is not None:  # composed or MCMC sampling (a composition always comes with its settings)
         extra = {"compose": describe(compose) if compose else None, "sampling": sampling.to_dict(),
@@ -617,6 +625,7 @@ def _add_evaluate(sub, fmt) -> None:
     s.add_argument("--model", metavar="MODEL_DIR", help="model directory (default: the shipped model)")
     s.add_argument("--problems", type=_positive_int, default=20, help="held-out problems (default 20)")
     s.add_argument("--samples", type=_positive_int, default=10, help="samples per problem (default 10)")
+    _add_project_arg(s, "each sample, after sampling (default 0)")
     _add_compose_args(s)
     s.add_argument("--seed", type=int, default=0, help="sampling seed (default 0)")
     s.add_argument("--out", metavar="DIR", required=True, help="output folder")
@@ -688,6 +697,7 @@ def cmd_evaluate_samples(args: argparse.Namespace) -> int:
     try:
         report = evaluate_samples(model, args.data, args.out, n_problems=args.problems,
                                   samples_per_problem=args.samples, steps=args.steps, sampler=args.sampler,
+                                  project=args.project,
                                   seed=args.seed, progress=_Progress("evaluate"), compose=compose, sampling=sampling)
     except ValueError as exc:
         raise UserError(str(exc)) from None

@@ -33,6 +33,7 @@ from .problem import PAPER_DISTRIBUTION, Distribution, Problem
 # Trying a second candidate before the cold fallback rescues most bad first picks.
 DEFAULT_SAMPLES = {"distilled": 16, "ddim": 8, "ddpm": 8}
 DEFAULT_TRIES, DEFAULT_STEPS = 2, 5
+DEFAULT_PROJECT = 0
 
 
 @dataclass(frozen=True)
@@ -44,6 +45,7 @@ class LandSettings:
     # Composed sampling: see `sampling`
     sampler: str = "auto"
     seed: int = 0
+    project: int = DEFAULT_PROJECT  # Gauss-Newton steps onto the dynamics for each tried sample
     solver: Settings = field(default_factory=Settings)
     compose: dict | None = None  # a composition spec (compose/spec.py): sample that energy instead
     sampling: Any = None  # compose.SamplerSettings for composed or MCMC sampling (None: reverse DDIM, `steps`)
@@ -67,7 +69,7 @@ class LandSettings:
 class LandResult:
     result: SolveResult  # the solve that is returned (warm or, after fallback, cold)
     fallback: bool  # True: no warm start converged, this is the cold start
-    sample_s: float  # model sampling time
+    sample_s: float  # model sampling time (with the projection of the tried samples, if any)
     solve_s: float  # all SCvx solves (warm tries and fallback)
     wall_s: float
     scores: list[float]  # ranking score of every sample (ascending order = tried order)
@@ -120,14 +122,16 @@ def land(problem: Problem, model=None, settings: LandSettings = LandSettings(), 
     sample = draw_warm_starts(problem, model, settings)
     scores = np.array([warm_start_score(problem, z, t_f) for z, t_f in zip(sample.z, sample.t_f)])
     order = np.argsort(scores, kind="stable")
-    tried, solve_s, result = [], 0.0, None
+    tried, solve_s, project_total, result = [], 0.0, 0.0, None
     for i in order[: settings.tries]:
         if not math.isfinite(scores[i]):
             break
-        r = solve(problem, warm_start=Trajectory(sample.z[i], float(sample.t_f[i])), settings=settings.solver)
+        guess, project_s = _warm_start(problem, model, sample.z[i], float(sample.t_f[i]), settings.project)
+        r = solve(problem, warm_start=guess, settings=settings.solver)
         solve_s += r.wall_s
+        project_total += project_s
         tried.append({"sample": int(i), "score": float(scores[i]), "status": r.status, "iterations": r.iterations,
-                      "t_f": _num(r.t_f), "wall_s": r.wall_s})
+                      "t_f": _num(r.t_f), "wall_s": r.wall_s, "project_s": project_s})
         if r.converged:
             result = r
             break
@@ -137,8 +141,19 @@ def land(problem: Problem, model=None, settings: LandSettings = LandSettings(), 
         solve_s += result.wall_s
     cold = solve(problem, settings=settings.solver) if compare else None
     wall = time.perf_counter() - t0 - (cold.wall_s if cold is not None else 0.0)
-    return LandResult(result, fallback, sample.wall_s, solve_s, wall, [float(scores[i]) for i in order], tried,
+    return LandResult(result, fallback, sample.wall_s + project_total, solve_s, wall, [float(scores[i]) for i in order], tried,
                       not ood, ood, cold, sampling_summary(settings, sample), startup_s)
+
+
+def _warm_start(problem: Problem, model, z: np.ndarray, t_f: float, project: int) -> tuple[Trajectory, float]:
+    """The sample as a warm start, first projected onto the dynamics if `project` > 0; and the
+    time that took."""
+    if not project:
+        return Trajectory(z, t_f), 0.0
+    t0 = time.perf_counter()
+    z, t_f = z[None].copy(), np.array([t_f])
+    model.project(problem, z, t_f, project)
+    return Trajectory(z[0], float(t_f[0])), time.perf_counter() - t0
 
 
 def _load_shipped_model():
@@ -166,7 +181,8 @@ def draw_warm_starts(problem: Problem, model, settings: LandSettings):
 
 def sampling_summary(settings: LandSettings, sample) -> dict[str, Any]:
     """What drew the warm starts: sampler, steps, composition (one line), MCMC acceptance."""
-    out = {"sampler": sample.sampler, "steps": sample.steps, "samples": settings.samples, "compose": None}
+    out = {"sampler": sample.sampler, "steps": sample.steps, "samples": settings.samples, "compose": None,
+           "project": settings.project}
     if settings.compose is not None:
         from .compose import describe
 

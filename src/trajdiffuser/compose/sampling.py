@@ -89,16 +89,24 @@ def sample_composed(model, energy: Energy, problem: Problem | None, n: int,
 
 
 def draw(model, problem: Problem | None, n: int, seed: int = 0, steps: int | None = None, sampler: str = "ddim",
-         compose: dict | None = None, sampling: SamplerSettings | None = None) -> SampleResult:
-    """n samples for `problem` (None: unconditional): the model's own sampler (ddim | ddpm,
-    `steps`), or, with a composition spec or MCMC settings, the composed energy."""
+         compose: dict | None = None, sampling: SamplerSettings | None = None, project: int = 0) -> SampleResult:
+    """n samples for `problem` (None: unconditional): the model's own sampler (ddim | ddpm |
+    distilled, `steps`), or, with a composition spec or MCMC settings, the composed energy;
+    `project` Gauss-Newton steps onto the dynamics afterwards (TrajDiffuser.project)."""
     if compose is None and sampling is None:
-        return model.sample(problem, n=n, steps=steps, sampler=sampler, seed=seed)
+        return model.sample(problem, n=n, steps=steps, sampler=sampler, seed=seed, project=project)
     from .spec import build
 
+    if project and problem is None:
+        raise UserError("projecting samples onto the dynamics needs a problem (its boundary values and vehicle)")
     sampling = sampling or SamplerSettings(steps=steps)
     energy = build(compose or {"energy": "model"}, model, problem, n).energy
-    return sample_composed(model, energy, problem, n, sampling, seed=seed)
+    result = sample_composed(model, energy, problem, n, sampling, seed=seed)
+    if project:
+        t0 = time.perf_counter()
+        result.stats["projection_defects"] = model.project(problem, result.z, result.t_f, project)
+        result.wall_s += time.perf_counter() - t0
+    return result
 
 
 def _json_stats(stats: dict) -> dict:

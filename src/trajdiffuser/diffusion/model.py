@@ -94,9 +94,14 @@ class TrajDiffuser:
             self._warmed_up = True
 
     def sample(self, problem: Problem | None = None, n: int = 1, steps: int | None = None,
-               sampler: str = "ddim", seed: int = 0, return_scaled: bool = False) -> SampleResult:
+               sampler: str = "ddim", seed: int = 0, return_scaled: bool = False,
+               project: int = 0) -> SampleResult:
         """n samples for `problem` (boundary conditions inpainted, limits as condition) or,
-        with problem None, unconditional ones. Deterministic for a given seed."""
+        with problem None, unconditional ones. Deterministic for a given seed. `project` > 0:
+        that many Gauss-Newton steps of each sample onto the nonlinear dynamics afterwards
+        (projection.py; needs a problem), weighted by this model's scales."""
+        if project and problem is None:
+            raise UserError("projecting samples onto the dynamics needs a problem (its boundary values and vehicle)")
         self._check_sampler(sampler, problem, steps)
         if n < 1:
             raise ValueError(f"n must be >= 1, got {n}")
@@ -113,9 +118,25 @@ class TrajDiffuser:
             x = SAMPLERS[sampler](self.eps_fn(cond), x, self.schedule, steps=steps, generator=generator,
                                   inpaint=inpaint, clip_x0=self.scaler.clip_x0())
         z, t_f = self.scaler.decode(x)
+        stats = {}
         if problem is not None:
             impose_boundary(z, problem)
-        return SampleResult(z, t_f, time.perf_counter() - t0, sampler, steps, problem is not None)
+        if project:
+            stats["projection_defects"] = self.project(problem, z, t_f, project)
+        return SampleResult(z, t_f, time.perf_counter() - t0, sampler, steps, problem is not None, stats)
+
+    def project(self, problem: Problem, z: np.ndarray, t_f: np.ndarray, iterations: int) -> list[list[float]]:
+        """Project physical samples (N, 17, K), (N,) onto the dynamics in place (projection.py),
+        each entry weighted by its scale in this model's scaler; the defect history of each."""
+        from ..projection import project_onto_dynamics
+
+        t_f_scale = float(self.scaler.scale[-1, 0]) / np.sqrt(self.K)  # t_f: one value, K image entries
+        histories = []
+        for i in range(len(z)):
+            out = project_onto_dynamics(problem, z[i], float(t_f[i]), iterations, self.scaler.scale, t_f_scale)
+            z[i], t_f[i] = out.z, out.t_f
+            histories.append(out.defects)
+        return histories
 
 
     def _check_sampler(self, sampler: str, problem: Problem | None, steps: int | None) -> None:
