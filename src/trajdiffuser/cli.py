@@ -223,14 +223,14 @@ def _add_land(sub, fmt) -> None:
     p.add_argument("--seed", type=int, default=0, help="sampling seed (default 0)")
     p.add_argument("--out", metavar="DIR", default="out/land", help="output folder (default out/land)")
     p.add_argument("--compare", action="store_true", help="also solve from a cold start and report both")
-    _add_project_arg(p, "each tried sample before its solve (default 0)")
+    _add_project_arg(p, "each tried sample before its solve (default: land's, guidance.DEFAULT_PROJECT)", None)
     _add_compose_args(p, steps_default="5 DDIM steps", land=True)  # guidance.DEFAULT_STEPS (not imported: it loads CVXPY)
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_land)
 
 
-def _add_project_arg(p: argparse.ArgumentParser, what: str) -> None:
-    p.add_argument("--project", type=_nonneg_int, default=0, metavar="N",
+def _add_project_arg(p: argparse.ArgumentParser, what: str, default: int | None = 0) -> None:
+    p.add_argument("--project", type=_nonneg_int, default=default, metavar="N",
                    help=f"Gauss-Newton steps onto the nonlinear dynamics for {what}")
 
 
@@ -287,7 +287,7 @@ def cmd_land(args: argparse.Namespace) -> int:
     if problem.K != model.K and (compose is not None or sampling is not None):
         raise UserError(f"--compose / --sampler: the model was trained with K = {model.K} nodes; the problem has K = {problem.K}")
     settings = LandSettings(samples=args.samples, tries=args.tries, seed=args.seed, solver=Settings(solver=args.solver),
-                            project=args.project,
+                            project=LandSettings.project if args.project is None else args.project,
                             steps=args.steps or LandSettings.steps, sampler=args.sampler if sampling is None else "ddim",
                             compose=compose, sampling=sampling)
     outcome = land(problem, model, settings, compare=args.compare)
@@ -315,7 +315,8 @@ def format_land_summary(s: dict) -> str:
     if how.get("sampler"):
         accept = f", MCMC acceptance {how['mean_accept']:.2f}" if how.get("mean_accept") is not None else ""
         steps = " (one network pass)" if how["sampler"] == "distilled" else f" x {how['steps']}"
-        rows.append(("warm starts", f"{how.get('compose') or 'model alone'}, {how['sampler']}{steps}{accept}"))
+        project = f", {how['project']} Gauss-Newton steps onto the dynamics" if how.get("project") else ""
+        rows.append(("warm starts", f"{how.get('compose') or 'model alone'}, {how['sampler']}{steps}{project}{accept}"))
     if not s["in_distribution"]:
         rows.append(("note", "out of the training distribution: " + ", ".join(s["out_of_distribution_fields"])))
     if s.get("cold"):
@@ -697,7 +698,7 @@ def cmd_evaluate_samples(args: argparse.Namespace) -> int:
     try:
         report = evaluate_samples(model, args.data, args.out, n_problems=args.problems,
                                   samples_per_problem=args.samples, steps=args.steps, sampler=args.sampler,
-                                  project=args.project,
+                                  project=LandSettings.project if args.project is None else args.project,
                                   seed=args.seed, progress=_Progress("evaluate"), compose=compose, sampling=sampling)
     except ValueError as exc:
         raise UserError(str(exc)) from None

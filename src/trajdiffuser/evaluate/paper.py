@@ -41,13 +41,15 @@ def problem_from_sample(z: np.ndarray, template: Problem | None = None) -> Probl
 
 
 def degree_of_optimality(model, n: int = 50, seed: int = 0, steps: int | None = None,
-                         conditional_seed: int | None = None) -> dict[str, Any]:
+                         conditional_seed: int | None = None, project: int = 0) -> dict[str, Any]:
     """MSE and its std over the samples between each sample and the local optimum reached by
     warm-starting SCvx from it, per variable over the K nodes (paper Table MSE).
 
     conditional_seed None: the paper's protocol (unconditional samples, the problem each sample
     poses, widest bounds). Otherwise: samples conditioned on held-out problems 0..n-1 of that
-    seed, each warm-starting its own problem (this project's use)."""
+    seed, each warm-starting its own problem (this project's use). `project` > 0: each sample
+    is first projected onto the dynamics of its problem (TrajDiffuser.project), and the MSE is
+    that of the projected sample."""
     per_var: dict[str, list[float]] = {k: [] for k in PAPER_ROWS}
     statuses: dict[str, int] = {}
     if conditional_seed is None:
@@ -69,6 +71,10 @@ def degree_of_optimality(model, n: int = 50, seed: int = 0, steps: int | None = 
         except Exception:  # a sample whose initial state is not a valid problem
             statuses["invalid_problem"] = statuses.get("invalid_problem", 0) + 1
             continue
+        if project:
+            z, t_f = z[None].copy(), np.array([t_f])
+            model.project(target, z, t_f, project)
+            z, t_f = z[0], float(t_f[0])
         result = solve(target, warm_start=Trajectory(z, float(t_f)))
         statuses[result.status] = statuses.get(result.status, 0) + 1
         if not result.converged:
@@ -83,6 +89,7 @@ def degree_of_optimality(model, n: int = 50, seed: int = 0, steps: int | None = 
     return {"protocol": "paper (unconditional, widest bounds)" if conditional_seed is None
             else f"conditional on held-out seed {conditional_seed}",
             "n_samples": len(cases), "n_converged": n_used, "statuses": statuses, "table": table,
+            "project_iterations": project,
             "all_below_paper": bool(n_used and all(r["below_paper"] for r in table.values()))}
 
 

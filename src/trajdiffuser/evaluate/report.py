@@ -26,6 +26,8 @@ BUDGETS = {
              "runtime_counts": (1, 10, 50, 100), "ddpm": True},
 }
 HELDOUT_SEED = 2
+# Gauss-Newton steps of the "projected onto the dynamics" variants (projection.py)
+EVAL_PROJECT = 6
 
 
 @dataclass
@@ -62,11 +64,18 @@ def make_report(out_dir: str | Path, budget: str = "small", model=None, progress
     results["warmstart"] = bench_warmstart(n=b["warm_n"], seed=HELDOUT_SEED, model=model)
     results["warmstart"].pop("rows", None)
     step("warm starts")
-    results["samples"] = evaluate_samples(model, heldout, out / "samples", n_problems=b["eval_problems"],
-                                          samples_per_problem=b["eval_samples"])
+    quality = dict(n_problems=b["eval_problems"], samples_per_problem=b["eval_samples"])
+    results["samples"] = evaluate_samples(model, heldout, out / "samples", **quality)
+    results["sample_variants"] = {f"ddim, projected ({EVAL_PROJECT} Gauss-Newton steps)": evaluate_samples(
+        model, heldout, out / "samples-projected", project=EVAL_PROJECT, **quality)}
+    if model.student is not None:
+        results["sample_variants"]["distilled (one pass)"] = evaluate_samples(
+            model, heldout, out / "samples-distilled", sampler="distilled", **quality)
     step("sample quality")
     results["optimality"] = {"paper": degree_of_optimality(model, n=b["mse_n"]),
-                             "conditional": degree_of_optimality(model, n=b["mse_n"], conditional_seed=HELDOUT_SEED)}
+                             "conditional": degree_of_optimality(model, n=b["mse_n"], conditional_seed=HELDOUT_SEED),
+                             "conditional_projected": degree_of_optimality(
+                                 model, n=b["mse_n"], conditional_seed=HELDOUT_SEED, project=EVAL_PROJECT)}
     step("degree of optimality")
     results["runtime"] = runtime(model, counts=b["runtime_counts"], include_ddpm=b["ddpm"])
     plot_runtime(results["runtime"], out / "runtime.png")
@@ -183,21 +192,32 @@ def _quality_section(r: dict[str, Any], out: Path) -> Section:
             f"error {t['median']:.2%} (target 10 %: {_cell(q['t_f_target_met'])}); quaternion-norm error mean "
             f"{q['quaternion_norm_error']['mean']:.3g}; samples with a mass increase "
             f"{q['mass_increase_fraction']:.0%}.</p>")
+    variants = [["ddim (the model alone)", *(v["ratio"] for v in q["dynamics_violation"].values()), t["median"]]]
+    for name, v in r.get("sample_variants", {}).items():
+        variants.append([name, *(g["ratio"] for g in v["dynamics_violation"].values()),
+                         v["t_f_relative_error"]["median"]])
+    groups = list(q["dynamics_violation"])
     return Section("Sample quality (physical units)",
                    _table(["state group", "diffusion mean violation", "straight-line guess", "ratio",
                            "ratio <= 0.25"], rows) + text
+                   + "<p>Violation ratio (sample / straight-line guess) per state group, by sampling:</p>"
+                   + _table(["sampling", *groups, "median t_f error"], variants)
                    + _img(out, "samples/dynamics_violation.png") + _img(out, "samples/comparison.png"))
 
 
 def _optimality_section(r: dict[str, Any]) -> Section:
     p, c = r["optimality"]["paper"], r["optimality"]["conditional"]
+    cp = r["optimality"].get("conditional_projected", {"table": {}})
     rows = [[name, p["table"][name]["mse"], p["table"][name]["std"], c["table"][name]["mse"],
-             v["paper_mse"], p["table"][name]["below_paper"]] for name, v in p["table"].items()]
+             cp["table"].get(name, {}).get("mse"), v["paper_mse"],
+             c["table"][name]["below_paper"], cp["table"].get(name, {}).get("below_paper")]
+            for name, v in p["table"].items()]
     text = (f"<p>Paper protocol: {p['n_converged']} of {p['n_samples']} unconditional samples re-converged "
             f"({p['statuses']}); conditional: {c['n_converged']} of {c['n_samples']} ({c['statuses']}).</p>")
     return Section("Degree of optimality (paper Table MSE): sample vs the optimum warm-started from it",
-                   _table(["variable", "MSE (paper protocol)", "std", "MSE (conditional)", "paper MSE",
-                           "below paper"], rows) + text)
+                   _table(["variable", "MSE (paper protocol)", "std", "MSE (conditional)",
+                           f"MSE (conditional, projected, {EVAL_PROJECT} steps)", "paper MSE",
+                           "conditional below paper", "projected below paper"], rows) + text)
 
 
 def _runtime_section(r: dict[str, Any], out: Path) -> Section:
