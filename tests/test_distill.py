@@ -139,8 +139,9 @@ def test_a_stale_or_corrupt_student_is_refused(distilled, tmp_path):
 def test_land_uses_the_distilled_sampler_when_the_model_has_one(distilled, teacher):
     problem = sample_problem(3, 1)
     outcome = land(problem, TrajDiffuser.load(distilled[0]))
-    assert outcome.sampling["sampler"] == "distilled" and outcome.sampling["samples"] == 16
-    assert len(outcome.scores) == 16
+    assert outcome.sampling["sampler"] == "distilled" and outcome.sampling["samples"] == 8
+    assert outcome.sampling["steps"] == 1 and outcome.sampling["project"] == 2
+    assert len(outcome.scores) == 8
     assert outcome.converged and outcome.result.check.passed
     ddim = land(problem, TrajDiffuser.load(distilled[0]), LandSettings(sampler="ddim"))
     assert ddim.sampling["sampler"] == "ddim" and ddim.sampling["steps"] == 5 and len(ddim.scores) == 8

@@ -33,6 +33,13 @@ class PerturbedSolutions:
         z[:, :14, 0] = problem.x0
         return SampleResult(z, np.full(n, self.solution.t_f), 0.0, sampler, steps or 20, True)
 
+    def project(self, problem, z, t_f, iterations):  # TrajDiffuser.project with unit weights
+        from trajdiffuser.projection import project_onto_dynamics
+
+        for i in range(len(z)):
+            out = project_onto_dynamics(problem, z[i], float(t_f[i]), iterations)
+            z[i], t_f[i] = out.z, out.t_f
+
 
 @pytest.fixture(scope="module")
 def problem_and_solution():
@@ -58,6 +65,23 @@ def test_land_warm_starts_from_the_best_sample(problem_and_solution):
     assert outcome.result.check.passed
     assert outcome.cold is not None and outcome.cold.converged
     assert outcome.result.iterations < outcome.cold.iterations
+
+
+def test_land_projects_the_tried_sample_onto_the_dynamics(problem_and_solution):
+    problem, sol = problem_and_solution
+    model = PerturbedSolutions(sol, [0.05])
+    raw = land(problem, model, LandSettings(samples=1, project=0))
+    projected = land(problem, model, LandSettings(samples=1, project=2))
+    assert raw.converged and projected.converged and projected.sampling["project"] == 2
+    assert projected.tried[0]["project_s"] > 0 and raw.tried[0]["project_s"] == 0
+    assert abs(projected.result.t_f - raw.result.t_f) < 1e-4  # the same optimum
+    from trajdiffuser.evaluate.metrics import node_defects
+    from trajdiffuser.guidance import _warm_start
+
+    sample = model.sample(problem, 1)
+    guess, _ = _warm_start(problem, model, sample.z[0], float(sample.t_f[0]), 2)
+    before = np.abs(node_defects(sample.z[0], sample.t_f[0], problem)).sum()
+    assert np.abs(node_defects(guess.z, guess.t_f, problem)).sum() < 0.5 * before  # two steps, unit weights
 
 
 def test_land_reports_start_up_apart_from_the_landing(problem_and_solution):

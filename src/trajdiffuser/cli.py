@@ -216,7 +216,7 @@ def _add_land(sub, fmt) -> None:
                                    "DIR/solution.npz, DIR/report.json, DIR/problem.json and DIR/trajectory.png.")
     p.add_argument("problem", metavar="PROBLEM.json", help="problem file (see README: problem-file format)")
     p.add_argument("--samples", type=_positive_int,
-                   help="warm starts to draw (default 16 with the distilled sampler, 8 with DDIM)")
+                   help="warm starts to draw (default 8)")
     p.add_argument("--tries", type=_positive_int, default=2, help="best samples tried before the cold fallback (default 2)")
     p.add_argument("--model", metavar="MODEL_DIR", help="model directory (default: the shipped model)")
     p.add_argument("--solver", choices=SOLVER_CHOICES, default="clarabel", help="conic solver (default clarabel)")

@@ -26,14 +26,18 @@ from .optimizer.check import node_violations
 from .optimizer.discretize import propagate_intervals
 from .problem import PAPER_DISTRIBUTION, Distribution, Problem
 
-# Defaults, measured on held-out problems (docs/benchmarks.md). With the model's distilled
-# one-step sampler (diffusion/distill.py) a draw is one forward pass: 16 samples cost ~0.01 s and
-# rank as well as 8 DDIM draws of 5 steps (~0.045 s). Without one: 8 samples x 5 DDIM steps need
-# the iterations of 8 x 10 at half the sampling time; 3 steps cost an iteration, 4 samples three.
-# Trying a second candidate before the cold fallback rescues most bad first picks.
-DEFAULT_SAMPLES = {"distilled": 16, "ddim": 8, "ddpm": 8}
+# Defaults, measured on held-out problems (docs/benchmarks.md, scripts/warmstart_variants.py).
+# With the model's distilled one-step sampler (diffusion/distill.py) a draw is one forward pass:
+# 8 samples cost ~0.005 s where 8 DDIM draws of 5 steps cost ~0.05 s, for about one more
+# median iteration; two Gauss-Newton steps of the tried sample onto the dynamics
+# (projection.py, a few ms) win that iteration back and shorten the tail. 16 samples rank
+# no better than 8 once projected (seed 3: 10 against 9 median iterations).
+# Without a distilled sampler: 8 samples x 5 DDIM steps need the iterations of 8 x 10 at half
+# the sampling time; 3 steps cost an iteration, 4 samples three. Trying a second candidate
+# before the cold fallback rescues most bad first picks.
+DEFAULT_SAMPLES = {"distilled": 8, "ddim": 8, "ddpm": 8}
 DEFAULT_TRIES, DEFAULT_STEPS = 2, 5
-DEFAULT_PROJECT = 0
+DEFAULT_PROJECT = 2
 
 
 @dataclass(frozen=True)

@@ -53,22 +53,21 @@ def project_onto_dynamics(problem: Problem, z: np.ndarray, t_f: float, iteration
     `t_f_scale` weight the entries (None: all 1)."""
     K = z.shape[1]
     veh = Vehicle.from_problem(problem)
-    free = np.flatnonzero(~fixed_entries(K).ravel())
-    weights = np.ones(N_ROWS * K) if scale is None else np.asarray(scale, float)[:N_ROWS].ravel() ** 2
-    weights = np.append(weights[free], t_f_scale ** 2)
+    weights = np.ones((N_ROWS, K)) if scale is None else np.asarray(scale, float)[:N_ROWS] ** 2
+    weights = np.where(fixed_entries(K), 0.0, weights)  # the boundary values do not move
     z, t_f = np.array(z, dtype=float), float(t_f)
     if not (np.isfinite(t_f) and t_f > 0 and np.all(np.isfinite(z))):  # nothing to propagate
         return Projection(z, t_f, [np.inf])
     disc = discretize(z[:N_STATE], z[N_STATE:], t_f, veh)
     defects = [_size(disc.defect)]
     for _ in range(iterations):
-        step = _gauss_newton_step(disc, K, free, weights)
+        dz, dt = _gauss_newton_step(disc, weights, t_f_scale ** 2)
         for _halving in range(MAX_HALVINGS + 1):
-            z_new, t_new = _apply(z, t_f, free, step)
+            z_new, t_new = z - dz, t_f - dt
             disc_new = discretize(z_new[:N_STATE], z_new[N_STATE:], t_new, veh) if t_new > 0 else None
             if disc_new is not None and _size(disc_new.defect) < defects[-1]:
                 break
-            step = 0.5 * step
+            dz, dt = 0.5 * dz, 0.5 * dt
         else:
             break
         z, t_f, disc = z_new, t_new, disc_new
@@ -81,27 +80,47 @@ def _size(defect: np.ndarray) -> float:
     return value if np.isfinite(value) else np.inf
 
 
-def _gauss_newton_step(disc, K: int, free: np.ndarray, weights: np.ndarray) -> np.ndarray:
-    """W J^T (J W J^T)^-1 d for d = x_end - x_{k+1}, J its Jacobian in the free entries and t_f."""
-    n = K - 1
-    J = np.zeros((n, N_STATE, N_ROWS, K))
+def _gauss_newton_step(disc, weights: np.ndarray, t_f_weight: float) -> tuple[np.ndarray, float]:
+    """W J^T (J W J^T)^-1 d for d = x_end - x_{k+1}: the step of z (17, K) and of t_f.
+
+    Interval k's 14 equations touch node k through P_k = [A_k B_k], node k+1 through
+    Q_k = [-I C_k] and t_f through S_k. With W diagonal per node (zero on the fixed entries),
+    J W J^T = T + w S S^T: T is block-tridiagonal (banded, half-bandwidth 27) and the t_f term
+    has rank one, so the solve is a banded Cholesky plus Sherman-Morrison; no 266 x 312
+    Jacobian is formed."""
+    n = disc.A.shape[0]
+    P = np.concatenate([disc.A, disc.B], axis=2)  # (n, 14, 17)
+    Q = np.concatenate([np.broadcast_to(-np.eye(N_STATE), disc.A.shape), disc.C], axis=2)
+    W = weights.T  # (K, 17)
+    PW, QW = P * W[:-1, None, :], Q * W[1:, None, :]
+    T = np.zeros((n, N_STATE, n, N_STATE))
     k = np.arange(n)
-    J[k, :, :N_STATE, k] = disc.A
-    J[k, :, :N_STATE, k + 1] = -np.eye(N_STATE)
-    J[k, :, N_STATE:, k] = disc.B
-    J[k, :, N_STATE:, k + 1] = disc.C
-    J = np.concatenate([J.reshape(n * N_STATE, N_ROWS * K)[:, free], disc.S.reshape(-1, 1)], axis=1)
-    JW = J * weights
-    normal = JW @ J.T
+    T[k, :, k, :] = PW @ P.transpose(0, 2, 1) + QW @ Q.transpose(0, 2, 1)
+    T[k[:-1], :, k[1:], :] = QW[:-1] @ P[1:].transpose(0, 2, 1)
+    T = T.reshape(n * N_STATE, n * N_STATE)
     # J is rank-deficient by design: the roll rate cannot be torqued (r_T is on the roll axis)
     # and |q| is conserved, so some of the 14 (K-1) equations are redundant given the fixed
-    # boundary values. A Levenberg-Marquardt damping of the normal equations keeps the step
-    # the minimum-norm one instead of blowing up along those directions.
-    damping = RELATIVE_DAMPING * np.trace(normal) / len(normal)
-    return JW.T @ np.linalg.solve(normal + damping * np.eye(len(normal)), disc.defect.ravel())
+    # boundary values. A Levenberg-Marquardt damping keeps the step the minimum-norm one
+    # instead of blowing up along those directions.
+    S = disc.S.ravel()
+    damping = RELATIVE_DAMPING * (np.trace(T) + t_f_weight * S @ S) / len(S)
+    y = _banded_solve(T, damping, np.stack([disc.defect.ravel(), S], axis=1))
+    y_d, y_s = y[:, 0], y[:, 1]
+    lam = (y_d - y_s * (t_f_weight * (S @ y_d) / (1 + t_f_weight * (S @ y_s)))).reshape(n, N_STATE)
+    step = np.zeros_like(W)
+    step[:-1] += np.einsum("kif,ki->kf", P, lam)
+    step[1:] += np.einsum("kif,ki->kf", Q, lam)
+    return (W * step).T, t_f_weight * float(S @ lam.ravel())
 
 
-def _apply(z: np.ndarray, t_f: float, free: np.ndarray, step: np.ndarray) -> tuple[np.ndarray, float]:
-    flat = z.ravel().copy()
-    flat[free] -= step[:-1]
-    return flat.reshape(z.shape), t_f - float(step[-1])
+def _banded_solve(T: np.ndarray, damping: float, rhs: np.ndarray) -> np.ndarray:
+    """(T + damping I)^-1 rhs for symmetric positive semi-definite T with half-bandwidth
+    2 N_STATE - 1, from its upper triangle."""
+    from scipy.linalg import solveh_banded
+
+    u = 2 * N_STATE - 1
+    bands = np.zeros((u + 1, len(T)))
+    for d in range(u + 1):
+        bands[u - d, d:] = np.diagonal(T, d)
+    bands[u] += damping
+    return solveh_banded(bands, rhs)

@@ -25,6 +25,7 @@ from .samplers import SAMPLERS
 from .schedule import NoiseSchedule, cosine_schedule
 
 DEFAULT_STEPS = {"ddim": 20, "ddpm": 1000, "distilled": 1}
+PROJECT_T_F_WEIGHT = 0.1  # measured: t_f moves 10x less in the weighted norm, so samples keep their t_f (docs/benchmarks.md)
 
 
 @dataclass
@@ -130,7 +131,8 @@ class TrajDiffuser:
         each entry weighted by its scale in this model's scaler; the defect history of each."""
         from ..projection import project_onto_dynamics
 
-        t_f_scale = float(self.scaler.scale[-1, 0]) / np.sqrt(self.K)  # t_f: one value, K image entries
+        # t_f is one value behind K image entries; PROJECT_T_F_WEIGHT < 1 makes it stiffer
+        t_f_scale = PROJECT_T_F_WEIGHT * float(self.scaler.scale[-1, 0]) / np.sqrt(self.K)
         histories = []
         for i in range(len(z)):
             out = project_onto_dynamics(problem, z[i], float(t_f[i]), iterations, self.scaler.scale, t_f_scale)
