@@ -21,7 +21,7 @@ import numpy as np
 
 from .dynamics import Vehicle
 from .layout import Trajectory
-from .optimizer import Settings, SolveResult, prepare, solve
+from .optimizer import Settings, SolveResult, cold_start, prepare, solve
 from .optimizer.check import node_violations
 from .optimizer.discretize import propagate_intervals
 from .problem import PAPER_DISTRIBUTION, Distribution, Problem
@@ -172,6 +172,9 @@ def _start_up(problem: Problem, model, settings: LandSettings) -> None:
     no-op the second time in a process."""
     prepare(problem, settings.solver)
     model.warm_up(problem, settings.samples)
+    guess = cold_start(problem)  # loads the ranking's propagation kernel (~0.02 s the first time)
+    warm_start_score(problem, guess.z, guess.t_f)
+    from . import compose, projection  # noqa: F401  (their first import, ~0.02 s, is start-up too)
 
 
 def draw_warm_starts(problem: Problem, model, settings: LandSettings):

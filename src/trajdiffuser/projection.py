@@ -23,6 +23,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.linalg import solveh_banded
 
 from .dynamics import Vehicle
 from .layout import N_ROWS, N_STATE
@@ -116,8 +117,6 @@ def _gauss_newton_step(disc, weights: np.ndarray, t_f_weight: float) -> tuple[np
 def _banded_solve(T: np.ndarray, damping: float, rhs: np.ndarray) -> np.ndarray:
     """(T + damping I)^-1 rhs for symmetric positive semi-definite T with half-bandwidth
     2 N_STATE - 1, from its upper triangle."""
-    from scipy.linalg import solveh_banded
-
     u = 2 * N_STATE - 1
     bands = np.zeros((u + 1, len(T)))
     for d in range(u + 1):
