@@ -30,7 +30,7 @@ exit codes:
   1  the solve ran but did not converge (status infeasible, max_iterations, solver_error or time_limit)
   2  user error: bad arguments, unreadable or invalid problem / guess file, unwritable output,
      a dataset path that is not a store of this tool, is corrupt, or was made with other arguments
- 130 interrupted (Ctrl-C or SIGTERM); generate and train commit what finished first; rerun to resume
+ 130 interrupted (Ctrl-C or SIGTERM); generate, train and distill commit what finished first; rerun to resume
 """
 
 
@@ -469,12 +469,7 @@ def _add_train(sub, fmt) -> None:
     p.add_argument("--data", metavar="DATA", required=True, help="dataset store (trajdiffuser generate)")
     p.add_argument("--out", metavar="MODEL_DIR", required=True, help="model directory")
     p.add_argument("--arch", choices=("unet1d", "unet2d"), default="unet1d", help="backbone (default unet1d)")
-    p.add_argument("--steps", type=_positive_int, default=20000, help="total optimizer steps (default 20000)")
-    p.add_argument("--batch", type=_positive_int, default=50, help="batch size (default 50)")
-    p.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (default 1e-3)")
-    p.add_argument("--seed", type=int, default=0, help="training seed (default 0)")
-    p.add_argument("--resume", action="store_true", help="continue the run in MODEL_DIR exactly where it stopped")
-    p.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="device (default cpu)")
+    _add_training_args(p, batch=50, seed_help="training seed", out="MODEL_DIR")
     p.add_argument("--dims", type=_dims, metavar="C1,C2,...",
                    help="channels per U-Net level (default: the architecture's, 32,64,128 for unet1d)")
     p.add_argument("--scaler-from", metavar="MODEL_DIR",
@@ -530,14 +525,19 @@ def _add_distill(sub, fmt) -> None:
     p.add_argument("--teacher-steps", type=_positive_int, default=5, help="DDIM steps of the teacher (default 5, land's)")
     p.add_argument("--noises", type=_positive_int, default=8, help="start noises per problem (default 8)")
     p.add_argument("--problems", type=_positive_int, help="use the store's first N feasible problems (default: all)")
-    p.add_argument("--steps", type=_positive_int, default=20000, help="total optimizer steps (default 20000)")
-    p.add_argument("--batch", type=_positive_int, default=256, help="batch size (default 256)")
-    p.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (default 1e-3)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the pairs and of training (default 0)")
-    p.add_argument("--resume", action="store_true", help="continue the run in OUT exactly where it stopped")
-    p.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="device (default cpu)")
+    _add_training_args(p, batch=256, seed_help="seed of the pairs and of training", out="OUT")
     p.add_argument("--json", action="store_true", help="print the final summary as one JSON object")
     p.set_defaults(func=cmd_distill)
+
+
+def _add_training_args(p: argparse.ArgumentParser, batch: int, seed_help: str, out: str) -> None:
+    """The optimizer-run options train and distill share."""
+    p.add_argument("--steps", type=_positive_int, default=20000, help="total optimizer steps (default 20000)")
+    p.add_argument("--batch", type=_positive_int, default=batch, help=f"batch size (default {batch})")
+    p.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (default 1e-3)")
+    p.add_argument("--seed", type=int, default=0, help=f"{seed_help} (default 0)")
+    p.add_argument("--resume", action="store_true", help=f"continue the run in {out} exactly where it stopped")
+    p.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="device (default cpu)")
 
 
 def cmd_distill(args: argparse.Namespace) -> int:
