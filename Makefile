@@ -13,7 +13,7 @@ MODEL_DIR  := data/models/unet1d-seed1
 # --scaler-from keeps the scaled space the shipped drag model was trained in (fitted on the first
 # seed-1 dataset), so a retrained default still composes with it.
 TRAIN_ARGS := --arch unet1d --batch 100 --steps 14000 --seed 0 --scaler-from src/trajdiffuser/models/default
-# Its one-step distilled sampler (land's warm starts): teacher pairs ~5 min, training ~35 min.
+# Its one-step distilled sampler (land's warm starts): teacher pairs ~8 min, training ~1 h.
 DISTILL_ARGS := --steps 20000 --batch 256 --seed 0
 # The shipped 3-DoF drag model (for --compose product:drag): minutes; trained in the shipped
 # model's scaled space (train's --scaler-from defaults to it).

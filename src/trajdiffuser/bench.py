@@ -176,19 +176,20 @@ def bench_warmstart(n: int = 50, seed: int = 2, model=None, samples: int | None 
         raise UserError(f"--seed {seed} is the seed the model was trained on; choose a disjoint seed "
                         f"for held-out problems")
     settings = Settings()
+    how = LandSettings() if samples is None else LandSettings(samples=samples)  # None: land's default
     solve(_warmup_problem(), settings=settings)
-    land(_warmup_problem(), model, LandSettings(samples=samples))
+    land(_warmup_problem(), model, how)
     rows = []
     for i in range(n):
         problem = sample_problem(seed, i)
         cold = solve(problem, settings=settings)
-        warm = land(problem, model, LandSettings(samples=samples))
+        warm = land(problem, model, how)
         rows.append({"index": i, "tw": problem.thrust_to_weight, "cold": _run_row(cold, cold.wall_s, cold.iterations),
                      "warm": _run_row(warm.result, warm.wall_s, warm.summary()["iterations_total"],
                                       fallback=warm.fallback, sample_s=warm.sample_s)})
         if progress is not None:
             progress(i + 1, n)
-    how = LandSettings(samples=samples).resolved(model)
+    how = how.resolved(model)
     report = {"n": n, "seed": seed, "samples": how.samples, "sampler": how.sampler, "steps": how.steps,
               "trained_on_seed": trained_seed, "version": __version__,
               "machine": machine_info(), "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),

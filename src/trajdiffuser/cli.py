@@ -215,8 +215,7 @@ def _add_land(sub, fmt) -> None:
                                    "the next best), and fall back to a cold start if none converges. Writes "
                                    "DIR/solution.npz, DIR/report.json, DIR/problem.json and DIR/trajectory.png.")
     p.add_argument("problem", metavar="PROBLEM.json", help="problem file (see README: problem-file format)")
-    p.add_argument("--samples", type=_positive_int,
-                   help="warm starts to draw (default 8)")
+    p.add_argument("--samples", type=_positive_int, default=8, help="warm starts to draw (default 8)")
     p.add_argument("--tries", type=_positive_int, default=2, help="best samples tried before the cold fallback (default 2)")
     p.add_argument("--model", metavar="MODEL_DIR", help="model directory (default: the shipped model)")
     p.add_argument("--solver", choices=SOLVER_CHOICES, default="clarabel", help="conic solver (default clarabel)")

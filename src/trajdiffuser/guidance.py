@@ -35,14 +35,12 @@ from .problem import PAPER_DISTRIBUTION, Distribution, Problem
 # Without a distilled sampler: 8 samples x 5 DDIM steps need the iterations of 8 x 10 at half
 # the sampling time; 3 steps cost an iteration, 4 samples three. Trying a second candidate
 # before the cold fallback rescues most bad first picks.
-DEFAULT_SAMPLES = {"distilled": 8, "ddim": 8, "ddpm": 8}
-DEFAULT_TRIES, DEFAULT_STEPS = 2, 5
-DEFAULT_PROJECT = 2
+DEFAULT_SAMPLES, DEFAULT_TRIES, DEFAULT_STEPS, DEFAULT_PROJECT = 8, 2, 5, 2
 
 
 @dataclass(frozen=True)
 class LandSettings:
-    samples: int | None = None  # warm starts drawn from the model (None: DEFAULT_SAMPLES of the sampler)
+    samples: int = DEFAULT_SAMPLES  # warm starts drawn from the model
     tries: int = DEFAULT_TRIES  # best-ranked samples tried before the cold fallback
     steps: int | None = DEFAULT_STEPS  # reverse (DDIM) steps; the distilled sampler has one
     # auto: the model's distilled sampler if it has one, else ddim; or ddim | ddpm | distilled.
@@ -55,7 +53,7 @@ class LandSettings:
     sampling: Any = None  # compose.SamplerSettings for composed or MCMC sampling (None: reverse DDIM, `steps`)
 
     def resolved(self, model) -> "LandSettings":
-        """These settings with `sampler`, `samples` and `steps` made concrete for `model`."""
+        """These settings with `sampler` and `steps` made concrete for `model`."""
         composed = self.compose is not None or self.sampling is not None
         sampler = self.sampler
         if sampler == "auto":
@@ -64,9 +62,7 @@ class LandSettings:
         if sampler == "distilled" and composed:
             raise ValueError("the distilled sampler is not an energy and cannot sample a composition; "
                              "use the reverse or an MCMC sampler")
-        samples = self.samples or DEFAULT_SAMPLES.get(sampler, DEFAULT_SAMPLES["ddim"])
-        steps = None if sampler == "distilled" else self.steps
-        return replace(self, sampler=sampler, samples=samples, steps=steps)
+        return replace(self, sampler=sampler, steps=None if sampler == "distilled" else self.steps)
 
 
 @dataclass

@@ -140,7 +140,6 @@ class TrajDiffuser:
             histories.append(out.defects)
         return histories
 
-
     def _check_sampler(self, sampler: str, problem: Problem | None, steps: int | None) -> None:
         allowed = [*SAMPLERS, "distilled"]
         if sampler not in allowed:
