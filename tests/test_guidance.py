@@ -33,12 +33,11 @@ class PerturbedSolutions:
         z[:, :14, 0] = problem.x0
         return SampleResult(z, np.full(n, self.solution.t_f), 0.0, sampler, steps or 20, True)
 
-    def project(self, problem, z, t_f, iterations):  # TrajDiffuser.project with unit weights
+    def project_one(self, problem, z, t_f, iterations):  # TrajDiffuser.project_one with unit weights
         from trajdiffuser.projection import project_onto_dynamics
 
-        for i in range(len(z)):
-            out = project_onto_dynamics(problem, z[i], float(t_f[i]), iterations)
-            z[i], t_f[i] = out.z, out.t_f
+        out = project_onto_dynamics(problem, z, float(t_f), iterations)
+        return out.z, out.t_f
 
 
 @pytest.fixture(scope="module")

@@ -151,9 +151,8 @@ def _warm_start(problem: Problem, model, z: np.ndarray, t_f: float, project: int
     if not project:
         return Trajectory(z, t_f), 0.0
     t0 = time.perf_counter()
-    z, t_f = z[None].copy(), np.array([t_f])
-    model.project(problem, z, t_f, project)
-    return Trajectory(z[0], float(t_f[0])), time.perf_counter() - t0
+    z, t_f = model.project_one(problem, z, t_f, project)
+    return Trajectory(z, t_f), time.perf_counter() - t0
 
 
 def _load_shipped_model():

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..diffusion.model import SampleResult, impose_boundary
+from ..diffusion.model import SampleResult, check_projectable, impose_boundary
 from ..diffusion.representation import N_CHANNELS
 from ..errors import UserError
 from ..problem import Problem
@@ -97,8 +97,7 @@ def draw(model, problem: Problem | None, n: int, seed: int = 0, steps: int | Non
         return model.sample(problem, n=n, steps=steps, sampler=sampler, seed=seed, project=project)
     from .spec import build
 
-    if project and problem is None:
-        raise UserError("projecting samples onto the dynamics needs a problem (its boundary values and vehicle)")
+    check_projectable(problem, project)
     sampling = sampling or SamplerSettings(steps=steps)
     energy = build(compose or {"energy": "model"}, model, problem, n).energy
     result = sample_composed(model, energy, problem, n, sampling, seed=seed)

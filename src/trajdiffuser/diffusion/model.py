@@ -101,8 +101,7 @@ class TrajDiffuser:
         with problem None, unconditional ones. Deterministic for a given seed. `project` > 0:
         that many Gauss-Newton steps of each sample onto the nonlinear dynamics afterwards
         (projection.py; needs a problem), weighted by this model's scales."""
-        if project and problem is None:
-            raise UserError("projecting samples onto the dynamics needs a problem (its boundary values and vehicle)")
+        check_projectable(problem, project)
         self._check_sampler(sampler, problem, steps)
         if n < 1:
             raise ValueError(f"n must be >= 1, got {n}")
@@ -140,6 +139,12 @@ class TrajDiffuser:
             histories.append(out.defects)
         return histories
 
+    def project_one(self, problem: Problem, z: np.ndarray, t_f: float, iterations: int) -> tuple[np.ndarray, float]:
+        """One trajectory (17, K), t_f projected onto the dynamics (a copy; see project)."""
+        zs, t_fs = z[None].copy(), np.array([t_f], dtype=float)
+        self.project(problem, zs, t_fs, iterations)
+        return zs[0], float(t_fs[0])
+
     def _check_sampler(self, sampler: str, problem: Problem | None, steps: int | None) -> None:
         allowed = [*SAMPLERS, "distilled"]
         if sampler not in allowed:
@@ -154,6 +159,12 @@ class TrajDiffuser:
                              "starts); give a problem, or use ddim / ddpm")
         if steps not in (None, 1):
             raise UserError(f"sampler 'distilled' takes one step, got steps={steps}")
+
+
+def check_projectable(problem: Problem | None, project: int) -> None:
+    """Refuse, before any sampling, a projection without a problem to project onto."""
+    if project and problem is None:
+        raise UserError("projecting samples onto the dynamics needs a problem (its boundary values and vehicle)")
 
 
 def impose_boundary(z: np.ndarray, problem: Problem) -> None:

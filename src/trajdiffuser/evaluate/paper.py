@@ -72,9 +72,7 @@ def degree_of_optimality(model, n: int = 50, seed: int = 0, steps: int | None = 
             statuses["invalid_problem"] = statuses.get("invalid_problem", 0) + 1
             continue
         if project:
-            z, t_f = z[None].copy(), np.array([t_f])
-            model.project(target, z, t_f, project)
-            z, t_f = z[0], float(t_f[0])
+            z, t_f = model.project_one(target, z, t_f, project)
         result = solve(target, warm_start=Trajectory(z, float(t_f)))
         statuses[result.status] = statuses.get(result.status, 0) + 1
         if not result.converged:
