@@ -294,7 +294,8 @@ def test_warm_start_thrust_outside_the_gimbal_cone_is_projected(solved):
 
     p, r = solved(INDICES[0], "clarabel")
     U = r.trajectory.z[14:]
-    np.testing.assert_array_equal(project_thrust(_clip_into_set(U, p), p), _clip_into_set(U, p))
+    # unchanged inside the set (the last node's lateral thrust, ~1e-10 from the solver, set to 0)
+    np.testing.assert_allclose(project_thrust(_clip_into_set(U, p), p), _clip_into_set(U, p), atol=1e-8)
     z = r.trajectory.z.copy()
     z[14:, 5:8] = -z[14:, 5:8]  # thrust pointing backwards at three nodes: d . T >= T_min unreachable
     z[14:, 9] = 0.0
@@ -305,6 +306,25 @@ def test_warm_start_thrust_outside_the_gimbal_cone_is_projected(solved):
     warm = solve(p, warm_start=Trajectory(z, r.t_f))
     assert warm.converged, warm.reason  # was 'subproblem 1: infeasible' before the projection
     assert abs(warm.t_f - r.t_f) <= 1e-3 * r.t_f
+
+
+def test_warm_start_final_thrust_without_an_e1_part_is_put_on_e1(solved):
+    """With a 90 deg gimbal the rotation into the cone can end exactly at 90 deg; at the last
+    node, whose thrust must lie along e1, d . T >= T_min is then unmeetable (this made the first
+    subproblem of unconditional samples' problems infeasible)."""
+    from trajdiffuser.optimizer.scvx import project_thrust
+
+    p, _ = solved(INDICES[0], "clarabel")
+    p90 = p.replace(delta_max_deg=90.0)
+    cold = solve(p90)
+    assert cold.converged, cold.reason
+    z = cold.trajectory.z.copy()
+    z[14:, -1] = (-0.4, 0.3, 0.0)  # backwards and sideways at the last node
+    projected = project_thrust(z[14:], p90)
+    np.testing.assert_allclose(projected[:, -1], (0.5, 0.0, 0.0))
+    warm = solve(p90, warm_start=Trajectory(z, cold.t_f))
+    assert warm.converged, warm.reason  # was 'subproblem 1: infeasible'
+    assert abs(warm.t_f - cold.t_f) <= 1e-3 * cold.t_f
 
 
 def _clip_into_set(U, p):

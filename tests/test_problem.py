@@ -304,3 +304,27 @@ def test_thrust_to_weight_below_one_is_infeasible_fast():
     assert r.trajectory is None and math.isnan(r.t_f)
     assert "thrust-to-weight" in r.reason
     assert elapsed < 0.010, f"infeasibility verdict took {elapsed * 1e3:.2f} ms"
+
+
+def test_a_roll_rate_about_the_thrust_axis_is_infeasible_fast():
+    """The thrust's torque has no component along r_T (body e1) and J is symmetric about it,
+    so the roll rate is conserved and omega_f = 0 needs omega0[0] = 0. Unconditional samples
+    of the model carry a roll rate of ~1e-3 rad/s, and SCvx then stalled for 50 iterations."""
+    from trajdiffuser.optimizer import solve
+
+    p = make(omega0=(1e-3, 0.1, -0.1))
+    assert p.conserved_roll_rate() == pytest.approx(-1e-3)  # r_T points along -e1
+    r = solve(p)
+    assert r.status == "infeasible" and "thrust axis" in r.reason
+    t0 = time.perf_counter()
+    solve(p)
+    assert time.perf_counter() - t0 < 0.010
+    assert make(omega0=(1e-7, 0.1, -0.1)).infeasibility_reason() is None  # within SCvx's tolerances
+
+
+def test_the_roll_rate_check_needs_an_inertia_symmetric_about_the_thrust_axis():
+    asymmetric = make(omega0=(1e-3, 0.1, -0.1), J_B=((0.01, 0, 0), (0, 0.02, 0), (0, 0, 0.01)))
+    assert asymmetric.conserved_roll_rate() is None  # (J2 - J3) w2 w3 changes it: no verdict
+    assert asymmetric.infeasibility_reason() is None
+    tilted_arm = make(omega0=(1e-3, 0.0, 0.0), r_T_B=(-0.01, 0.01, 0.0))
+    assert tilted_arm.conserved_roll_rate() == pytest.approx(-1e-3 / math.sqrt(2))  # J isotropic: any axis

@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
+import pytest
+
 from trajdiffuser.cli import main
 
 
@@ -21,3 +24,19 @@ def test_small_report_regenerates_everything(tmp_path, capsys):
     assert "paper" in html and "data:image/png;base64," in html  # self-contained, with the paper's numbers
     for png in ("runtime.png", "samples/dynamics_violation.png", "samples/comparison.png"):
         assert (out / png).stat().st_size > 0
+
+
+def test_the_problem_a_sample_poses_has_no_roll_rate():
+    """A network leaves ~1e-3 rad/s of roll rate at node 0, which no thrust can remove: kept, it
+    made all 50 paper-protocol problems infeasible (each stalled 50 SCvx iterations)."""
+    from trajdiffuser.evaluate.paper import WIDEST_BOUNDS, problem_from_sample
+    from trajdiffuser.problem import sample_problem
+
+    p = sample_problem(0, 1)
+    z = np.zeros((17, p.K))
+    z[:, 0] = [*p.r0, *p.v0, *(1.01 * np.asarray(p.q0)), 1e-3, *p.omega0[1:], p.m_wet, 5.0, 0.0, 0.0]
+    assert p.replace(omega0=(1e-3, *p.omega0[1:])).infeasibility_reason() is not None
+    posed = problem_from_sample(z)
+    assert posed.omega0 == (0.0, *p.omega0[1:]) and posed.infeasibility_reason() is None
+    assert np.linalg.norm(posed.q0) == pytest.approx(1.0)
+    assert posed.T_max == WIDEST_BOUNDS["T_max"] and posed.delta_max_deg == WIDEST_BOUNDS["delta_max_deg"]

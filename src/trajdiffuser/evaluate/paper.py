@@ -31,11 +31,16 @@ WIDEST_BOUNDS = {"m_dry": 0.1, "T_min": 0.01, "T_max": 10.0, "delta_max_deg": 90
 
 
 def problem_from_sample(z: np.ndarray, template: Problem | None = None) -> Problem:
-    """The problem a sample poses: its node-0 state as initial condition, widest bounds."""
+    """The problem a sample poses: its node-0 state as initial condition, widest bounds.
+
+    The sample's q is normalized and its roll rate (about the thrust axis, body e1) set to 0:
+    the distribution has none, and the thrust cannot change it, so the ~1e-3 rad/s a network
+    leaves there would make every such problem infeasible (Problem.conserved_roll_rate)."""
     q0 = z[6:10, 0] / np.linalg.norm(z[6:10, 0])
+    omega0 = [0.0, float(z[11, 0]), float(z[12, 0])]
     base = template.to_dict() if template is not None else {}
     base.update({"r0": z[0:3, 0].tolist(), "v0": z[3:6, 0].tolist(), "q0": q0.tolist(),
-                 "omega0": z[10:13, 0].tolist(), "m_wet": float(z[13, 0]), **WIDEST_BOUNDS})
+                 "omega0": omega0, "m_wet": float(z[13, 0]), **WIDEST_BOUNDS})
     base.setdefault("stc_aoa", None)
     return Problem.from_dict(base)
 

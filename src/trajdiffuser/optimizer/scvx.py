@@ -400,7 +400,7 @@ def _fit_guess(problem: Problem, guess: Trajectory) -> Trajectory:
 
 def project_thrust(U: np.ndarray, problem: Problem) -> np.ndarray:
     """The guess's thrust (3 x K) moved into the thrust set: within delta_max of body e1 and
-    T_min <= |T| <= T_max; thrust already inside is unchanged.
+    T_min <= |T| <= T_max, and along e1 at the last node; thrust already inside is unchanged.
 
     Why: the lower bound is linearized about the reference thrust direction (d . T >= T_min,
     d = T_ref / |T_ref|), and for a reference further than delta_max + acos(T_min / T_max) from
@@ -417,6 +417,10 @@ def project_thrust(U: np.ndarray, problem: Problem) -> np.ndarray:
         unit_lat = np.where(lateral > 1e-12, U[1:] / np.maximum(lateral, 1e-12), 0.0)
         U[0, outside] = norm[outside] * math.cos(delta)
         U[1:, outside] = norm[outside] * math.sin(delta) * unit_lat[:, outside]
+    # the final thrust must lie along body e1 (a boundary condition): a reference with no e1
+    # part there (a 90 deg gimbal lets the rotation above end at 90 deg) leaves d . T >= T_min
+    # unmeetable at the last node, so the last node's guess is put on e1 with its magnitude
+    U[:, -1] = (np.linalg.norm(U[:, -1]), 0.0, 0.0)
     return _clip_thrust(U, problem)
 
 
