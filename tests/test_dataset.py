@@ -55,6 +55,9 @@ def test_info_counts_convergence_by_thrust_to_weight(reference):
         conv = [i for i in sel if rec["status"][i] == STATUS_CODES["converged"]]
         assert by_tw[key]["n"] == len(sel) and by_tw[key]["n_converged"] == len(conv)
         assert by_tw[key]["rate"] == (pytest.approx(len(conv) / len(sel)) if sel else None)
+        proven = [i for i in sel if sample_problem(SEED, int(i)).infeasibility_reason() is not None]
+        assert by_tw[key]["n_proven_infeasible"] == len(proven)
+        assert by_tw[key]["rate_excluding_proven_infeasible"] == pytest.approx(len(conv) / (len(sel) - len(proven)))
     assert by_tw[">=1"]["n"] < N  # seed 3 has problems with T/W < 1
 
 

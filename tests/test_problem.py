@@ -11,6 +11,7 @@ import pytest
 
 from trajdiffuser.dynamics import dcm_inertial_from_body
 from trajdiffuser.errors import ProblemError, UserError
+from trajdiffuser.feasibility import braking_height, conserved_roll_rate
 from trajdiffuser.problem import (PAPER_DISTRIBUTION, Problem, StcAoa, euler_to_quaternion, problem_seed,
                                   sample_problem)
 
@@ -313,7 +314,7 @@ def test_a_roll_rate_about_the_thrust_axis_is_infeasible_fast():
     from trajdiffuser.optimizer import solve
 
     p = make(omega0=(1e-3, 0.1, -0.1))
-    assert p.conserved_roll_rate() == pytest.approx(-1e-3)  # r_T points along -e1
+    assert conserved_roll_rate(p) == pytest.approx(-1e-3)  # r_T points along -e1
     r = solve(p)
     assert r.status == "infeasible" and "thrust axis" in r.reason
     t0 = time.perf_counter()
@@ -324,7 +325,42 @@ def test_a_roll_rate_about_the_thrust_axis_is_infeasible_fast():
 
 def test_the_roll_rate_check_needs_an_inertia_symmetric_about_the_thrust_axis():
     asymmetric = make(omega0=(1e-3, 0.1, -0.1), J_B=((0.01, 0, 0), (0, 0.02, 0), (0, 0, 0.01)))
-    assert asymmetric.conserved_roll_rate() is None  # (J2 - J3) w2 w3 changes it: no verdict
+    assert conserved_roll_rate(asymmetric) is None  # (J2 - J3) w2 w3 changes it: no verdict
     assert asymmetric.infeasibility_reason() is None
     tilted_arm = make(omega0=(1e-3, 0.0, 0.0), r_T_B=(-0.01, 0.01, 0.0))
-    assert tilted_arm.conserved_roll_rate() == pytest.approx(-1e-3 / math.sqrt(2))  # J isotropic: any axis
+    assert conserved_roll_rate(tilted_arm) == pytest.approx(-1e-3 / math.sqrt(2))  # J isotropic: any axis
+
+
+def test_a_vehicle_that_cannot_brake_before_the_ground_is_infeasible_fast():
+    from trajdiffuser.optimizer import solve
+
+    p = make(r0=(1.0, 0.5, 0.5), v0=(-1.0, -0.3, -0.3), m_wet=4.5, T_max=4.8)  # T/W 1.07, 1 high, sinking 1/s
+    assert braking_height(p) < 0
+    r = solve(p)
+    assert r.status == "infeasible" and "cannot brake" in r.reason and r.iterations == 0
+    t0 = time.perf_counter()
+    solve(p)
+    assert time.perf_counter() - t0 < 0.010
+    assert braking_height(p.replace(r0=(8.0, 0.5, 0.5))) > 0  # higher up it can (stops in ~6.5)
+    assert braking_height(p.replace(v0=(0.2, 0.0, 0.0))) is None  # rising: no verdict
+
+
+def test_braking_height_is_what_full_thrust_straight_up_reaches():
+    """The bound is attained by the best braking: full thrust along 'up' with the mass burning
+    at alpha_m T_max, integrated here independently of the closed form."""
+    from scipy.integrate import solve_ivp
+
+    p = make(r0=(2.0, 0.0, 0.0), v0=(-1.0, 0.0, 0.0), m_wet=4.0, T_max=4.6, alpha_m=0.05)
+    g = 1.0
+
+    def rhs(t, y):  # altitude, vertical speed, mass
+        return [y[1], p.T_max / y[2] - g, -p.alpha_m * p.T_max]
+
+    reach_vf = lambda t, y: y[1] - p.v_f[0]  # noqa: E731
+    reach_vf.terminal = True
+    sol = solve_ivp(rhs, (0.0, 100.0), [p.r0[0], p.v0[0], p.m_wet], events=reach_vf, rtol=1e-11, atol=1e-12)
+    assert braking_height(p) == pytest.approx(sol.y_events[0][0][0], abs=1e-8)
+    # constant mass: the textbook stopping distance
+    still = p.replace(alpha_m=0.0)
+    a = still.T_max / still.m_wet - g
+    assert braking_height(still) == pytest.approx(2.0 - (1.0 - 0.01) / (2 * a), abs=1e-12)

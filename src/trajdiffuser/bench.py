@@ -72,6 +72,9 @@ def summarize(rows: list[dict], **meta) -> dict:
         "converged_rate_tw_ge_1": _rate(feasible),
         "n_tw_ge_1_05": len(target),
         "converged_rate_tw_ge_1_05": _rate(target),
+        # problems answered `infeasible` before any solve (feasibility.py: proofs, not guesses)
+        "n_tw_ge_1_05_proven_infeasible": sum(r["status"] == "infeasible" for r in target),
+        "converged_rate_tw_ge_1_05_excluding_proven_infeasible": _rate([r for r in target if r["status"] != "infeasible"]),
         "iterations_converged": _stats([r["iterations"] for r in conv]),
         "wall_s_converged": _stats([r["wall_s"] for r in conv]),
         "time_split_median_s": dict(zip(("discretize", "solve", "check", "other"),

@@ -31,8 +31,6 @@ from .errors import ProblemError, UserError
 Vec3 = tuple[float, float, float]
 Quat = tuple[float, float, float, float]
 
-# a conserved roll rate above this cannot be removed within SCvx's tolerances (nu_tol 1e-6)
-ROLL_RATE_TOL = 1e-6  # [rad/s]
 QUATERNION_NORM_TOL = 1e-6  # |q| must be 1 within this
 
 
@@ -139,33 +137,11 @@ class Problem:
         return np.array([0.0, 0.0, 0.0, *self.v_f, *self.q_f, 0.0, 0.0, 0.0, np.nan])
 
     def infeasibility_reason(self) -> str | None:
-        """A reason this problem is infeasible before any solve, or None if none is known."""
-        if self.thrust_to_weight < 1.0:
-            return (f"maximum thrust-to-weight T_max/(m_wet*|g|) = {self.thrust_to_weight:.3f} < 1: "
-                    "the vehicle cannot stop its descent")
-        roll = self.conserved_roll_rate()
-        if roll is not None and abs(roll) > ROLL_RATE_TOL:
-            return (f"omega0 has a rate of {roll:.3g} rad/s about the thrust axis (body r_T_B): the thrust "
-                    "exerts no torque about that axis and J_B is symmetric about it, so the rate is conserved "
-                    "and the final condition omega = 0 cannot be met")
-        return None
+        """A reason this problem is infeasible before any solve, or None if none is known
+        (the necessary conditions of feasibility.py)."""
+        from .feasibility import infeasibility_reason
 
-    def conserved_roll_rate(self) -> float | None:
-        """omega . a for a = r_T_B / |r_T_B| when that rate is conserved, else None.
-
-        The thrust's torque r_T x T has no component along a; if J_B is symmetric about a
-        (J = lam a a^T + mu (I - a a^T)), Euler's equation gives lam d(omega . a)/dt = 0."""
-        r_T = np.asarray(self.r_T_B)
-        if not np.any(r_T):
-            return None  # no thrust torque at all: not this check's case
-        a = r_T / np.linalg.norm(r_T)
-        J = np.asarray(self.J_B)
-        lam = float(a @ J @ a)
-        mu = (float(np.trace(J)) - lam) / 2.0
-        symmetric = lam * np.outer(a, a) + mu * (np.eye(3) - np.outer(a, a))
-        if np.abs(J - symmetric).max() > 1e-9 * np.abs(J).max():
-            return None
-        return float(np.asarray(self.omega0) @ a)
+        return infeasibility_reason(self)
 
     def replace(self, **changes: Any) -> "Problem":
         return dataclasses.replace(self, **changes)

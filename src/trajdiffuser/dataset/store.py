@@ -217,17 +217,20 @@ class TrajectoryStore:
             h.update(rows.tobytes())
         return h.hexdigest()
 
-    def _converged_by_thrust_to_weight(self, problems: np.ndarray, converged: np.ndarray) -> dict[str, dict]:
+    def _converged_by_thrust_to_weight(self, problems: np.ndarray, status: np.ndarray) -> dict[str, dict]:
         """Convergence rate among problems with T/W at least 1 and at least 1.05 (the optimizer
-        issue's target is stated for T/W >= 1.05): the large-sample check of `bench solve`."""
+        issue's target is stated for T/W >= 1.05): the large-sample check of `bench solve`;
+        also without the problems proven infeasible before the solve (feasibility.py)."""
         g = (self.meta.get("problem_template") or {}).get("g", [-1.0, 0.0, 0.0])
         tw = _thrust_to_weight(problems, float(np.linalg.norm(g)))
+        converged, infeasible = status == STATUS_CODES["converged"], status == STATUS_CODES["infeasible"]
         out = {}
         for bound in (1.0, 1.05):
             sel = tw >= bound
-            n = int(sel.sum())
-            out[f">={bound:g}"] = {"n": n, "n_converged": int(converged[sel].sum()),
-                                   "rate": float(converged[sel].mean()) if n else None}
+            n, n_conv, n_inf = int(sel.sum()), int(converged[sel].sum()), int(infeasible[sel].sum())
+            out[f">={bound:g}"] = {"n": n, "n_converged": n_conv, "rate": n_conv / n if n else None,
+                                   "n_proven_infeasible": n_inf,
+                                   "rate_excluding_proven_infeasible": n_conv / (n - n_inf) if n > n_inf else None}
         return out
 
     def info(self) -> dict[str, Any]:
@@ -248,7 +251,7 @@ class TrajectoryStore:
             "t_f": _stats(rec["t_f"][conv]),
             "iterations": _stats(rec["iterations"][conv].astype(float)),
             "solve_wall_s": _stats(rec["wall_s"][conv]),
-            "converged_by_thrust_to_weight": self._converged_by_thrust_to_weight(rec["problem"], conv),
+            "converged_by_thrust_to_weight": self._converged_by_thrust_to_weight(rec["problem"], status),
             "fingerprint": self.fingerprint(),
             "root_seed": self.meta.get("root_seed"),
             "K": self.meta.get("K"),

@@ -35,7 +35,7 @@ def problem_from_sample(z: np.ndarray, template: Problem | None = None) -> Probl
 
     The sample's q is normalized and its roll rate (about the thrust axis, body e1) set to 0:
     the distribution has none, and the thrust cannot change it, so the ~1e-3 rad/s a network
-    leaves there would make every such problem infeasible (Problem.conserved_roll_rate)."""
+    leaves there would make every such problem infeasible (feasibility.conserved_roll_rate)."""
     q0 = z[6:10, 0] / np.linalg.norm(z[6:10, 0])
     omega0 = [0.0, float(z[11, 0]), float(z[12, 0])]
     base = template.to_dict() if template is not None else {}

@@ -153,6 +153,8 @@ def _img(out: Path, rel: str) -> str:
 def _overview(r: dict[str, Any]) -> Section:
     s = r["solve"]
     rows = [["converged (T/W >= 1.05)", s.get("converged_rate_tw_ge_1_05"), "", ""],
+            ["... excluding those proven infeasible", s.get("converged_rate_tw_ge_1_05_excluding_proven_infeasible"),
+             "", ""],
             ["median iterations", s["iterations_converged"]["median"], "", ""],
             ["median wall per converged solve [s]", s["wall_s_converged"]["median"], 4.2, ""]]
     return Section("Optimizer alone (cold starts, held-out problems)",
