@@ -163,6 +163,24 @@ def test_samplers_recover_a_gaussian(sampler, T, steps, mu, std_tol):
     assert out.std().item() == pytest.approx(s, abs=std_tol)
 
 
+def test_vehicle_only_conditioning_draws_the_boundary_values(trained):
+    from trajdiffuser.errors import UserError
+
+    """boundary=False: the same noise and vehicle condition as the conditioned sample, no
+    inpainting, so node 0 is drawn; with a problem of other limits the samples differ."""
+    model = TrajDiffuser.load(trained[0])
+    problem = sample_problem(3, 2)
+    vehicle = model.sample(problem, n=2, steps=4, seed=0, boundary=False)
+    assert not np.allclose(vehicle.z[:, :14, 0], problem.x0)
+    other = problem.replace(T_max=problem.T_max + 2.0, delta_max_deg=85.0)
+    assert not np.array_equal(model.sample(other, n=2, steps=4, seed=0, boundary=False).z, vehicle.z)
+    for bad in (dict(project=1), dict(sampler="distilled")):
+        with pytest.raises(UserError, match="boundary=False"):
+            model.sample(problem, n=1, boundary=False, **bad)
+    with pytest.raises(UserError, match="boundary=False"):
+        model.sample(None, n=1, boundary=False)
+
+
 def test_inpainting_is_exact(trained):
     model = TrajDiffuser.load(trained[0])
     problem = sample_problem(3, 2)

@@ -40,3 +40,12 @@ def test_the_problem_a_sample_poses_has_no_roll_rate():
     assert posed.omega0 == (0.0, *p.omega0[1:]) and posed.infeasibility_reason() is None
     assert np.linalg.norm(posed.q0) == pytest.approx(1.0)
     assert posed.T_max == WIDEST_BOUNDS["T_max"] and posed.delta_max_deg == WIDEST_BOUNDS["delta_max_deg"]
+
+
+def test_evaluate_optimality_cli(capsys):
+    assert main(["evaluate", "optimality", "--n", "2", "--protocol", "paper-vehicle", "--json"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    assert "widest-bound vehicle" in r["protocol"] and r["n_samples"] == 2
+    assert set(r["table"]) == {"M", "Z", "X", "Y", "Vz", "Vx", "Vy", "q0", "q1", "q2", "q3", "wx", "wy", "Tz", "Tx", "Ty"}
+    assert main(["evaluate", "optimality", "--project", "2"]) == 2
+    assert "--protocol conditional" in capsys.readouterr().err

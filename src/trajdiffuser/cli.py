@@ -647,6 +647,46 @@ def _add_evaluate(sub, fmt) -> None:
     c.add_argument("--out", metavar="DIR", default="out/compose", help="output folder (default out/compose)")
     c.add_argument("--json", action="store_true", help="print the report as one JSON object")
     c.set_defaults(func=cmd_evaluate_compose)
+    o = kinds.add_parser("optimality", formatter_class=fmt, epilog=EXIT_CODES_EPILOG,
+                         help="degree of optimality: paper Table MSE, with the paper's numbers",
+                         description="MSE per variable between each of N samples and the local optimum SCvx reaches "
+                                     "warm-started from it (physical units, over the nodes). Protocols: paper (N "
+                                     "unconditional samples, each posing its own problem with the widest bounds), "
+                                     "paper-vehicle (the same, samples conditioned on the widest-bound vehicle), "
+                                     "conditional (a sample per held-out problem of --heldout-seed).")
+    o.add_argument("--model", metavar="MODEL_DIR", help="model directory (default: the shipped model)")
+    o.add_argument("--protocol", choices=("paper", "paper-vehicle", "conditional"), default="paper",
+                   help="default paper")
+    o.add_argument("--n", type=_positive_int, default=50, help="samples (default 50, the paper's)")
+    o.add_argument("--seed", type=int, default=0, help="sampling seed (default 0)")
+    o.add_argument("--heldout-seed", type=int, default=2, help="conditional: problems' root seed (default 2)")
+    o.add_argument("--steps", type=_positive_int, help="DDIM steps (default: the sampler's)")
+    _add_project_arg(o, "each conditional sample before the warm start (default 0)")
+    o.add_argument("--json", action="store_true", help="print the result as one JSON object")
+    o.set_defaults(func=cmd_evaluate_optimality)
+
+
+def cmd_evaluate_optimality(args: argparse.Namespace) -> int:
+    from .diffusion import TrajDiffuser
+    from .evaluate.paper import degree_of_optimality
+
+    model = TrajDiffuser.load(args.model)
+    conditional = args.protocol == "conditional"
+    if args.project and not conditional:
+        raise UserError("--project needs --protocol conditional (a projection needs the problem's boundary values)")
+    r = degree_of_optimality(model, n=args.n, seed=args.seed, steps=args.steps,
+                             conditional_seed=args.heldout_seed if conditional else None,
+                             project=args.project or 0, vehicle=args.protocol == "paper-vehicle")
+    if args.json:
+        print(_dumps(r))
+        return EXIT_OK
+    rows = [(name, f"{v['mse']:.4f} +- {v['std']:.4f}  (paper {v['paper_mse']:g})  "
+                   f"{'below' if v['below_paper'] else 'NOT below'}") if v["mse"] is not None else (name, "-")
+            for name, v in r["table"].items()]
+    rows.append(("converged", f"{r['n_converged']} of {r['n_samples']} {r['statuses']}"))
+    rows.append(("every variable below the paper's", "yes" if r["all_below_paper"] else "no"))
+    print(f"{r['protocol']}\n" + _table(rows))
+    return EXIT_OK
 
 
 def cmd_evaluate_compose(args: argparse.Namespace) -> int:

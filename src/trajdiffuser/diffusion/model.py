@@ -96,11 +96,16 @@ class TrajDiffuser:
 
     def sample(self, problem: Problem | None = None, n: int = 1, steps: int | None = None,
                sampler: str = "ddim", seed: int = 0, return_scaled: bool = False,
-               project: int = 0) -> SampleResult:
+               project: int = 0, boundary: bool = True) -> SampleResult:
         """n samples for `problem` (boundary conditions inpainted, limits as condition) or,
         with problem None, unconditional ones. Deterministic for a given seed. `project` > 0:
         that many Gauss-Newton steps of each sample onto the nonlinear dynamics afterwards
-        (projection.py; needs a problem), weighted by this model's scales."""
+        (projection.py; needs a problem), weighted by this model's scales. `boundary` False:
+        the problem's vehicle limits condition the samples, but their initial and final states
+        are drawn too (trajectories of that vehicle from anywhere)."""
+        if not boundary and (problem is None or project or sampler == "distilled"):
+            raise UserError("boundary=False conditions on a problem's vehicle limits: it needs a problem, and "
+                            "neither projection nor the distilled sampler (both need the boundary values)")
         check_projectable(problem, project)
         self._check_sampler(sampler, problem, steps)
         if n < 1:
@@ -111,7 +116,7 @@ class TrajDiffuser:
         t0 = time.perf_counter()
         generator = torch.Generator().manual_seed(int(seed))
         x = torch.randn((n, N_CHANNELS, self.K), generator=generator)
-        cond, inpaint = self.condition(problem, n), self.inpainter(problem, n)
+        cond, inpaint = self.condition(problem, n), self.inpainter(problem if boundary else None, n)
         if sampler == "distilled":
             x = self.student.draw(x, cond, inpaint or (lambda v: v), self.scaler.clip_x0())
         else:
@@ -119,7 +124,7 @@ class TrajDiffuser:
                                   inpaint=inpaint, clip_x0=self.scaler.clip_x0())
         z, t_f = self.scaler.decode(x)
         stats = {}
-        if problem is not None:
+        if problem is not None and boundary:
             impose_boundary(z, problem)
         if project:
             stats["projection_defects"] = self.project(problem, z, t_f, project)

@@ -45,8 +45,15 @@ def problem_from_sample(z: np.ndarray, template: Problem | None = None) -> Probl
     return Problem.from_dict(base)
 
 
+def widest_bound_vehicle() -> Problem:
+    """A problem whose vehicle limits are the widest bounds (its boundary values are unused:
+    it conditions samples on the vehicle only)."""
+    return sample_problem(0, 1).replace(**WIDEST_BOUNDS)
+
+
 def degree_of_optimality(model, n: int = 50, seed: int = 0, steps: int | None = None,
-                         conditional_seed: int | None = None, project: int = 0) -> dict[str, Any]:
+                         conditional_seed: int | None = None, project: int = 0,
+                         vehicle: bool = False) -> dict[str, Any]:
     """MSE and its std over the samples between each sample and the local optimum reached by
     warm-starting SCvx from it, per variable over the K nodes (paper Table MSE).
 
@@ -54,11 +61,16 @@ def degree_of_optimality(model, n: int = 50, seed: int = 0, steps: int | None = 
     poses, widest bounds). Otherwise: samples conditioned on held-out problems 0..n-1 of that
     seed, each warm-starting its own problem (this project's use). `project` > 0: each sample
     is first projected onto the dynamics of its problem (TrajDiffuser.project), and the MSE is
-    that of the projected sample."""
+    that of the projected sample. `vehicle` (paper protocol only): the samples are conditioned
+    on the widest-bound vehicle the optimizer then uses, not drawn unconditionally; their
+    initial states are drawn as in the paper (TrajDiffuser.sample(..., boundary=False))."""
+    if vehicle and (conditional_seed is not None or project):
+        raise ValueError("vehicle=True is a variant of the paper protocol: no conditional_seed, no projection")
     per_var: dict[str, list[float]] = {k: [] for k in PAPER_ROWS}
     statuses: dict[str, int] = {}
     if conditional_seed is None:
-        sample = model.sample(None, n=n, steps=steps, seed=seed)
+        sample = model.sample(widest_bound_vehicle() if vehicle else None, n=n, steps=steps, seed=seed,
+                              boundary=not vehicle)
         cases = [(None, z, t) for z, t in zip(sample.z, sample.t_f)]
     else:
         cases = []
@@ -89,8 +101,10 @@ def degree_of_optimality(model, n: int = 50, seed: int = 0, steps: int | None = 
                     "paper_mse": PAPER_MSE[name],
                     "below_paper": bool(v and np.mean(v) < PAPER_MSE[name])} for name, v in per_var.items()}
     n_used = len(per_var["M"])
-    return {"protocol": "paper (unconditional, widest bounds)" if conditional_seed is None
-            else f"conditional on held-out seed {conditional_seed}",
+    protocol = (f"conditional on held-out seed {conditional_seed}" if conditional_seed is not None
+                else "paper (conditioned on the widest-bound vehicle, initial states drawn)" if vehicle
+                else "paper (unconditional, widest bounds)")
+    return {"protocol": protocol,
             "n_samples": len(cases), "n_converged": n_used, "statuses": statuses, "table": table,
             "project_iterations": project,
             "all_below_paper": bool(n_used and all(r["below_paper"] for r in table.values()))}

@@ -73,6 +73,7 @@ def make_report(out_dir: str | Path, budget: str = "small", model=None, progress
             model, heldout, out / "samples-distilled", sampler="distilled", **quality)
     step("sample quality")
     results["optimality"] = {"paper": degree_of_optimality(model, n=b["mse_n"]),
+                             "paper_vehicle": degree_of_optimality(model, n=b["mse_n"], vehicle=True),
                              "conditional": degree_of_optimality(model, n=b["mse_n"], conditional_seed=HELDOUT_SEED),
                              "conditional_projected": degree_of_optimality(
                                  model, n=b["mse_n"], conditional_seed=HELDOUT_SEED, project=EVAL_PROJECT)}
@@ -207,19 +208,29 @@ def _quality_section(r: dict[str, Any], out: Path) -> Section:
                    + _img(out, "samples/dynamics_violation.png") + _img(out, "samples/comparison.png"))
 
 
+OPTIMALITY_COLUMNS = {"paper": "paper protocol (unconditional)",
+                      "paper_vehicle": "paper protocol, samples conditioned on the widest-bound vehicle",
+                      "conditional": "conditional (held-out problems)",
+                      "conditional_projected": f"conditional, projected ({EVAL_PROJECT} steps)"}
+
+
 def _optimality_section(r: dict[str, Any]) -> Section:
-    p, c = r["optimality"]["paper"], r["optimality"]["conditional"]
-    cp = r["optimality"].get("conditional_projected", {"table": {}})
-    rows = [[name, p["table"][name]["mse"], p["table"][name]["std"], c["table"][name]["mse"],
-             cp["table"].get(name, {}).get("mse"), v["paper_mse"],
-             c["table"][name]["below_paper"], cp["table"].get(name, {}).get("below_paper")]
-            for name, v in p["table"].items()]
-    text = (f"<p>Paper protocol: {p['n_converged']} of {p['n_samples']} unconditional samples re-converged "
-            f"({p['statuses']}); conditional: {c['n_converged']} of {c['n_samples']} ({c['statuses']}).</p>")
+    """One MSE column per protocol measured, '*' where a value is not below the paper's."""
+    runs = {key: r["optimality"][key] for key in OPTIMALITY_COLUMNS if key in r["optimality"]}
+    names = list(next(iter(runs.values()))["table"])
+
+    def cell(run: dict, name: str) -> str:
+        row = run["table"][name]
+        return "-" if row["mse"] is None else f"{row['mse']:.4g}" + ("" if row["below_paper"] else " *")
+
+    rows = [[name, runs[next(iter(runs))]["table"][name]["paper_mse"], *(cell(run, name) for run in runs.values())]
+            for name in names]
+    rows.append(["all below the paper's", "", *("yes" if run["all_below_paper"] else "no" for run in runs.values())])
+    text = "".join(f"<p>{html.escape(OPTIMALITY_COLUMNS[key])}: {run['n_converged']} of {run['n_samples']} "
+                   f"samples re-converged ({html.escape(str(run['statuses']))}).</p>" for key, run in runs.items())
     return Section("Degree of optimality (paper Table MSE): sample vs the optimum warm-started from it",
-                   _table(["variable", "MSE (paper protocol)", "std", "MSE (conditional)",
-                           f"MSE (conditional, projected, {EVAL_PROJECT} steps)", "paper MSE",
-                           "conditional below paper", "projected below paper"], rows) + text)
+                   _table(["variable", "paper MSE", *(OPTIMALITY_COLUMNS[k] for k in runs)], rows)
+                   + "<p>* not below the paper's value.</p>" + text)
 
 
 def _runtime_section(r: dict[str, Any], out: Path) -> Section:
