@@ -12,7 +12,7 @@ import torch
 from test_diffusion import _config
 from trajdiffuser.cli import main
 from trajdiffuser.diffusion import ModelError, TrajDiffuser
-from trajdiffuser.diffusion.distill import DISTILLED_DIR, DistillConfig, Distiller
+from trajdiffuser.diffusion.distill import DISTILLED_DIR, DistillConfig, Distiller, student_forward
 from trajdiffuser.diffusion.samplers import sample_ddim
 from trajdiffuser.diffusion.train import Trainer
 from trajdiffuser.errors import UserError
@@ -164,3 +164,49 @@ def test_distill_cli_and_resume(small_store, teacher, tmp_path, capsys):
     assert json.loads(capsys.readouterr().out)["step"] == 6
     assert main(["sample", "--model", str(teacher), "--problem", "none.json", "--sampler", "distilled",
                  "--n", "2", "--out", str(tmp_path / "s.npz")]) == 2
+
+
+def test_defect_loss_is_zero_on_solutions_and_order_one_on_straight_lines(small_store, teacher):
+    """DefectLoss measures each state group in units of the straight-line guess's mean defect."""
+    from trajdiffuser.diffusion.distill import DefectLoss
+    from trajdiffuser.evaluate.metrics import straight_line_guess
+
+    model = TrajDiffuser.load(teacher)
+    rec = small_store.read("converged", fields=["z", "t_f"])
+    problems = small_store.problems("converged")
+    loss = DefectLoss(model.scaler, problems, torch.device("cpu"))
+    assert set(loss.group_scales) == {"r", "v", "q", "omega", "m"} and min(loss.group_scales.values()) > 0
+    solutions = model.scaler.encode(rec["z"][:8], rec["t_f"][:8])
+    assert float(loss(solutions)) < 1e-4  # optimizer solutions meet the dynamics (float32 scaling aside)
+    guesses = [straight_line_guess(p) for p in problems[:8]]
+    lines = model.scaler.encode(np.stack([g.z for g in guesses]), np.array([g.t_f for g in guesses]))
+    assert 0.2 < float(loss(lines)) < 20.0
+
+
+def test_physics_distillation_lowers_the_students_defects(small_store, distilled, tmp_path):
+    """Fine-tuned from the plain student with the defect loss (init_from: its weights and its
+    pairs), the student's samples meet the dynamics better than the plain student's."""
+    from trajdiffuser.diffusion.distill import DefectLoss
+
+    model_dir, plain = distilled
+    tuned = Distiller(_distill_config(small_store, model_dir, tmp_path / "physics", steps=40, lr=1e-3,
+                                      physics=1.0, init_from=str(plain.out), ema_decay=0.9))
+    for a, b in zip(tuned.net.state_dict().values(), plain.ema.module.state_dict().values()):
+        assert torch.equal(a, b)  # starts from the plain student
+    tuned.make_pairs()
+    assert not (tmp_path / "physics" / "pairs").exists()  # the plain run's pairs serve
+    tuned.run()
+    loss = DefectLoss(TrajDiffuser.load(model_dir).scaler, tuned.problems, torch.device("cpu"))
+    plain.load_pairs()
+    pairs = plain.val
+    x = torch.where(plain.mask, pairs.values, pairs.x_T)
+
+    def defect(net):
+        with torch.no_grad():
+            return float(loss(torch.where(plain.mask, pairs.values, student_forward(net.eval(), x, pairs.cond))))
+    assert defect(tuned.ema.module) < 0.7 * defect(plain.ema.module)
+    doc = json.loads((tmp_path / "physics" / "student.json").read_text())
+    assert doc["physics"]["weight"] == 1.0 and doc["physics"]["group_scales"]["omega"] > 0
+    with pytest.raises(UserError, match="physics"):
+        Distiller(_distill_config(small_store, model_dir, tmp_path / "physics", steps=40, physics=0.5,
+                                  init_from=str(plain.out)), resume=True)

@@ -524,6 +524,10 @@ def _add_distill(sub, fmt) -> None:
     p.add_argument("--teacher-steps", type=_positive_int, default=5, help="DDIM steps of the teacher (default 5, land's)")
     p.add_argument("--noises", type=_positive_int, default=8, help="start noises per problem (default 8)")
     p.add_argument("--problems", type=_positive_int, help="use the store's first N feasible problems (default: all)")
+    p.add_argument("--physics", type=_nonneg_float, default=0.0, metavar="W",
+                   help="weight of the dynamics-defect loss on the student's samples (default 0: plain distillation)")
+    p.add_argument("--init-from", metavar="DIR",
+                   help="start from the student in DIR (an earlier distill OUT of the same teacher) and use its pairs")
     _add_training_args(p, batch=256, seed_help="seed of the pairs and of training", out="OUT")
     p.add_argument("--json", action="store_true", help="print the final summary as one JSON object")
     p.set_defaults(func=cmd_distill)
@@ -548,7 +552,8 @@ def cmd_distill(args: argparse.Namespace) -> int:
         raise UserError(f"--lr must be > 0, got {args.lr}")
     config = DistillConfig(data=args.data, teacher=args.model, out=args.out, teacher_steps=args.teacher_steps,
                            noises=args.noises, problems=args.problems, steps=args.steps, batch=args.batch,
-                           lr=args.lr, seed=args.seed, device=args.device)
+                           lr=args.lr, seed=args.seed, device=args.device, physics=args.physics,
+                           init_from=args.init_from)
     distiller = Distiller(config, resume=args.resume)
     try:
         with StepsProgress("teacher pairs") as progress:
@@ -936,6 +941,16 @@ def _int_at_least(low: int):
 
 
 _positive_int, _nonneg_int = _int_at_least(1), _int_at_least(0)
+
+
+def _nonneg_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number >= 0, got {text!r}") from None
+    if not (math.isfinite(value) and value >= 0):
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {value}")
+    return value
 
 
 if __name__ == "__main__":

@@ -17,6 +17,15 @@ validation set, as in training), `noises` start noises each.
 The student is not an energy: composition (compose/) still samples the teacher. Its samples
 are judged like the teacher's, by the warm starts they give (`bench warmstart`).
 
+Physics (`physics` > 0, beyond plain distillation): the student's own samples also pay for
+their dynamics defects, d_k = x_{k+1} - F(x_k, u_k, u_{k+1}; t_f) through the 6-DoF equations
+of motion in torch (compose/dynamics.py), each state group measured in units of the mean
+defect of the straight-line guess on the training problems (the yardstick of the sample
+metrics). The teacher samples from noised data and leaves defects as large as a straight
+line's (docs/benchmarks.md); the student is trained on its samples, so it can be taught to
+close them. `init_from` starts the student from an earlier run's (a fine-tune) and uses that
+run's pairs.
+
 TEACHER_DIR/distilled/ (DISTILLED_DIR)
     student.json, student.safetensors   EMA weights, network config, the teacher's weights
                                         hash, the teacher map (DDIM steps), training summary
@@ -75,6 +84,12 @@ class DistillConfig:
     chunk: int = 64  # problems per pair file
     seed: int = 0
     device: str = "cpu"
+    physics: float = 0.0  # weight of the dynamics-defect loss on the student's samples (0: off)
+    init_from: str | None = None  # a distilled dir of the same teacher: its student starts the run, its pairs serve
+
+    def run_identity(self) -> dict[str, Any]:
+        """What a resumed training run must agree on beyond the pairs (defaults: older runs)."""
+        return {"physics": self.physics, "init_from": self.init_from}
 
     # what the pairs depend on: a resumed run must agree on all of these
     def pair_identity(self) -> dict[str, Any]:
@@ -188,6 +203,44 @@ class Pairs:
         return Pairs(self.x_T[idx], self.cond[idx], self.values[idx], self.x0[idx])
 
 
+class DefectLoss:
+    """Mean squared dynamics defect of scaled samples (N, 18, K), each state group in units of
+    the straight-line guess's mean per-node defect on (up to `n_reference`) training problems."""
+
+    N_REFERENCE = 256
+    SUBSTEPS = 3  # RK4 steps per interval: 3 is within 2.4e-5 of 16 on student samples (4: 7.6e-6)
+    T_F_FLOOR = 0.1  # a sample's t_f below this is propagated at this (the clip keeps it positive)
+
+    def __init__(self, scaler, problems: list, device: torch.device) -> None:
+        from ..compose.dynamics import Dynamics6DoF
+        from ..evaluate.metrics import STATE_GROUPS, group_violations, node_defects, straight_line_guess
+        from ..layout import GROUPS, N_STATE
+
+        reference = problems[: self.N_REFERENCE]
+        means = {g: [] for g in STATE_GROUPS}
+        for p in reference:
+            guess = straight_line_guess(p)
+            for g, v in group_violations(node_defects(guess.z, guess.t_f, p)).items():
+                means[g].append(float(np.mean(v)))
+        self.group_scales = {g: float(np.mean(v)) for g, v in means.items()}
+        row_scale = np.ones(N_STATE)
+        for g in STATE_GROUPS:
+            row_scale[GROUPS[g]] = self.group_scales[g]
+        self._row_scale = torch.as_tensor(row_scale, dtype=torch.float32, device=device).view(1, -1, 1)
+        self._scale = torch.as_tensor(scaler.scale, dtype=torch.float32, device=device)
+        self._center = torch.as_tensor(scaler.center, dtype=torch.float32, device=device)
+        self._dynamics = Dynamics6DoF(reference[0])  # the constants (g, J, r_T, alpha) of the store
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        from ..compose.dynamics import interval_defects
+        from .representation import N_ROWS, TF_ROW
+
+        img = x * self._scale + self._center
+        z, t_f = img[:, :N_ROWS], img[:, TF_ROW].mean(dim=1).clamp(min=self.T_F_FLOOR)
+        d = interval_defects(z, t_f, self._dynamics, substeps=self.SUBSTEPS) / self._row_scale
+        return (d ** 2).mean()
+
+
 # --- the distillation run -------------------------------------------------------------------
 
 class Distiller:
@@ -202,6 +255,7 @@ class Distiller:
         self.teacher_dir = Path(config.teacher) if config.teacher is not None else SHIPPED_MODEL
         self.teacher = load_model(self.teacher_dir)
         self.out = Path(config.out) if config.out is not None else self.teacher_dir / DISTILLED_DIR
+        self.pairs_dir = (Path(config.init_from) if config.init_from is not None else self.out) / "pairs"
         store = TrajectoryStore.open(config.data)
         self.identity = {"teacher_sha256": weights_sha256(self.teacher_dir), "dataset_fingerprint": store.fingerprint(),
                          **config.pair_identity()}
@@ -210,15 +264,20 @@ class Distiller:
             raise UserError(f"{self.out}: holds a distillation run already; pass --resume to continue it, "
                             f"or choose another --out")
         if state is not None:
-            self._check_same_run(state["json"].get("identity", {}))
+            stored = state["json"].get("identity", {})
+            self._check_same_run(stored)
+            self._check_same_run(stored, config.run_identity(), DistillConfig(data="").run_identity())
         self.index, self.problems = self._feasible_problems(store)
         self.device = _device(config.device)
         self.cfg = self.teacher.config
         torch.manual_seed(config.seed)
         self.net = build_student(self.cfg).to(self.device)
+        if config.init_from is not None and state is None:
+            self.net.load_state_dict(self._initial_weights(Path(config.init_from)), strict=True)
         self.ema = AveragedModel(self.net, multi_avg_fn=get_ema_multi_avg_fn(config.ema_decay), use_buffers=True)
         self.opt = torch.optim.AdamW(self.net.parameters(), lr=config.lr)
         self.mask = torch.as_tensor(self.teacher.scaler.boundary(self.problems[:1])[0], device=self.device)
+        self.defects = DefectLoss(self.teacher.scaler, self.problems, self.device) if config.physics > 0 else None
         self.step = 0
         self.history: list[dict[str, float]] = []
         self.train: Pairs | None = None
@@ -227,12 +286,25 @@ class Distiller:
             restore_training_state(state, self.net, self.ema, self.opt)
             self.step, self.history = int(state["json"]["step"]), list(state["json"]["history"])
 
-    def _check_same_run(self, stored: dict[str, Any]) -> None:
-        differ = [k for k, v in self.identity.items() if stored.get(k) != v]
+    def _check_same_run(self, stored: dict[str, Any], now: dict[str, Any] | None = None,
+                        defaults: dict[str, Any] | None = None) -> None:
+        now, defaults = now or self.identity, defaults or {}
+        differ = [k for k, v in now.items() if stored.get(k, defaults.get(k)) != v]
         if differ:
             raise UserError(f"{self.out}: the run there was made with other "
-                            + ", ".join(f"{k} ({stored.get(k)!r}, now {self.identity[k]!r})" for k in differ)
-                            + "; use the same teacher, data and pair settings, or another --out")
+                            + ", ".join(f"{k} ({stored.get(k, defaults.get(k))!r}, now {now[k]!r})" for k in differ)
+                            + "; use the same teacher, data, pair and physics settings, or another --out")
+
+    def _initial_weights(self, init_from: Path) -> dict[str, torch.Tensor]:
+        """The student weights of an earlier run of the same teacher (a fine-tune starts there)."""
+        path = init_from / STUDENT_JSON
+        try:
+            doc = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise UserError(f"--init-from {init_from}: no readable {STUDENT_JSON} ({exc})") from None
+        if (doc.get("teacher") or {}).get("sha256") != self.identity["teacher_sha256"]:
+            raise UserError(f"--init-from {init_from}: that student was distilled from another teacher")
+        return read_weights(init_from / STUDENT_WEIGHTS)
 
     def _feasible_problems(self, store) -> tuple[np.ndarray, list]:
         index = store.read(None, fields=["index"])["index"]
@@ -250,13 +322,13 @@ class Distiller:
         return -(-len(self.problems) // self.config.chunk)
 
     def _chunk_path(self, c: int) -> Path:
-        return self.out / "pairs" / f"chunk_{c:05d}.npz"
+        return self.pairs_dir / f"chunk_{c:05d}.npz"
 
     def make_pairs(self, progress: Callable[[int, int], None] | None = None) -> None:
         """Every chunk of teacher pairs not on disk yet (each chunk from its own seeded
         generator, so the pairs do not depend on where a run was interrupted)."""
         cfg = self.config
-        (self.out / "pairs").mkdir(parents=True, exist_ok=True)
+        self.pairs_dir.mkdir(parents=True, exist_ok=True)
         self._write_identity_if_new()
         with stop_signals_as_interrupt():
             for c in range(self.n_chunks):
@@ -271,7 +343,7 @@ class Distiller:
                     progress(c + 1, self.n_chunks)
 
     def _write_identity_if_new(self) -> None:
-        path = self.out / "pairs" / "identity.json"
+        path = self.pairs_dir / "identity.json"
         if path.is_file():
             self._check_same_run(json.loads(path.read_text()))
         else:
@@ -298,11 +370,16 @@ class Distiller:
 
     # --- training ------------------------------------------------------------------------
     def loss_on(self, net: nn.Module, pairs: Pairs) -> torch.Tensor:
-        """Mean squared error to the teacher's sample over the entries that are not inpainted."""
+        """Mean squared error to the teacher's sample over the entries that are not inpainted,
+        plus `physics` x the sample's mean squared dynamics defect (DefectLoss)."""
         x = torch.where(self.mask, pairs.values, pairs.x_T)
         pred = student_forward(net, x, pairs.cond)
         weight = (~self.mask).float().expand_as(pred)
-        return ((pred - pairs.x0) ** 2 * weight).sum() / weight.sum()
+        loss = ((pred - pairs.x0) ** 2 * weight).sum() / weight.sum()
+        if self.defects is not None:
+            sample = torch.where(self.mask, pairs.values, self.teacher.scaler.clip_x0()(pred))  # as draw() returns it
+            loss = loss + self.config.physics * self.defects(sample)
+        return loss
 
     def train_step(self) -> float:
         cfg = self.config
@@ -364,8 +441,11 @@ class Distiller:
                 "dataset": {"path": str(self.config.data), "fingerprint": self.identity["dataset_fingerprint"],
                             "problems": len(self.problems)},
                 "train": {"step": self.step, "val_loss": self.history[-1]["val_loss"] if self.history else None,
-                          "config": asdict(self.config)}}
+                          "config": asdict(self.config)},
+                "physics": None if self.defects is None else {"weight": self.config.physics,
+                                                              "group_scales": self.defects.group_scales}}
         save_student(self.out, self.ema.module, self.cfg, meta)
         save_training_state(self.out, self.net, self.ema, self.opt, {
-            "step": self.step, "identity": self.identity, "config": asdict(self.config), "history": self.history})
+            "step": self.step, "identity": {**self.identity, **self.config.run_identity()},
+            "config": asdict(self.config), "history": self.history})
         plot_loss_curve(self.history, self.out / "loss.png", ylabel="distillation loss (scaled MSE)")
