@@ -13,8 +13,10 @@ MODEL_DIR  := data/models/unet1d-seed1
 # --scaler-from keeps the scaled space the shipped drag model was trained in (fitted on the first
 # seed-1 dataset), so a retrained default still composes with it.
 TRAIN_ARGS := --arch unet1d --batch 100 --steps 14000 --seed 0 --scaler-from src/trajdiffuser/models/default
-# Its one-step distilled sampler (land's warm starts): teacher pairs ~8 min, training ~1 h.
+# Its one-step distilled sampler (land's warm starts): teacher pairs ~8 min, training ~1 h;
+# then a fine-tune in which the student's samples also pay their dynamics defects (~20 min).
 DISTILL_ARGS := --steps 20000 --batch 256 --seed 0
+PHYSICS_ARGS := --physics 0.1 --steps 6000 --batch 256 --lr 1e-4 --seed 0
 # The shipped 3-DoF drag model (for --compose product:drag): minutes; trained in the shipped
 # model's scaled space (train's --scaler-from defaults to it).
 DRAG_DATA      := data/drag-seed1
@@ -49,8 +51,11 @@ model: dataset
 	cp $(MODEL_DIR)/model.json $(MODEL_DIR)/model.safetensors src/trajdiffuser/models/default/
 	$(VENV)/bin/trajdiffuser distill --data $(DATA) --model $(MODEL_DIR) $(DISTILL_ARGS) \
 		$$(test -f $(MODEL_DIR)/distilled/train_state.json && echo --resume)
+	$(VENV)/bin/trajdiffuser distill --data $(DATA) --model $(MODEL_DIR) --init-from $(MODEL_DIR)/distilled \
+		--out $(MODEL_DIR)/distilled-physics $(PHYSICS_ARGS) \
+		$$(test -f $(MODEL_DIR)/distilled-physics/train_state.json && echo --resume)
 	mkdir -p src/trajdiffuser/models/default/distilled
-	cp $(MODEL_DIR)/distilled/student.json $(MODEL_DIR)/distilled/student.safetensors \
+	cp $(MODEL_DIR)/distilled-physics/student.json $(MODEL_DIR)/distilled-physics/student.safetensors \
 		src/trajdiffuser/models/default/distilled/
 
 drag-model: install

@@ -210,3 +210,19 @@ def test_physics_distillation_lowers_the_students_defects(small_store, distilled
     with pytest.raises(UserError, match="physics"):
         Distiller(_distill_config(small_store, model_dir, tmp_path / "physics", steps=40, physics=0.5,
                                   init_from=str(plain.out)), resume=True)
+
+
+def test_the_pair_problems_are_fixed_when_the_first_chunk_is_written(small_store, distilled):
+    """A later change of what counts as feasible must not remap chunks to other problems: the
+    list saved with the pairs' identity is the one a later run uses."""
+    model_dir, plain = distilled
+    path = plain.out / "pairs" / "identity.json"
+    saved = json.loads(path.read_text())
+    assert saved["problem_indices"] == [int(i) for i in plain.index]
+    shortened = dict(saved, problem_indices=saved["problem_indices"][1:])  # as if problem 0 had been
+    path.write_text(json.dumps(shortened))                               # dropped when they were drawn
+    try:
+        again = Distiller(_distill_config(small_store, model_dir, steps=60), resume=True)
+        assert [int(i) for i in again.index] == shortened["problem_indices"]
+    finally:
+        path.write_text(json.dumps(saved))

@@ -307,11 +307,22 @@ class Distiller:
         return read_weights(init_from / STUDENT_WEIGHTS)
 
     def _feasible_problems(self, store) -> tuple[np.ndarray, list]:
+        """The problems the pairs are drawn for, in chunk order. The list is saved with the pairs'
+        identity when the first chunk is written and read back from there afterwards, so that a
+        later change of what counts as infeasible (feasibility.py) cannot remap chunks to other
+        problems. Pairs saved without the list were drawn when T/W >= 1 was the only test."""
         index = store.read(None, fields=["index"])["index"]
         problems = store.problems(None)
-        keep = [i for i, p in enumerate(problems) if p.infeasibility_reason() is None and p.K == self.teacher.K]
-        if self.config.problems is not None:
-            keep = keep[: self.config.problems]
+        saved = self._saved_pair_identity()
+        if saved is not None and "problem_indices" in saved:
+            position = {int(i): k for k, i in enumerate(index)}
+            keep = [position[int(i)] for i in saved["problem_indices"]]
+        else:
+            feasible = ((lambda p: p.thrust_to_weight >= 1.0) if saved is not None
+                        else (lambda p: p.infeasibility_reason() is None))
+            keep = [i for i, p in enumerate(problems) if feasible(p) and p.K == self.teacher.K]
+            if self.config.problems is not None:
+                keep = keep[: self.config.problems]
         if len(keep) < 2:
             raise UserError(f"{self.config.data}: needs at least 2 feasible problems with K = {self.teacher.K}, has {len(keep)}")
         return index[keep], [problems[i] for i in keep]
@@ -342,12 +353,17 @@ class Distiller:
                 if progress:
                     progress(c + 1, self.n_chunks)
 
-    def _write_identity_if_new(self) -> None:
+    def _saved_pair_identity(self) -> dict[str, Any] | None:
         path = self.pairs_dir / "identity.json"
-        if path.is_file():
-            self._check_same_run(json.loads(path.read_text()))
+        return json.loads(path.read_text()) if path.is_file() else None
+
+    def _write_identity_if_new(self) -> None:
+        saved = self._saved_pair_identity()
+        if saved is not None:
+            self._check_same_run(saved)
         else:
-            write_json_atomic(path, self.identity)
+            write_json_atomic(self.pairs_dir / "identity.json",
+                              {**self.identity, "problem_indices": [int(i) for i in self.index]})
 
     def load_pairs(self) -> None:
         parts = []
