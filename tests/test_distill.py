@@ -210,6 +210,27 @@ def test_physics_distillation_lowers_the_students_defects(small_store, distilled
     with pytest.raises(UserError, match="physics"):
         Distiller(_distill_config(small_store, model_dir, tmp_path / "physics", steps=40, physics=0.5,
                                   init_from=str(plain.out)), resume=True)
+    # a fine-tune of the fine-tune finds the pairs of the run they came from
+    again = Distiller(_distill_config(small_store, model_dir, tmp_path / "physics2", physics=1.0,
+                                      init_from=str(tmp_path / "physics")))
+    assert again.pairs_dir == plain.out / "pairs"
+
+
+def test_t_f_weight_scales_the_t_f_rows_error(small_store, distilled, tmp_path):
+    from trajdiffuser.diffusion.representation import TF_ROW
+
+    model_dir, plain = distilled
+    weighted = Distiller(_distill_config(small_store, model_dir, tmp_path / "w", t_f_weight=50.0,
+                                         init_from=str(plain.out)))
+    weighted.load_pairs()
+    pairs, net = weighted.val, plain.ema.module.eval()
+    with torch.no_grad():
+        pred = student_forward(net, torch.where(plain.mask, pairs.values, pairs.x_T), pairs.cond)
+        w = (~plain.mask).float().expand_as(pred).clone()
+        w[:, TF_ROW] *= 50.0
+        expected = ((pred - pairs.x0) ** 2 * w).sum() / w.sum()
+        torch.testing.assert_close(weighted.loss_on(net, pairs), expected)
+        assert not torch.isclose(plain.loss_on(net, pairs), expected)
 
 
 def test_the_pair_problems_are_fixed_when_the_first_chunk_is_written(small_store, distilled):

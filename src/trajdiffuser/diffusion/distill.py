@@ -53,7 +53,7 @@ from ..errors import UserError
 from ..signals import stop_signals_as_interrupt
 from .checkpoint import MODEL_WEIGHTS, SHIPPED_MODEL, ModelError, read_weights, write_json_atomic
 from .networks import BACKBONES, NetConfig, cpu_kernels_for
-from .representation import N_CHANNELS, limits_of
+from .representation import N_CHANNELS, TF_ROW, limits_of
 from .samplers import sample_ddim
 from .train import (TrainInterrupted, _device, cosine_lr, plot_loss_curve, read_training_state,
                     restore_training_state, save_training_state)
@@ -85,11 +85,12 @@ class DistillConfig:
     seed: int = 0
     device: str = "cpu"
     physics: float = 0.0  # weight of the dynamics-defect loss on the student's samples (0: off)
+    t_f_weight: float = 1.0  # weight of the t_f row in the MSE to the teacher (the defect pulls on it)
     init_from: str | None = None  # a distilled dir of the same teacher: its student starts the run, its pairs serve
 
     def run_identity(self) -> dict[str, Any]:
         """What a resumed training run must agree on beyond the pairs (defaults: older runs)."""
-        return {"physics": self.physics, "init_from": self.init_from}
+        return {"physics": self.physics, "t_f_weight": self.t_f_weight, "init_from": self.init_from}
 
     # what the pairs depend on: a resumed run must agree on all of these
     def pair_identity(self) -> dict[str, Any]:
@@ -203,9 +204,24 @@ class Pairs:
         return Pairs(self.x_T[idx], self.cond[idx], self.values[idx], self.x0[idx])
 
 
+def _pairs_of(run: Path) -> Path:
+    """The pairs of a distill run: its own, or those of the run it was fine-tuned from."""
+    seen = set()
+    while not (run / "pairs").is_dir() and run not in seen:
+        seen.add(run)
+        try:
+            source = json.loads((run / STUDENT_JSON).read_text())["train"]["config"]["init_from"]
+        except (OSError, ValueError, KeyError, TypeError):
+            break
+        if source is None:
+            break
+        run = Path(source)
+    return run / "pairs"
+
+
 class DefectLoss:
     """Mean squared dynamics defect of scaled samples (N, 18, K), each state group in units of
-    the straight-line guess's mean per-node defect on (up to `n_reference`) training problems."""
+    the straight-line guess's mean per-node defect on (up to N_REFERENCE) training problems."""
 
     N_REFERENCE = 256
     SUBSTEPS = 3  # RK4 steps per interval: 3 is within 2.4e-5 of 16 on student samples (4: 7.6e-6)
@@ -233,7 +249,7 @@ class DefectLoss:
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
         from ..compose.dynamics import interval_defects
-        from .representation import N_ROWS, TF_ROW
+        from .representation import N_ROWS
 
         img = x * self._scale + self._center
         z, t_f = img[:, :N_ROWS], img[:, TF_ROW].mean(dim=1).clamp(min=self.T_F_FLOOR)
@@ -255,7 +271,7 @@ class Distiller:
         self.teacher_dir = Path(config.teacher) if config.teacher is not None else SHIPPED_MODEL
         self.teacher = load_model(self.teacher_dir)
         self.out = Path(config.out) if config.out is not None else self.teacher_dir / DISTILLED_DIR
-        self.pairs_dir = (Path(config.init_from) if config.init_from is not None else self.out) / "pairs"
+        self.pairs_dir = _pairs_of(Path(config.init_from)) if config.init_from is not None else self.out / "pairs"
         store = TrajectoryStore.open(config.data)
         self.identity = {"teacher_sha256": weights_sha256(self.teacher_dir), "dataset_fingerprint": store.fingerprint(),
                          **config.pair_identity()}
@@ -391,6 +407,9 @@ class Distiller:
         x = torch.where(self.mask, pairs.values, pairs.x_T)
         pred = student_forward(net, x, pairs.cond)
         weight = (~self.mask).float().expand_as(pred)
+        if self.config.t_f_weight != 1.0:
+            weight = weight.clone()
+            weight[:, TF_ROW] *= self.config.t_f_weight
         loss = ((pred - pairs.x0) ** 2 * weight).sum() / weight.sum()
         if self.defects is not None:
             sample = torch.where(self.mask, pairs.values, self.teacher.scaler.clip_x0()(pred))  # as draw() returns it
@@ -459,6 +478,7 @@ class Distiller:
                 "train": {"step": self.step, "val_loss": self.history[-1]["val_loss"] if self.history else None,
                           "config": asdict(self.config)},
                 "physics": None if self.defects is None else {"weight": self.config.physics,
+                                                              "t_f_weight": self.config.t_f_weight,
                                                               "group_scales": self.defects.group_scales}}
         save_student(self.out, self.ema.module, self.cfg, meta)
         save_training_state(self.out, self.net, self.ema, self.opt, {
