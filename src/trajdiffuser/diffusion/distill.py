@@ -39,7 +39,7 @@ from __future__ import annotations
 import hashlib
 import json
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any, Callable
 
@@ -89,8 +89,8 @@ class DistillConfig:
     init_from: str | None = None  # a distilled dir of the same teacher: its student starts the run, its pairs serve
 
     def run_identity(self) -> dict[str, Any]:
-        """What a resumed training run must agree on beyond the pairs (defaults: older runs)."""
-        return {"physics": self.physics, "t_f_weight": self.t_f_weight, "init_from": self.init_from}
+        """What a resumed training run must agree on beyond the pairs."""
+        return {name: getattr(self, name) for name in RUN_IDENTITY_FIELDS}
 
     # what the pairs depend on: a resumed run must agree on all of these
     def pair_identity(self) -> dict[str, Any]:
@@ -259,6 +259,11 @@ class DefectLoss:
 
 # --- the distillation run -------------------------------------------------------------------
 
+RUN_IDENTITY_FIELDS = ("physics", "t_f_weight", "init_from")
+# a run saved before these settings existed had their defaults
+RUN_IDENTITY_DEFAULTS = {f.name: f.default for f in fields(DistillConfig) if f.name in RUN_IDENTITY_FIELDS}
+
+
 class Distiller:
     """Makes the teacher's pairs (resumable by chunk), then trains the student to
     config.steps with EMA, validation and exact resume, like diffusion/train.py's Trainer."""
@@ -282,7 +287,7 @@ class Distiller:
         if state is not None:
             stored = state["json"].get("identity", {})
             self._check_same_run(stored)
-            self._check_same_run(stored, config.run_identity(), DistillConfig(data="").run_identity())
+            self._check_same_run(stored, config.run_identity(), RUN_IDENTITY_DEFAULTS)
         self.index, self.problems = self._feasible_problems(store)
         self.device = _device(config.device)
         self.cfg = self.teacher.config
