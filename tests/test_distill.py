@@ -247,3 +247,36 @@ def test_the_pair_problems_are_fixed_when_the_first_chunk_is_written(small_store
         assert [int(i) for i in again.index] == shortened["problem_indices"]
     finally:
         path.write_text(json.dumps(saved))
+
+
+def test_optimum_weight_pulls_the_student_to_the_optimizers_solutions(small_store, distilled, tmp_path):
+    """optimum_weight > 0: each pair whose problem converged in the store also pays its MSE to
+    that solution (scaled like the model's images); a fine-tune with it moves toward them."""
+    model_dir, plain = distilled
+    tuned = Distiller(_distill_config(small_store, model_dir, tmp_path / "opt", steps=40, lr=1e-3, ema_decay=0.9,
+                                      optimum_weight=5.0, init_from=str(plain.out)))
+    tuned.load_pairs()
+    pairs = tuned.train  # the fit: 40 steps on a 10-problem store do not generalize
+    converged = small_store.read("converged", fields=["index", "z", "t_f"])
+    assert pairs.has_optimum.any()
+    # the optimum of a pair is its problem's solution: it holds the pair's boundary values
+    mask = plain.mask.expand_as(pairs.values)
+    have = pairs.has_optimum
+    torch.testing.assert_close(pairs.optimum[have][mask[have]], pairs.values[have][mask[have]], atol=1e-4, rtol=0)
+    every = small_store.read(None, fields=["index"])["index"]
+    _, has = tuned._optima_of(every)  # only the problems that converged have one
+    assert has.tolist() == np.isin(every, converged["index"]).tolist() and not has.all()
+
+    def optimum_mse(net):
+        with torch.no_grad():
+            pred = student_forward(net.eval(), torch.where(plain.mask, pairs.values, pairs.x_T), pairs.cond)
+        w = (~plain.mask).float().expand_as(pred) * have.view(-1, 1, 1).float()
+        return float(((pred - pairs.optimum) ** 2 * w).sum() / w.sum())
+    before = optimum_mse(plain.ema.module)
+    with torch.no_grad():
+        base = plain.loss_on(plain.ema.module.eval(), pairs)
+        torch.testing.assert_close(tuned.loss_on(plain.ema.module.eval(), pairs),
+                                   base + 5.0 * torch.tensor(before), rtol=1e-4, atol=1e-6)
+    tuned.run()
+    assert optimum_mse(tuned.ema.module) < 0.8 * before
+    assert json.loads((tmp_path / "opt" / "student.json").read_text())["optimum_weight"] == 5.0

@@ -529,6 +529,9 @@ def _add_distill(sub, fmt) -> None:
     p.add_argument("--t-f-weight", type=_nonneg_float, default=1.0, metavar="W",
                    help="weight of the t_f row in the distillation MSE (default 1; raise it with --physics, "
                         "whose defect also pulls on t_f)")
+    p.add_argument("--optimum-weight", type=_nonneg_float, default=0.0, metavar="W",
+                   help="weight of the MSE to the optimizer's solution of each pair's problem, where DATA has one "
+                        "(default 0: the teacher's samples only)")
     p.add_argument("--init-from", metavar="DIR",
                    help="start from the student in DIR (an earlier distill OUT of the same teacher) and use its pairs")
     _add_training_args(p, batch=256, seed_help="seed of the pairs and of training", out="OUT")
@@ -556,7 +559,8 @@ def cmd_distill(args: argparse.Namespace) -> int:
     config = DistillConfig(data=args.data, teacher=args.model, out=args.out, teacher_steps=args.teacher_steps,
                            noises=args.noises, problems=args.problems, steps=args.steps, batch=args.batch,
                            lr=args.lr, seed=args.seed, device=args.device, physics=args.physics,
-                           t_f_weight=args.t_f_weight, init_from=args.init_from)
+                           t_f_weight=args.t_f_weight, init_from=args.init_from,
+                           optimum_weight=args.optimum_weight)
     distiller = Distiller(config, resume=args.resume)
     try:
         with StepsProgress("teacher pairs") as progress:

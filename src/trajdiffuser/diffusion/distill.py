@@ -23,7 +23,10 @@ of motion in torch (compose/dynamics.py), each state group measured in units of 
 defect of the straight-line guess on the training problems (the yardstick of the sample
 metrics). The teacher samples from noised data and leaves defects as large as a straight
 line's (docs/benchmarks.md); the student is trained on its samples, so it can be taught to
-close them. `init_from` starts the student from an earlier run's (a fine-tune) and uses that
+close them. `optimum_weight` > 0 adds the MSE to the optimizer's solution of the pair's
+problem, where the training store has one: the teacher's samples are not on the dynamics, so
+the defect alone pulls the student away from them to the nearest trajectory that is, not to
+the optimum; the optimum is on the dynamics, so the two terms agree. `init_from` starts the student from an earlier run's (a fine-tune) and uses that
 run's pairs.
 
 TEACHER_DIR/distilled/ (DISTILLED_DIR)
@@ -87,6 +90,7 @@ class DistillConfig:
     physics: float = 0.0  # weight of the dynamics-defect loss on the student's samples (0: off)
     t_f_weight: float = 1.0  # weight of the t_f row in the MSE to the teacher (the defect pulls on it)
     init_from: str | None = None  # a distilled dir of the same teacher: its student starts the run, its pairs serve
+    optimum_weight: float = 0.0  # weight of the MSE to the optimizer's solution of the pair's problem (0: off)
 
     def run_identity(self) -> dict[str, Any]:
         """What a resumed training run must agree on beyond the pairs."""
@@ -196,12 +200,16 @@ class Pairs:
     cond: torch.Tensor
     values: torch.Tensor
     x0: torch.Tensor
+    optimum: torch.Tensor | None = None  # the optimizer's solution of the pair's problem (scaled)
+    has_optimum: torch.Tensor | None = None  # (N,) bool: the problem converged in the store
 
     def __len__(self) -> int:
         return len(self.x_T)
 
     def take(self, idx) -> "Pairs":
-        return Pairs(self.x_T[idx], self.cond[idx], self.values[idx], self.x0[idx])
+        optimum = None if self.optimum is None else self.optimum[idx]
+        has = None if self.has_optimum is None else self.has_optimum[idx]
+        return Pairs(self.x_T[idx], self.cond[idx], self.values[idx], self.x0[idx], optimum, has)
 
 
 def _pairs_of(run: Path) -> Path:
@@ -259,7 +267,7 @@ class DefectLoss:
 
 # --- the distillation run -------------------------------------------------------------------
 
-RUN_IDENTITY_FIELDS = ("physics", "t_f_weight", "init_from")
+RUN_IDENTITY_FIELDS = ("physics", "t_f_weight", "init_from", "optimum_weight")
 # a run saved before these settings existed had their defaults
 RUN_IDENTITY_DEFAULTS = {f.name: f.default for f in fields(DistillConfig) if f.name in RUN_IDENTITY_FIELDS}
 
@@ -278,6 +286,7 @@ class Distiller:
         self.out = Path(config.out) if config.out is not None else self.teacher_dir / DISTILLED_DIR
         self.pairs_dir = _pairs_of(Path(config.init_from)) if config.init_from is not None else self.out / "pairs"
         store = TrajectoryStore.open(config.data)
+        self.store = store
         self.identity = {"teacher_sha256": weights_sha256(self.teacher_dir), "dataset_fingerprint": store.fingerprint(),
                          **config.pair_identity()}
         state = read_training_state(self.out) if resume else None
@@ -396,19 +405,34 @@ class Distiller:
                 raise ModelError(f"{self._chunk_path(c)}: unreadable teacher pairs ({exc}); remove it and "
                                  f"rerun to regenerate it") from None
         arrays = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-        is_val = arrays.pop("index") % self.config.val_every_index == 0
+        pair_index = arrays.pop("index")
+        is_val = pair_index % self.config.val_every_index == 0
         if is_val.all() or not is_val.any():  # tiny runs: keep at least one pair of each
             is_val = np.zeros(len(is_val), bool)
             is_val[0] = True
         tensors = {k: torch.as_tensor(v, device=self.device) for k, v in arrays.items()}
+        if self.config.optimum_weight > 0:
+            tensors["optimum"], tensors["has_optimum"] = self._optima_of(pair_index)
         every = Pairs(**tensors)
         self.train = every.take(torch.as_tensor(~is_val, device=self.device))
         self.val = every.take(torch.as_tensor(is_val, device=self.device))
 
+    def _optima_of(self, pair_index: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+        """The scaled optimizer solution of each pair's problem (zeros where it did not converge)."""
+        done = self.store.read("converged", fields=["index", "z", "t_f"])
+        row = {int(i): k for k, i in enumerate(done["index"])}
+        where = np.array([row.get(int(i), -1) for i in pair_index])
+        has = where >= 0
+        optimum = torch.zeros((len(pair_index), N_CHANNELS, self.teacher.K), dtype=torch.float32)
+        if has.any():
+            optimum[torch.as_tensor(has)] = self.teacher.scaler.encode(done["z"][where[has]], done["t_f"][where[has]])
+        return optimum.to(self.device), torch.as_tensor(has, device=self.device)
+
     # --- training ------------------------------------------------------------------------
     def loss_on(self, net: nn.Module, pairs: Pairs) -> torch.Tensor:
         """Mean squared error to the teacher's sample over the entries that are not inpainted,
-        plus `physics` x the sample's mean squared dynamics defect (DefectLoss)."""
+        plus `optimum_weight` x the same to the optimizer's solution (pairs that have one), plus
+        `physics` x the sample's mean squared dynamics defect (DefectLoss)."""
         x = torch.where(self.mask, pairs.values, pairs.x_T)
         pred = student_forward(net, x, pairs.cond)
         weight = (~self.mask).float().expand_as(pred)
@@ -416,6 +440,9 @@ class Distiller:
             weight = weight.clone()
             weight[:, TF_ROW] *= self.config.t_f_weight
         loss = ((pred - pairs.x0) ** 2 * weight).sum() / weight.sum()
+        if self.config.optimum_weight > 0 and pairs.has_optimum.any():
+            w_opt = weight * pairs.has_optimum.view(-1, 1, 1).float()
+            loss = loss + self.config.optimum_weight * ((pred - pairs.optimum) ** 2 * w_opt).sum() / w_opt.sum()
         if self.defects is not None:
             sample = torch.where(self.mask, pairs.values, self.teacher.scaler.clip_x0()(pred))  # as draw() returns it
             loss = loss + self.config.physics * self.defects(sample)
@@ -482,6 +509,7 @@ class Distiller:
                             "problems": len(self.problems)},
                 "train": {"step": self.step, "val_loss": self.history[-1]["val_loss"] if self.history else None,
                           "config": asdict(self.config)},
+                "optimum_weight": self.config.optimum_weight,
                 "physics": None if self.defects is None else {"weight": self.config.physics,
                                                               "t_f_weight": self.config.t_f_weight,
                                                               "group_scales": self.defects.group_scales}}
