@@ -14,9 +14,17 @@ MODEL_DIR  := data/models/unet1d-seed1
 # seed-1 dataset), so a retrained default still composes with it.
 TRAIN_ARGS := --arch unet1d --batch 100 --steps 14000 --seed 0 --scaler-from src/trajdiffuser/models/default
 # Its one-step distilled sampler (land's warm starts): teacher pairs ~8 min, training ~1 h;
-# then a fine-tune in which the student's samples also pay their dynamics defects (~20 min).
+# then fine-tunes in which the student's samples also pay their dynamics defects (~20 min),
+# and then, in three rounds of ~22 min with a growing defect weight, also their distance to
+# the optimizer's solutions of the training problems (the shipped student is OPT3's).
 DISTILL_ARGS := --steps 20000 --batch 256 --seed 0
 PHYSICS_ARGS := --physics 0.1 --steps 6000 --batch 256 --lr 1e-4 --seed 0
+OPT1_ARGS    := --physics 1 --optimum-weight 1 --steps 6000 --batch 256 --lr 3e-4 --seed 0
+OPT2_ARGS    := --physics 3 --optimum-weight 2 --steps 8000 --batch 256 --lr 2e-4 --seed 0
+OPT3_ARGS    := --physics 10 --optimum-weight 3 --steps 8000 --batch 256 --lr 2e-4 --seed 0
+# one fine-tune: $(call finetune,FROM,TO,ARGS), resumed when a run exists
+finetune = $(VENV)/bin/trajdiffuser distill --data $(DATA) --model $(MODEL_DIR) --init-from $(MODEL_DIR)/$(1) \
+	--out $(MODEL_DIR)/$(2) $(3) $$(test -f $(MODEL_DIR)/$(2)/train_state.json && echo --resume)
 # The shipped 3-DoF drag model (for --compose product:drag): minutes; trained in the shipped
 # model's scaled space (train's --scaler-from defaults to it).
 DRAG_DATA      := data/drag-seed1
@@ -51,11 +59,12 @@ model: dataset
 	cp $(MODEL_DIR)/model.json $(MODEL_DIR)/model.safetensors src/trajdiffuser/models/default/
 	$(VENV)/bin/trajdiffuser distill --data $(DATA) --model $(MODEL_DIR) $(DISTILL_ARGS) \
 		$$(test -f $(MODEL_DIR)/distilled/train_state.json && echo --resume)
-	$(VENV)/bin/trajdiffuser distill --data $(DATA) --model $(MODEL_DIR) --init-from $(MODEL_DIR)/distilled \
-		--out $(MODEL_DIR)/distilled-physics $(PHYSICS_ARGS) \
-		$$(test -f $(MODEL_DIR)/distilled-physics/train_state.json && echo --resume)
+	$(call finetune,distilled,distilled-physics,$(PHYSICS_ARGS))
+	$(call finetune,distilled-physics,distilled-opt1,$(OPT1_ARGS))
+	$(call finetune,distilled-opt1,distilled-opt2,$(OPT2_ARGS))
+	$(call finetune,distilled-opt2,distilled-opt3,$(OPT3_ARGS))
 	mkdir -p src/trajdiffuser/models/default/distilled
-	cp $(MODEL_DIR)/distilled-physics/student.json $(MODEL_DIR)/distilled-physics/student.safetensors \
+	cp $(MODEL_DIR)/distilled-opt3/student.json $(MODEL_DIR)/distilled-opt3/student.safetensors \
 		src/trajdiffuser/models/default/distilled/
 
 drag-model: install

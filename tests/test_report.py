@@ -49,3 +49,20 @@ def test_evaluate_optimality_cli(capsys):
     assert set(r["table"]) == {"M", "Z", "X", "Y", "Vz", "Vx", "Vy", "q0", "q1", "q2", "q3", "wx", "wy", "Tz", "Tx", "Ty"}
     assert main(["evaluate", "optimality", "--project", "2"]) == 2
     assert "--protocol conditional" in capsys.readouterr().err
+
+
+def test_a_two_stage_draw_poses_the_problem_with_ddim_and_draws_the_trajectory_for_it():
+    """The paper's protocol with another sampler: the DDIM sample's node 0 poses the problem,
+    and the trajectory whose MSE counts is the distilled sampler's for that problem."""
+    from trajdiffuser.diffusion import TrajDiffuser
+    from trajdiffuser.evaluate.paper import _redrawn, problem_from_sample
+
+    model = TrajDiffuser.load()
+    drawn = model.sample(None, n=2, seed=3)
+    cases = _redrawn(model, [(None, z, t) for z, t in zip(drawn.z, drawn.t_f)], "distilled", None, 3)
+    for i, ((problem, z, t_f), z_ddim) in enumerate(zip(cases, drawn.z)):
+        assert problem == problem_from_sample(z_ddim)
+        state0 = np.array([*problem.r0, *problem.v0, *problem.q0, *problem.omega0, problem.m_wet])
+        np.testing.assert_allclose(z[:14, 0], state0, atol=1e-5)  # drawn for the posed problem
+        np.testing.assert_allclose(z, model.sample(problem, n=1, sampler="distilled", seed=3 + i).z[0])
+        assert not np.allclose(z, z_ddim) and t_f > 0

@@ -673,6 +673,9 @@ def _add_evaluate(sub, fmt) -> None:
     o.add_argument("--seed", type=int, default=0, help="sampling seed (default 0)")
     o.add_argument("--heldout-seed", type=int, default=2, help="conditional: problems' root seed (default 2)")
     o.add_argument("--steps", type=_positive_int, help="DDIM steps (default: the sampler's)")
+    o.add_argument("--sampler", choices=("ddim", "ddpm", "distilled"), default="ddim",
+                   help="sampler of the conditioned samples (default ddim); in the paper protocols another "
+                        "sampler redraws each trajectory for the problem its DDIM sample poses")
     _add_project_arg(o, "each conditional sample before the warm start (default 0)")
     o.add_argument("--json", action="store_true", help="print the result as one JSON object")
     o.set_defaults(func=cmd_evaluate_optimality)
@@ -688,7 +691,8 @@ def cmd_evaluate_optimality(args: argparse.Namespace) -> int:
         raise UserError("--project needs --protocol conditional (a projection needs the problem's boundary values)")
     r = degree_of_optimality(model, n=args.n, seed=args.seed, steps=args.steps,
                              conditional_seed=args.heldout_seed if conditional else None,
-                             project=args.project or 0, vehicle=args.protocol == "paper-vehicle")
+                             project=args.project or 0, vehicle=args.protocol == "paper-vehicle",
+                             sampler=args.sampler)
     if args.json:
         print(_dumps(r))
         return EXIT_OK

@@ -53,7 +53,7 @@ def widest_bound_vehicle() -> Problem:
 
 def degree_of_optimality(model, n: int = 50, seed: int = 0, steps: int | None = None,
                          conditional_seed: int | None = None, project: int = 0,
-                         vehicle: bool = False) -> dict[str, Any]:
+                         vehicle: bool = False, sampler: str = "ddim") -> dict[str, Any]:
     """MSE and its std over the samples between each sample and the local optimum reached by
     warm-starting SCvx from it, per variable over the K nodes (paper Table MSE).
 
@@ -63,7 +63,12 @@ def degree_of_optimality(model, n: int = 50, seed: int = 0, steps: int | None = 
     is first projected onto the dynamics of its problem (TrajDiffuser.project), and the MSE is
     that of the projected sample. `vehicle` (paper protocol only): the samples are conditioned
     on the widest-bound vehicle the optimizer then uses, not drawn unconditionally; their
-    initial states are drawn as in the paper (TrajDiffuser.sample(..., boundary=False))."""
+    initial states are drawn as in the paper (TrajDiffuser.sample(..., boundary=False)).
+
+    `sampler`: the sampler of the conditioned samples (conditional protocol). In the paper's
+    protocols a sampler other than DDIM draws in two stages: the DDIM sample poses the problem
+    (its node-0 state), and the trajectory is then drawn by `sampler` for that problem, as
+    `land` would draw it; the MSE is that trajectory's."""
     if vehicle and (conditional_seed is not None or project):
         raise ValueError("vehicle=True is a variant of the paper protocol: no conditional_seed, no projection")
     per_var: dict[str, list[float]] = {k: [] for k in PAPER_ROWS}
@@ -72,12 +77,14 @@ def degree_of_optimality(model, n: int = 50, seed: int = 0, steps: int | None = 
         sample = model.sample(widest_bound_vehicle() if vehicle else None, n=n, steps=steps, seed=seed,
                               boundary=not vehicle)
         cases = [(None, z, t) for z, t in zip(sample.z, sample.t_f)]
+        if sampler != "ddim":
+            cases = _redrawn(model, cases, sampler, steps, seed)
     else:
         cases = []
         for i in range(n):
             problem = sample_problem(conditional_seed, i)
             if problem.infeasibility_reason() is None:
-                s = model.sample(problem, n=1, steps=steps, seed=seed + i)
+                s = model.sample(problem, n=1, steps=steps, seed=seed + i, sampler=sampler)
                 cases.append((problem, s.z[0], s.t_f[0]))
     for problem, z, t_f in cases:
         if not (np.all(np.isfinite(z)) and math.isfinite(t_f) and t_f > 0 and z[13, 0] > WIDEST_BOUNDS["m_dry"]):
@@ -104,10 +111,28 @@ def degree_of_optimality(model, n: int = 50, seed: int = 0, steps: int | None = 
     protocol = (f"conditional on held-out seed {conditional_seed}" if conditional_seed is not None
                 else "paper (conditioned on the widest-bound vehicle, initial states drawn)" if vehicle
                 else "paper (unconditional, widest bounds)")
-    return {"protocol": protocol,
+    if sampler != "ddim" and conditional_seed is None:
+        protocol += f"; trajectories redrawn by the {sampler} sampler for the problem each DDIM sample poses"
+    return {"protocol": protocol, "sampler": sampler,
             "n_samples": len(cases), "n_converged": n_used, "statuses": statuses, "table": table,
             "project_iterations": project,
             "all_below_paper": bool(n_used and all(r["below_paper"] for r in table.values()))}
+
+
+def _redrawn(model, cases: list, sampler: str, steps: int | None, seed: int) -> list:
+    """For each (None, z, t_f) of the paper's protocol: (the problem z poses, a trajectory drawn
+    for it by `sampler`). Samples that pose no valid problem are kept as they are, to be
+    counted invalid by the caller."""
+    out = []
+    for i, (_, z, t_f) in enumerate(cases):
+        try:
+            problem = problem_from_sample(z)
+        except Exception:  # counted by the caller, which poses it again
+            out.append((None, z, t_f))
+            continue
+        s = model.sample(problem, n=1, steps=steps, seed=seed + i, sampler=sampler)
+        out.append((problem, s.z[0], s.t_f[0]))
+    return out
 
 
 def runtime(model, counts: tuple[int, ...] = (1, 10, 50, 100), seed: int = 0, steps: int | None = None,

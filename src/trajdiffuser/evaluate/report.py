@@ -77,6 +77,10 @@ def make_report(out_dir: str | Path, budget: str = "small", model=None, progress
                              "conditional": degree_of_optimality(model, n=b["mse_n"], conditional_seed=HELDOUT_SEED),
                              "conditional_projected": degree_of_optimality(
                                  model, n=b["mse_n"], conditional_seed=HELDOUT_SEED, project=EVAL_PROJECT)}
+    if model.student is not None:  # land's sampler
+        results["optimality"]["paper_distilled"] = degree_of_optimality(model, n=b["mse_n"], sampler="distilled")
+        results["optimality"]["conditional_distilled"] = degree_of_optimality(
+            model, n=b["mse_n"], conditional_seed=HELDOUT_SEED, sampler="distilled")
     step("degree of optimality")
     results["runtime"] = runtime(model, counts=b["runtime_counts"], include_ddpm=b["ddpm"])
     plot_runtime(results["runtime"], out / "runtime.png")
@@ -211,7 +215,10 @@ def _quality_section(r: dict[str, Any], out: Path) -> Section:
 OPTIMALITY_COLUMNS = {"paper": "paper protocol (unconditional)",
                       "paper_vehicle": "paper protocol, samples conditioned on the widest-bound vehicle",
                       "conditional": "conditional (held-out problems)",
-                      "conditional_projected": f"conditional, projected ({EVAL_PROJECT} steps)"}
+                      "conditional_projected": f"conditional, projected ({EVAL_PROJECT} steps)",
+                      "paper_distilled": "paper protocol, each trajectory redrawn by the distilled sampler "
+                                         "for the problem its DDIM sample poses",
+                      "conditional_distilled": "conditional, distilled sampler (land's)"}
 
 
 def _optimality_section(r: dict[str, Any]) -> Section:
