@@ -26,8 +26,8 @@ line's (docs/benchmarks.md); the student is trained on its samples, so it can be
 close them. `optimum_weight` > 0 adds the MSE to the optimizer's solution of the pair's
 problem, where the training store has one: the teacher's samples are not on the dynamics, so
 the defect alone pulls the student away from them to the nearest trajectory that is, not to
-the optimum; the optimum is on the dynamics, so the two terms agree. `init_from` starts the student from an earlier run's (a fine-tune) and uses that
-run's pairs.
+the optimum; the optimum is on the dynamics, so the two terms agree. `init_from` starts the
+student from an earlier run's (a fine-tune) and uses that run's pairs.
 
 TEACHER_DIR/distilled/ (DISTILLED_DIR)
     student.json, student.safetensors   EMA weights, network config, the teacher's weights
