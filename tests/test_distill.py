@@ -280,3 +280,30 @@ def test_optimum_weight_pulls_the_student_to_the_optimizers_solutions(small_stor
     tuned.run()
     assert optimum_mse(tuned.ema.module) < 0.8 * before
     assert json.loads((tmp_path / "opt" / "student.json").read_text())["optimum_weight"] == 5.0
+
+
+def test_the_shipped_student_draws_near_the_dynamics_and_the_optimal_t_f():
+    """The package's student (land's sampler) on held-out problems of seed 2 (training: seed 1):
+    every state group's mean defect well below the straight-line guess's and t_f near the
+    optimizer's. Bounds looser than the issue's (<= 0.25, 10 %) for 4 problems x 4 samples;
+    docs/benchmarks.md has the 20 x 10 measurement."""
+    from trajdiffuser.evaluate.metrics import STATE_GROUPS, group_violations, node_defects, straight_line_guess
+    from trajdiffuser.optimizer import solve
+
+    model = TrajDiffuser.load()
+    problems = [p for p in (sample_problem(2, i) for i in range(8)) if p.infeasibility_reason() is None][:4]
+    drawn, line, t_f_errors = {g: [] for g in STATE_GROUPS}, {g: [] for g in STATE_GROUPS}, []
+    for p in problems:
+        s = model.sample(p, n=4, sampler="distilled", seed=0)
+        guess = straight_line_guess(p)
+        for g, v in group_violations(node_defects(guess.z, guess.t_f, p)).items():
+            line[g].append(np.mean(v))
+        for z, t_f in zip(s.z, s.t_f):
+            for g, v in group_violations(node_defects(z, t_f, p)).items():
+                drawn[g].append(np.mean(v))
+        result = solve(p)
+        if result.converged:
+            t_f_errors.append(abs(np.median(s.t_f) - result.t_f) / result.t_f)
+    ratios = {g: np.mean(drawn[g]) / np.mean(line[g]) for g in STATE_GROUPS}
+    assert all(r < 0.45 for r in ratios.values()), ratios
+    assert len(t_f_errors) >= 3 and np.median(t_f_errors) < 0.15, t_f_errors
