@@ -35,9 +35,8 @@ from collections.abc import Callable, Sequence
 
 import torch
 
-from ..diffusion.representation import TF_ROW, TrajectoryScaler
+from ..diffusion.representation import TrajectoryScaler
 from ..diffusion.schedule import NoiseSchedule
-from ..layout import N_ROWS
 
 ConstraintFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
@@ -179,13 +178,11 @@ class ConstraintEnergy(Energy):
         self.lam = float(lam)
         self.negate = bool(negate)
         self.cap = None if cap is None else float(cap)  # negate: count the satisfied amount up to cap only
-        self.center = torch.as_tensor(scaler.center, dtype=torch.float64)
-        self.scale = torch.as_tensor(scaler.scale, dtype=torch.float64)
+        self.scaler = scaler
 
     def decode(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Scaled images (N, 18, K) -> physical z (N, 17, K) and t_f (N,), keeping the graph."""
-        img = x * self.scale.to(x) + self.center.to(x)
-        return img[:, :N_ROWS, :], img[:, TF_ROW, :].mean(dim=1)
+        return self.scaler.decode_differentiable(x)
 
     def violation(self, x: torch.Tensor) -> torch.Tensor:
         """g at the decoded x: (N, M), > 0 where violated."""

@@ -251,17 +251,14 @@ class DefectLoss:
         for g in STATE_GROUPS:
             row_scale[GROUPS[g]] = self.group_scales[g]
         self._row_scale = torch.as_tensor(row_scale, dtype=torch.float32, device=device).view(1, -1, 1)
-        self._scale = torch.as_tensor(scaler.scale, dtype=torch.float32, device=device)
-        self._center = torch.as_tensor(scaler.center, dtype=torch.float32, device=device)
+        self._scaler = scaler
         self._dynamics = Dynamics6DoF(reference[0])  # the constants (g, J, r_T, alpha) of the store
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
         from ..compose.dynamics import interval_defects
-        from .representation import N_ROWS
 
-        img = x * self._scale + self._center
-        z, t_f = img[:, :N_ROWS], img[:, TF_ROW].mean(dim=1).clamp(min=self.T_F_FLOOR)
-        d = interval_defects(z, t_f, self._dynamics, substeps=self.SUBSTEPS) / self._row_scale
+        z, t_f = self._scaler.decode_differentiable(x)
+        d = interval_defects(z, t_f.clamp(min=self.T_F_FLOOR), self._dynamics, substeps=self.SUBSTEPS) / self._row_scale
         return (d ** 2).mean()
 
 

@@ -94,6 +94,13 @@ class TrajectoryScaler:
         img = np.concatenate([z, np.repeat(np.asarray(t_f, float).reshape(-1, 1, 1), self.K, axis=2)], axis=1)
         return torch.as_tensor((img - self.center) / self.scale, dtype=torch.float32)
 
+    def decode_differentiable(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Scaled images (N, 18, K) -> physical z (N, 17, K) and t_f (N,) in x's dtype and
+        device, keeping the autograd graph (for losses and energies in physical units)."""
+        img = x * torch.as_tensor(self.scale, dtype=x.dtype, device=x.device) \
+            + torch.as_tensor(self.center, dtype=x.dtype, device=x.device)
+        return img[:, :N_ROWS, :], img[:, TF_ROW, :].mean(dim=1)
+
     def decode(self, x: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
         """Scaled images (N, 18, K) -> physical z (N, 17, K) and t_f (N,), float64."""
         img = x.detach().cpu().double().numpy() * self.scale + self.center
