@@ -119,13 +119,16 @@ def test_ctrl_c_or_sigterm_commits_then_resumes(reference, tmp_path, sig, starte
     assert TrajectoryStore.open(out).fingerprint() == reference.fingerprint()
 
 
-def test_ray_executor_writes_the_same_store(reference, tmp_path):
+def test_ray_executor_writes_the_same_store(reference, warm_store, tmp_path):
     pytest.importorskip("ray")
     out = tmp_path / "data"
     # a generous per-problem limit (not part of a record's identity): on a loaded machine the
     # first task of each new Ray worker (start-up, imports, subproblem compile) ran past 20 s
     generate(_config(out, executor="ray", time_limit_s=300.0))
     assert TrajectoryStore.open(out).fingerprint() == reference.fingerprint()
+    # warm-started: the guesses travel in the tasks, so Ray workers need no model
+    generate(_config(tmp_path / "warm", executor="ray", time_limit_s=300.0, warm_start=""))
+    assert TrajectoryStore.open(tmp_path / "warm").fingerprint() == warm_store.fingerprint()
 
 
 def test_resume_with_other_arguments_is_refused(reference, tmp_path):
@@ -245,3 +248,64 @@ def _wait_for_commits(out: Path, at_least: int, proc: subprocess.Popen, timeout:
             pass  # not created yet
         time.sleep(0.05)
     raise AssertionError("no commits within the timeout")
+
+
+# --- generation warm-started by TrajDiffuser (dataset/warm.py) ---------------------------
+
+@pytest.fixture(scope="module")
+def warm_store(tmp_path_factory) -> TrajectoryStore:
+    out = tmp_path_factory.mktemp("warm_store") / "data"
+    generate(_config(out, warm_start=""))
+    return TrajectoryStore.open(out)
+
+
+def test_warm_started_generation_converges_where_cold_does_in_fewer_iterations(reference, warm_store):
+    from trajdiffuser.diffusion.distill import weights_sha256
+    from trajdiffuser.diffusion.checkpoint import SHIPPED_MODEL
+
+    info, cold = warm_store.info(), reference.info()
+    assert info["warm_start"]["model_sha256"] == weights_sha256(SHIPPED_MODEL)
+    assert info["warm_start"]["sampler"] == "distilled"
+    assert info["status_counts"] == cold["status_counts"]  # seed 3: the same 9 converge, 1 infeasible
+    by_start = info["converged_by_start"]
+    assert by_start["cold"] == 0 and by_start["warm"] + by_start["cold_fallback"] == info["n_converged"]
+    assert by_start["warm"] >= info["n_converged"] - 1
+    warm, ref = warm_store.read(), reference.read()
+    assert warm["index"].tolist() == ref["index"].tolist()
+    # every converged record passed the optimizer's nonlinear check; most reach the cold optimum
+    same_optimum = np.abs(warm["t_f"] - ref["t_f"]) < 1e-3
+    assert same_optimum.sum() >= len(same_optimum) - 2
+    assert np.median(warm["iterations"]) <= 0.6 * np.median(ref["iterations"])
+
+
+def test_warm_started_generation_resumes_to_the_same_store(warm_store, tmp_path):
+    out = tmp_path / "data"
+    generate(_config(out, n=4, warm_start="", workers=1))
+    summary = generate(_config(out, warm_start=""))
+    assert summary.n_skipped == 4 and summary.n_solved == N - 4
+    assert TrajectoryStore.open(out).fingerprint() == warm_store.fingerprint()
+
+
+def test_cold_and_warm_started_stores_do_not_mix(reference, warm_store, tmp_path, capsys):
+    with pytest.raises(StoreError, match="different warm_start"):
+        generate(_config(reference.path, warm_start=""))
+    with pytest.raises(StoreError, match="different warm_start"):
+        generate(_config(warm_store.path))
+    assert main(["generate", "--n", "2", "--seed", "0", "--out", str(tmp_path / "d"),
+                 "--warm-start", str(tmp_path / "no-model")]) == 2
+    assert "not a trajdiffuser model directory" in capsys.readouterr().err
+    assert not (tmp_path / "d").exists()  # refused before the store is made
+
+
+def test_a_store_from_before_the_start_array_reads_as_cold(reference, tmp_path):
+    import shutil
+
+    out = tmp_path / "data"
+    shutil.copytree(reference.path, out)
+    shutil.rmtree(out / "start")
+    old = TrajectoryStore.open(out)
+    assert old.fingerprint() == reference.fingerprint()
+    assert old.read(status=None, fields=["start"])["start"].tolist() == [0] * N
+    assert old.info()["converged_by_start"]["cold"] == reference.info()["n_converged"]
+    generate(_config(out, n=N + 2))  # resumes, writing the arrays it has
+    assert TrajectoryStore.open(out).info()["n_total"] == N + 2

@@ -133,38 +133,55 @@ def bench_solvers(n: int = 10, seed: int = 0,
 
 
 def bench_generate(n: int = 200, seed: int = 0, solver: str = "clarabel", workers: tuple[int, ...] = (1, 2),
-                   progress_factory=None) -> dict:
-    """Converged trajectories per second of `generate` with 1 and 2 local workers.
+                   progress_factory=None, warm_start: str | None = None) -> dict:
+    """Converged trajectories per second of `generate` with 1 and 2 local workers; with
+    `warm_start` (a model directory, "" = the shipped model) also of the generation whose
+    initial guesses TrajDiffuser draws, under "warm_start".
 
     Each run writes a fresh temporary store and is timed end to end: worker start-up (spawn,
-    imports, first subproblem build), solving, and writing the store.
+    imports, first subproblem build), solving, and writing the store; a warm run also loads
+    the model in the writing process.
     """
+    report = {"n": n, "seed": seed, "solver": solver, "version": __version__, "machine": machine_info(),
+              "date": datetime.now(timezone.utc).isoformat(timespec="seconds")}
+    report.update(_generation_rates(n, seed, solver, workers, progress_factory, None))
+    if warm_start is not None:
+        report["warm_start"] = {"model": warm_start or "shipped",
+                                **_generation_rates(n, seed, solver, workers, progress_factory, warm_start)}
+    return report
+
+
+def _generation_rates(n: int, seed: int, solver: str, workers: tuple[int, ...], progress_factory,
+                      warm_start: str | None) -> dict:
     import tempfile
     from pathlib import Path
 
     from .dataset import GenerateConfig, generate
 
     runs = {}
+    label = "warm-started, " if warm_start is not None else ""
     with tempfile.TemporaryDirectory(prefix="trajdiffuser-bench-") as tmp:
         for w in workers:
-            config = GenerateConfig(n=n, seed=seed, out=Path(tmp) / f"w{w}", workers=w, solver=solver)
-            progress = progress_factory(f"{w} worker(s)") if progress_factory else None
+            config = GenerateConfig(n=n, seed=seed, out=Path(tmp) / f"w{w}", workers=w, solver=solver,
+                                    warm_start=warm_start)
+            progress = progress_factory(f"{label}{w} worker(s)") if progress_factory else None
             if progress is not None:
                 with progress:
                     summary = generate(config, progress)
             else:
                 summary = generate(config)
             runs[w] = summary
-    report = {"n": n, "seed": seed, "solver": solver, "version": __version__, "machine": machine_info(),
-              "date": datetime.now(timezone.utc).isoformat(timespec="seconds")}
+    out: dict = {}
     for w, s in runs.items():
         key = "rate_1_worker" if w == 1 else f"rate_{w}_workers"
-        report[key] = s.rate_converged
-        report[f"run_{w}"] = {"wall_s": s.wall_s, "converged": s.counts.get("converged", 0),
-                              "counts": {k: v for k, v in s.counts.items() if v}}
-    if 1 in runs and 2 in runs and report["rate_1_worker"] > 0:
-        report["speedup_2_vs_1"] = report["rate_2_workers"] / report["rate_1_worker"]
-    return report
+        out[key] = s.rate_converged
+        out[f"run_{w}"] = {"wall_s": s.wall_s, "converged": s.counts.get("converged", 0),
+                           "counts": {k: v for k, v in s.counts.items() if v}}
+        if warm_start is not None:
+            out[f"run_{w}"]["converged_by_start"] = s.starts
+    if 1 in runs and 2 in runs and out["rate_1_worker"] > 0:
+        out["speedup_2_vs_1"] = out["rate_2_workers"] / out["rate_1_worker"]
+    return out
 
 
 def bench_warmstart(n: int = 50, seed: int = 2, model=None, samples: int | None = None, progress=None) -> dict:

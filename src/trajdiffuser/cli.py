@@ -377,8 +377,17 @@ def _add_generate(sub, fmt) -> None:
                         "PD control from each problem's r0, v0 (rows r, v, T; for `--compose product:drag`)")
     p.add_argument("--time-limit", type=float, default=20.0, metavar="S",
                    help="per-problem time limit in seconds (default 20); a worker hung past 2x+10 s is replaced")
+    _add_warm_start_arg(p)
     p.add_argument("--json", action="store_true", help="print the run summary as one JSON object")
     p.set_defaults(func=cmd_generate)
+
+
+WARM_START_HELP = ("TrajDiffuser draws each problem's initial guess (the shipped model, or MODEL_DIR); a guess "
+                   "that does not converge falls back to the cold start")
+
+
+def _add_warm_start_arg(p: argparse.ArgumentParser, help: str = WARM_START_HELP) -> None:
+    p.add_argument("--warm-start", nargs="?", const="", metavar="MODEL_DIR", help=help)
 
 
 def cmd_generate(args: argparse.Namespace) -> int:
@@ -389,7 +398,7 @@ def cmd_generate(args: argparse.Namespace) -> int:
         raise UserError(f"--time-limit must be > 0 seconds, got {args.time_limit}")
     config = GenerateConfig(n=args.n, seed=args.seed, out=args.out, workers=args.workers, executor=args.executor,
                             ray_address=args.ray_address, solver=args.solver, stc_aoa=args.stc_aoa,
-                            time_limit_s=args.time_limit, dynamics=args.dynamics)
+                            time_limit_s=args.time_limit, dynamics=args.dynamics, warm_start=args.warm_start)
     try:
         with CountsProgress("generate") as progress:
             summary = generate(config, progress)
@@ -402,8 +411,12 @@ def cmd_generate(args: argparse.Namespace) -> int:
         print(_dumps(summary.to_dict()))
     else:
         counts = ", ".join(f"{k} {v}" for k, v in summary.counts.items() if v) or "nothing to do"
+        starts = ""
+        if args.warm_start is not None:
+            starts = (f"; converged from the warm start {summary.starts.get('warm', 0)}, "
+                      f"by the cold fallback {summary.starts.get('cold_fallback', 0)}")
         print(f"{summary.path}: solved {summary.n_solved} ({counts}), {summary.n_skipped} already stored; "
-              f"{summary.wall_s:.1f} s, {summary.rate_converged:.2f} converged/s")
+              f"{summary.wall_s:.1f} s, {summary.rate_converged:.2f} converged/s{starts}")
     return EXIT_OK
 
 
@@ -816,6 +829,7 @@ def _add_bench(sub, fmt) -> None:
                                      "local workers; converged trajectories per second of each, end to end.")
     _add_sample_args(g, n_default=200)
     g.add_argument("--solver", choices=SOLVER_CHOICES, default="clarabel", help="conic solver (default clarabel)")
+    _add_warm_start_arg(g, "also measure generation warm-started by TrajDiffuser (the shipped model, or MODEL_DIR)")
     g.set_defaults(func=cmd_bench_generate)
     w = kinds.add_parser("warmstart", formatter_class=fmt, epilog=EXIT_CODES_EPILOG,
                          help="cold SCvx vs land (TrajDiffuser warm start) on held-out problems",
@@ -862,7 +876,8 @@ def cmd_bench_generate(args: argparse.Namespace) -> int:
     from .bench import bench_generate
     from .progress import CountsProgress
 
-    report = bench_generate(n=args.n, seed=args.seed, solver=args.solver, progress_factory=CountsProgress)
+    report = bench_generate(n=args.n, seed=args.seed, solver=args.solver, progress_factory=CountsProgress,
+                            warm_start=args.warm_start)
     print(_dumps(report) if args.json else _table(list(_flatten(report))))
     return EXIT_OK
 

@@ -1,6 +1,8 @@
 """Executors: run `solve_task` over many tasks and yield records as they finish.
 
 Both executors share one contract, `run(tasks) -> iterator of records` (any order), and both
+take tasks from `tasks` (a sized iterable) only as a worker frees up, so tasks whose warm start
+is drawn on demand (warm.py) are drawn just in time; and both
 turn a task that crashes its worker or overruns the hard time limit into a failure record,
 so one bad problem never stops a run.
 
@@ -18,9 +20,8 @@ import multiprocessing as mp
 import os
 import signal
 import time
-from collections import deque
 from multiprocessing.connection import wait
-from typing import Any, Callable, Iterable, Iterator
+from typing import Any, Callable, Collection, Iterator
 
 from ..errors import UserError
 from .records import Task, empty_record, solve_task, task_problem
@@ -55,6 +56,9 @@ TaskFn = Callable[[Task], dict[str, Any]]
 def _worker_main(conn, task_fn: TaskFn) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
     limit_threads()
+    # import the optimizer before the first task arrives, while the parent may still be busy
+    # (loading the model of a warm-started run): the two overlap instead of adding up
+    from .. import optimizer  # noqa: F401
     while True:
         try:
             task = conn.recv()
@@ -113,20 +117,19 @@ class LocalExecutor:
         # spawn: a clean interpreter per worker (no fork of the parent's threads or progress bar)
         self._ctx = mp.get_context("spawn")
 
-    def run(self, tasks: Iterable[Task]) -> Iterator[dict[str, Any]]:
-        queue = deque(tasks)
-        pool = [_Worker(self._ctx, self.task_fn) for _ in range(min(self.workers, max(len(queue), 1)))]
+    def run(self, tasks: Collection[Task]) -> Iterator[dict[str, Any]]:
+        pool = [_Worker(self._ctx, self.task_fn) for _ in range(min(self.workers, max(len(tasks), 1)))]
+        queue = iter(tasks)
         try:
             for w in pool:
-                if queue:
-                    w.submit(queue.popleft())
+                _submit_next(w, queue)
             while any(w.task is not None for w in pool):
                 yield from self._collect(pool, queue)
         finally:
             for w in pool:
                 w.stop() if w.task is None else w.kill()
 
-    def _collect(self, pool: list[_Worker], queue: deque) -> Iterator[dict[str, Any]]:
+    def _collect(self, pool: list[_Worker], queue: Iterator[Task]) -> Iterator[dict[str, Any]]:
         busy = [w for w in pool if w.task is not None]
         ready = wait([w.conn for w in busy] + [w.process.sentinel for w in busy], timeout=0.5)
         now = time.perf_counter()
@@ -150,9 +153,14 @@ class LocalExecutor:
                 w = pool[i] = _Worker(self._ctx, self.task_fn)
             else:
                 w.task = None
-            if queue:
-                w.submit(queue.popleft())
+            _submit_next(w, queue)
             yield record
+
+
+def _submit_next(worker: _Worker, queue: Iterator[Task]) -> None:
+    task = next(queue, None)
+    if task is not None:
+        worker.submit(task)
 
 
 # ---------------------------------------------------------------------------------------
@@ -185,17 +193,21 @@ class RayExecutor:
                 ray.init(num_cpus=self.workers or os.cpu_count(), **kwargs)
         return max(int(ray.cluster_resources().get("CPU", 1)), 1)
 
-    def run(self, tasks: Iterable[Task]) -> Iterator[dict[str, Any]]:
+    def run(self, tasks: Collection[Task]) -> Iterator[dict[str, Any]]:
         ray = self._ray
         cpus = self._init()
         in_flight = cpus if self.workers is None else min(self.workers, cpus)
         remote = ray.remote(num_cpus=1, max_retries=0)(_ray_solve)
-        queue = deque(tasks)
+        queue = iter(tasks)
         pending: dict[Any, tuple[Task, float]] = {}
+        exhausted = False
         try:
-            while queue or pending:
-                while queue and len(pending) < in_flight:
-                    task = queue.popleft()
+            while not exhausted or pending:
+                while not exhausted and len(pending) < in_flight:
+                    task = next(queue, None)
+                    if task is None:
+                        exhausted = True
+                        break
                     pending[remote.remote(task)] = (task, time.perf_counter())
                 done, _ = ray.wait(list(pending), num_returns=1, timeout=0.5)
                 now = time.perf_counter()

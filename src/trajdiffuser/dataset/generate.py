@@ -19,8 +19,9 @@ from ..optimizer import Settings
 from ..problem import PAPER_DISTRIBUTION, Problem, StcAoa
 from ..signals import stop_signals_as_interrupt
 from .executors import make_executor
-from .records import DRAG_ROWS, PROBLEM_VECTOR_FIELDS, STATUS_CODES, STATUS_NAMES, Task
+from .records import DRAG_ROWS, PROBLEM_VECTOR_FIELDS, START_CODES, START_NAMES, STATUS_CODES, STATUS_NAMES, Task
 from .store import StoreError, TrajectoryStore
+from .warm import WarmStarts
 
 ProgressFn = Callable[[int, int, dict[str, int]], None]
 
@@ -41,12 +42,17 @@ class GenerateConfig:
     flush_interval_s: float = 5.0
     hard_limit_s: float | None = None  # default 2 * time_limit_s + 10
     dynamics: str = "6dof"  # 6dof: solve by SCvx | drag3dof: simulate the paper's 3-DoF drag model
+    # a model directory ("" = the shipped model): TrajDiffuser draws each problem's initial guess
+    # (warm.py); None: the cold start
+    warm_start: str | Path | None = None
 
     def __post_init__(self) -> None:
         if self.dynamics not in DYNAMICS:
             raise StoreError(f"--dynamics '{self.dynamics}' is not known (allowed: {', '.join(DYNAMICS)})")
         if self.dynamics == "drag3dof" and self.stc_aoa:
             raise StoreError("--stc-aoa applies to the 6dof optimizer only, not to --dynamics drag3dof")
+        if self.dynamics == "drag3dof" and self.warm_start is not None:
+            raise StoreError("--warm-start applies to the 6dof optimizer only, not to --dynamics drag3dof")
 
 
 DYNAMICS = ("6dof", "drag3dof")
@@ -59,6 +65,7 @@ class GenerateSummary:
     n_skipped: int  # already in the store (resume)
     n_solved: int  # solved by this run
     counts: dict[str, int] = field(default_factory=dict)  # this run's records by status
+    starts: dict[str, int] = field(default_factory=dict)  # this run's converged records by how they started
     wall_s: float = 0.0
     interrupted: bool = False
 
@@ -78,8 +85,9 @@ class Interrupted(Exception):
         self.summary = summary
 
 
-def store_identity(config: GenerateConfig) -> dict[str, Any]:
-    """What a store records about how its records were made (see store.IDENTITY_KEYS)."""
+def store_identity(config: GenerateConfig, warm: WarmStarts | None = None) -> dict[str, Any]:
+    """What a store records about how its records were made (see store.IDENTITY_KEYS); `warm`:
+    the model drawing the warm starts (stores without one, older ones included, have none)."""
     settings = dataclasses.asdict(Settings(solver=config.solver))
     settings.pop("time_limit_s")  # how long we wait is not part of what a record is
     template = Problem(r0=(1.0, 0.0, 0.0), v0=(0.0, 0.0, 0.0), q0=(1.0, 0.0, 0.0, 0.0), omega0=(0.0, 0.0, 0.0),
@@ -91,15 +99,17 @@ def store_identity(config: GenerateConfig) -> dict[str, Any]:
                 "problem_template": template, "settings": settings, "K": int(config.K)}
     if config.dynamics == "drag3dof":  # (6dof stores, older ones included, carry no such key)
         identity.update(dynamics="drag3dof", settings=DragPD(K=config.K).to_dict(), rows=list(DRAG_ROWS))
+    if warm is not None:
+        identity["warm_start"] = warm.identity
     return identity
 
 
-def open_or_create(config: GenerateConfig) -> TrajectoryStore:
+def open_or_create(config: GenerateConfig, warm: WarmStarts | None = None) -> TrajectoryStore:
     """The store at config.out: created if absent or an empty directory, else opened and
     checked to be ours, intact and made with the same arguments. Nothing is written to a
     path that fails these checks."""
     out = Path(config.out)
-    identity = store_identity(config)
+    identity = store_identity(config, warm)
     if out.exists() and not out.is_dir():
         raise StoreError(f"{out}: exists and is a file, not a dataset store")
     if out.is_dir() and any(out.iterdir()):
@@ -112,6 +122,7 @@ def open_or_create(config: GenerateConfig) -> TrajectoryStore:
 
 
 def pending_tasks(store: TrajectoryStore, config: GenerateConfig) -> list[Task]:
+    """The tasks of the indices the store does not hold yet (cold; warm.py adds the guesses)."""
     done = set(store.done_indices().tolist())
     identity = store_identity(config)
     settings = {**identity["settings"], "time_limit_s": config.time_limit_s}
@@ -127,10 +138,13 @@ def generate(config: GenerateConfig, progress: ProgressFn | None = None, task_fn
     if config.n < 1:
         raise StoreError(f"--n must be >= 1, got {config.n}")
     t0 = time.perf_counter()
-    store = open_or_create(config)
+    warm = _warm_starts(config)
+    store = open_or_create(config, warm)
     tasks = pending_tasks(store, config)
     summary = GenerateSummary(str(store.path), config.n, n_skipped=config.n - len(tasks), n_solved=0,
-                              counts={name: 0 for name in STATUS_CODES})
+                              counts={name: 0 for name in STATUS_CODES}, starts={name: 0 for name in START_CODES})
+    if warm is not None:
+        tasks = warm.tasks(tasks)
     hard_limit = config.hard_limit_s or 2 * config.time_limit_s + 10.0
     executor = make_executor(config.executor, config.workers, hard_limit, config.ray_address,
                              **({"task_fn": task_fn} if task_fn else {}))
@@ -144,6 +158,9 @@ def generate(config: GenerateConfig, progress: ProgressFn | None = None, task_fn
                 summary.n_solved += 1
                 name = STATUS_NAMES[int(record["status"])]
                 summary.counts[name] = summary.counts.get(name, 0) + 1
+                if name == "converged":
+                    start = START_NAMES[int(record.get("start", 0))]
+                    summary.starts[start] = summary.starts.get(start, 0) + 1
                 if progress:
                     progress(summary.n_solved, len(tasks), summary.counts)
     except KeyboardInterrupt:
@@ -155,6 +172,14 @@ def generate(config: GenerateConfig, progress: ProgressFn | None = None, task_fn
     if summary.interrupted:
         raise Interrupted(summary)
     return summary
+
+
+def _warm_starts(config: GenerateConfig) -> WarmStarts | None:
+    if config.warm_start is None:
+        return None
+    warm = WarmStarts(config.warm_start)
+    warm.check(config.K)
+    return warm
 
 
 class _BatchWriter:
@@ -180,5 +205,5 @@ def _generation_meta(config: GenerateConfig, executor: str, summary: GenerateSum
     return {"last_run": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "executor": executor,
             "workers": config.workers, "solved": summary.n_solved, "wall_s": round(summary.wall_s, 3),
             "interrupted": summary.interrupted, "code_version": __version__,
-            "time_limit_s": config.time_limit_s}
+            "time_limit_s": config.time_limit_s, "converged_by_start": summary.starts}
 

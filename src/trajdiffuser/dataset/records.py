@@ -36,6 +36,10 @@ DRAG_ROWS: tuple[str, ...] = ("r", "v", "T")  # the layout groups the 3-DoF drag
 STATUS_CODES: dict[str, int] = {"converged": 0, "infeasible": 1, "max_iterations": 2, "solver_error": 3,
                                 "time_limit": 4, "crashed": 5}
 STATUS_NAMES: dict[int, str] = {v: k for k, v in STATUS_CODES.items()}
+# how a record's solve started (the store's `start` array): cold, from the model's warm start,
+# or cold after the warm start did not converge
+START_CODES: dict[str, int] = {"cold": 0, "warm": 1, "cold_fallback": 2}
+START_NAMES: dict[int, str] = {v: k for k, v in START_CODES.items()}
 
 
 @dataclass(frozen=True)
@@ -49,6 +53,7 @@ class Task:
     stc_aoa: dict | None  # StcAoa fields, or None
     K: int
     drag: dict | None = None  # DragPD fields: simulate the 3-DoF drag model instead of solving
+    warm_start: tuple[np.ndarray, float] | None = None  # (z 17 x K, t_f) drawn by the model (warm.py)
 
 
 def problem_to_vector(problem: Problem) -> np.ndarray:
@@ -86,20 +91,35 @@ def empty_record(index: int, K: int, problem: Problem | None = None, status: str
         "t_f": np.float64(np.nan),
         "wall_s": np.float64(wall_s),
         "z": np.full((N_ROWS, K), np.nan),
+        "start": np.int8(START_CODES["cold"]),
     }
 
 
 def solve_task(task: Task) -> dict[str, Any]:
-    """Sample, solve and package one record (runs in a worker)."""
+    """Sample, solve and package one record (runs in a worker). With a warm start, SCvx starts
+    from it, and from the cold start if that does not converge (as `land` falls back), so a
+    warm-started store converges wherever a cold one would have the chance to."""
+    from ..layout import Trajectory
     from ..optimizer import Settings, solve  # imported here: workers pay the import, not the parent
 
     if task.drag is not None:
         return simulate_task(task)
     t0 = time.perf_counter()
     problem = task_problem(task)
-    result = solve(problem, settings=Settings(**task.settings))
+    settings = Settings(**task.settings)
+    start, iterations = "cold", 0
+    if task.warm_start is not None and problem.infeasibility_reason() is None:
+        z, t_f = task.warm_start
+        result = solve(problem, warm_start=Trajectory(np.asarray(z, dtype=float), float(t_f)), settings=settings)
+        start = "warm"
+        if not result.converged:
+            iterations, start = result.iterations, "cold_fallback"
+            result = solve(problem, settings=settings)
+    else:
+        result = solve(problem, settings=settings)
     record = empty_record(task.index, task.K, problem, result.status, wall_s=time.perf_counter() - t0)
-    record["iterations"] = np.int16(result.iterations)
+    record["iterations"] = np.int16(iterations + result.iterations)  # all SCvx iterations spent on it
+    record["start"] = np.int8(START_CODES[start])
     if result.converged:
         record["t_f"] = np.float64(result.t_f)
         record["z"] = np.asarray(result.trajectory.z, dtype=np.float64)

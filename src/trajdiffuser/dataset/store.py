@@ -9,6 +9,8 @@ Layout (leading axis = record, in the order records were committed, not index or
     t_f         (n,)          float64  final time (NaN unless converged)
     wall_s      (n,)          float64  solve wall time in its worker [s]
     z           (n, 17, K)    float64  trajectory (layout.py rows; NaN unless converged)
+    start       (n,)          int8     records.START_CODES: cold, warm, cold after a failed warm start
+                                       (stores made before it had this array read as all cold)
 
 Group attributes under "trajdiffuser": format and version, root seed, the distribution, the
 problem template, solver settings, code version, creation time, and `n_committed`.
@@ -32,7 +34,7 @@ import numpy as np
 
 from ..errors import UserError
 from ..layout import N_ROWS
-from .records import N_PROBLEM, PROBLEM_COLUMNS, STATUS_CODES, problem_from_vector
+from .records import N_PROBLEM, PROBLEM_COLUMNS, START_CODES, STATUS_CODES, problem_from_vector
 
 FORMAT = "trajdiffuser.dataset"
 FORMAT_VERSION = 1
@@ -48,9 +50,12 @@ _ARRAYS: dict[str, tuple[str, Any, Any]] = {
     "t_f": ("float64", lambda K: (), np.nan),
     "wall_s": ("float64", lambda K: (), np.nan),
     "z": ("float64", lambda K: (N_ROWS, K), np.nan),
+    "start": ("int8", lambda K: (), 0),
 }
+# arrays added after format version 1 was published: a store without one reads its fill value
+_OPTIONAL = ("start",)
 # the parameters a resumed run must share with the store (n may grow, workers may change)
-IDENTITY_KEYS = ("root_seed", "distribution", "problem_template", "settings", "K", "dynamics")
+IDENTITY_KEYS = ("root_seed", "distribution", "problem_template", "settings", "K", "dynamics", "warm_start")
 
 
 class StoreError(UserError):
@@ -122,6 +127,8 @@ class TrajectoryStore:
             try:
                 arr = self._group[name]
             except KeyError:
+                if name in _OPTIONAL:
+                    continue
                 raise StoreError(f"{self.path}: corrupt store: array '{name}' is missing") from None
             expected = shape(K)
             if arr.shape[1:] != expected or str(arr.dtype) != dtype:
@@ -151,7 +158,7 @@ class TrajectoryStore:
             return
         start = self.n_committed
         stop = start + len(records)
-        for name in _ARRAYS:
+        for name in self._arrays():
             arr = self._group[name]
             batch = np.stack([np.asarray(r[name], dtype=arr.dtype) for r in records])
             arr.resize((stop, *arr.shape[1:]))
@@ -181,11 +188,20 @@ class TrajectoryStore:
             status_arr = self._group["status"][:n]
             keep = order[np.isin(status_arr[order], codes)]
         out = {}
+        present = self._arrays()
         for name in names:
+            if name not in present:  # an optional array this older store lacks
+                dtype, shape, fill = _ARRAYS[name]
+                out[name] = np.full((len(keep), *shape(int(self.meta["K"]))), fill, dtype=dtype)
+                continue
             arr = self._group[name]
             # read the committed block once, then select (Zarr fancy indexing is slower)
             out[name] = arr[:n][keep] if n else np.empty((0, *arr.shape[1:]), dtype=arr.dtype)
         return out
+
+    def _arrays(self) -> list[str]:
+        """The record arrays this store has (every one of _ARRAYS but optional ones it predates)."""
+        return [name for name in _ARRAYS if name not in _OPTIONAL or name in self._group]
 
     def problems(self, status: str | Iterable[str] | None = "converged"):
         """The stored problems (as Problem objects), sorted by index."""
@@ -234,7 +250,7 @@ class TrajectoryStore:
         return out
 
     def info(self) -> dict[str, Any]:
-        rec = self.read(status=None, fields=["index", "problem", "status", "iterations", "t_f", "wall_s"])
+        rec = self.read(status=None, fields=["index", "problem", "status", "iterations", "t_f", "wall_s", "start"])
         status = rec["status"]
         counts = {name: int(np.sum(status == code)) for name, code in STATUS_CODES.items()}
         conv = status == STATUS_CODES["converged"]
@@ -252,6 +268,8 @@ class TrajectoryStore:
             "iterations": _stats(rec["iterations"][conv].astype(float)),
             "solve_wall_s": _stats(rec["wall_s"][conv]),
             "converged_by_thrust_to_weight": self._converged_by_thrust_to_weight(rec["problem"], status),
+            "converged_by_start": {name: int(np.sum(conv & (rec["start"] == code))) for name, code in START_CODES.items()},
+            "warm_start": self.meta.get("warm_start"),
             "fingerprint": self.fingerprint(),
             "root_seed": self.meta.get("root_seed"),
             "K": self.meta.get("K"),

@@ -1,0 +1,142 @@
+"""Warm-started generation: TrajDiffuser draws each problem's initial guess for SCvx.
+
+The model runs in the writing process, one problem at a time as the executor asks for the
+next task, and the guess travels in the task, so workers (local or on a Ray cluster) need
+neither torch nor the model files. One draw per problem with the model's `land` sampler (the
+distilled one where the model has it): its draws for one problem are nearly alike
+(docs/benchmarks.md), so ranking several does not pay here. A worker falls back to the cold
+start when the warm start does not converge (records.solve_task).
+
+Reproducible like a cold store: the draw for problem i is seeded from (root seed, i) alone and
+made with one torch thread, so a resumed run draws the same guesses as an uninterrupted one.
+The store's identity names the weights (SHA-256), so a resume with another model is refused.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import threading
+from dataclasses import replace
+from pathlib import Path
+from typing import Any, Iterator, Sequence
+
+import numpy as np
+
+from ..errors import UserError
+from ..guidance import DEFAULT_STEPS
+from .records import Task, task_problem
+
+
+class WarmStarts:
+    """The model that draws the warm starts of a generation, and how it draws them.
+
+    What the store's identity needs (the weights' hashes, the sampler, K) is read from the
+    model's files at once; the model itself (torch and the weights, ~2 s) loads in a thread,
+    while the workers start, and the first draw waits for it."""
+
+    def __init__(self, model_dir: str | Path | None) -> None:
+        self.model_dir = Path(model_dir) if model_dir else _shipped_model()
+        weights, doc = self.model_dir / "model.safetensors", self.model_dir / "model.json"
+        if not (doc.is_file() and weights.is_file()):
+            raise UserError(f"--warm-start {self.model_dir}: not a trajdiffuser model directory (no model.json "
+                            f"and model.safetensors)")
+        self.K = int(_read_json(doc).get("net", {}).get("K", 0))
+        model_sha = _sha256(weights)
+        student = _student_sha256(self.model_dir, model_sha)
+        # the sampler `land` uses: the distilled one where the model has it (guidance.LandSettings)
+        self.sampler, self.steps = ("distilled", None) if student else ("ddim", DEFAULT_STEPS)
+        self.identity: dict[str, Any] = {"model_sha256": model_sha, "student_sha256": student,
+                                         "sampler": self.sampler, "steps": self.steps, "samples": 1}
+        self._model, self._error = None, None
+        self._loading = threading.Thread(target=self._load, name="trajdiffuser-warm-start-model", daemon=True)
+        self._loading.start()
+
+    def _load(self) -> None:
+        try:
+            from ..diffusion import TrajDiffuser
+
+            self._model = TrajDiffuser.load(self.model_dir)
+        except Exception as exc:  # raised again, in the caller's thread, by the first draw
+            self._error = exc
+
+    @property
+    def model(self):
+        self._loading.join()
+        if self._error is not None:
+            raise self._error
+        return self._model
+
+    def check(self, K: int) -> None:
+        if K != self.K:
+            raise UserError(f"--warm-start: the model draws K = {self.K} nodes, the problems have K = {K}")
+
+    def attach(self, task: Task) -> Task:
+        """`task` with the model's warm start for its problem (unchanged if the problem is
+        refused as infeasible before any solve: the worker answers that without a guess)."""
+        problem = task_problem(task)
+        if problem.infeasibility_reason() is not None:
+            return task
+        model = self.model
+        import torch
+
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)  # the same bits on every run (and no contention with the workers)
+        try:
+            draw = model.sample(problem, n=1, steps=self.steps, sampler=self.sampler,
+                                seed=draw_seed(task.root_seed, task.index))
+        finally:
+            torch.set_num_threads(threads)
+        return replace(task, warm_start=(draw.z[0], float(draw.t_f[0])))
+
+    def tasks(self, tasks: Sequence[Task]) -> "WarmTasks":
+        return WarmTasks(tasks, self)
+
+
+class WarmTasks:
+    """`tasks`, each given its warm start only when an executor takes it (a sized iterable,
+    so a long run does not wait for every draw before the first solve)."""
+
+    def __init__(self, tasks: Sequence[Task], warm: WarmStarts) -> None:
+        self._tasks, self._warm = tasks, warm
+
+    def __len__(self) -> int:
+        return len(self._tasks)
+
+    def __iter__(self) -> Iterator[Task]:
+        return (self._warm.attach(task) for task in self._tasks)
+
+
+def draw_seed(root_seed: int, index: int) -> int:
+    """The noise seed of problem `index`'s draw: from (root seed, index) alone."""
+    return int(np.random.SeedSequence([int(root_seed), int(index)]).generate_state(1)[0])
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _read_json(path: Path) -> dict:
+    try:
+        doc = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise UserError(f"--warm-start: {path} is corrupt ({exc})") from None
+    return doc if isinstance(doc, dict) else {}
+
+
+def _student_sha256(model_dir: Path, model_sha: str) -> str | None:
+    """The distilled sampler's weights hash, or None where the model has none. A student of
+    other teacher weights is refused here already (the loader refuses it too), so that the
+    store is not created for a model that then fails to load."""
+    doc_path = model_dir / "distilled" / "student.json"
+    if not doc_path.is_file():
+        return None
+    teacher = (_read_json(doc_path).get("teacher") or {}).get("sha256")
+    if teacher != model_sha:
+        raise UserError(f"--warm-start: {doc_path.parent} was distilled from other teacher weights than "
+                        f"{model_dir / 'model.safetensors'}; run `trajdiffuser distill` again or remove it")
+    return _sha256(model_dir / "distilled" / "student.safetensors")
+
+
+def _shipped_model() -> Path:
+    return Path(__file__).resolve().parent.parent / "models" / "default"  # diffusion.checkpoint.SHIPPED_MODEL
