@@ -264,7 +264,7 @@ def test_optimum_weight_pulls_the_student_to_the_optimizers_solutions(small_stor
     have = pairs.has_optimum
     torch.testing.assert_close(pairs.optimum[have][mask[have]], pairs.values[have][mask[have]], atol=1e-4, rtol=0)
     every = small_store.read(None, fields=["index"])["index"]
-    _, has = tuned._optima_of(every)  # only the problems that converged have one
+    _, has = tuned._optima_of(small_store, every)  # only the problems that converged have one
     assert has.tolist() == np.isin(every, converged["index"]).tolist() and not has.all()
 
     def optimum_mse(net):
@@ -307,3 +307,31 @@ def test_the_shipped_student_draws_near_the_dynamics_and_the_optimal_t_f():
     ratios = {g: np.mean(drawn[g]) / np.mean(line[g]) for g in STATE_GROUPS}
     assert all(r < 0.45 for r in ratios.values()), ratios
     assert len(t_f_errors) >= 3 and np.median(t_f_errors) < 0.15, t_f_errors
+
+
+def test_extra_stores_join_the_pairs_with_their_own_optima(small_store, distilled, tmp_path):
+    from trajdiffuser.dataset import GenerateConfig, TrajectoryStore, generate
+    from trajdiffuser.problem import Distribution
+
+    model_dir, plain = distilled
+    corner = tmp_path / "corner"
+    generate(GenerateConfig(n=5, seed=11, out=corner, workers=1,
+                            distribution=Distribution.from_dict({"T_max": (9.0, 10.0), "delta_max_deg": (80.0, 90.0)})))
+    extra = TrajectoryStore.open(corner)
+    config = _distill_config(small_store, model_dir, tmp_path / "mixed", steps=10, optimum_weight=1.0,
+                             init_from=str(plain.out), extra_data=(str(corner),))
+    mixed = Distiller(config)
+    mixed.make_pairs()
+    assert len(list((tmp_path / "mixed" / "pairs-extra").glob("*/chunk_*.npz"))) == mixed.n_chunks(mixed.sources[1])
+    mixed.load_pairs()
+    n_pairs = (len(plain.problems) + len(mixed.sources[1].problems)) * config.noises
+    assert len(mixed.train) + len(mixed.val) == n_pairs
+    # an extra pair's optimum is its own store's solution: it holds the corner problem's T_max condition
+    corner_conv = extra.read("converged", fields=["index"])["index"]
+    assert mixed.train.has_optimum.sum() + mixed.val.has_optimum.sum() == config.noises * (
+        len(small_store.read("converged", fields=["index"])["index"]) + len(corner_conv))
+    mixed.run()
+    # a resume with another extra store is refused
+    with pytest.raises(UserError, match="extra_fingerprints"):
+        Distiller(_distill_config(small_store, model_dir, tmp_path / "mixed", steps=20, optimum_weight=1.0,
+                                  init_from=str(plain.out)), resume=True)

@@ -378,6 +378,9 @@ def _add_generate(sub, fmt) -> None:
     p.add_argument("--time-limit", type=float, default=20.0, metavar="S",
                    help="per-problem time limit in seconds (default 20); a worker hung past 2x+10 s is replaced")
     _add_warm_start_arg(p)
+    p.add_argument("--distribution", metavar="FILE.json",
+                   help="draw from other ranges than the paper's: a JSON object of [low, high] per field to "
+                        "replace, e.g. {\"T_max\": [9, 10]} (fields as in Distribution)")
     p.add_argument("--json", action="store_true", help="print the run summary as one JSON object")
     p.set_defaults(func=cmd_generate)
 
@@ -392,13 +395,16 @@ def _add_warm_start_arg(p: argparse.ArgumentParser, help: str = WARM_START_HELP)
 
 def cmd_generate(args: argparse.Namespace) -> int:
     from .dataset import GenerateConfig, Interrupted, generate
+    from .problem import PAPER_DISTRIBUTION, Distribution
     from .progress import CountsProgress
 
     if not args.time_limit > 0:
         raise UserError(f"--time-limit must be > 0 seconds, got {args.time_limit}")
     config = GenerateConfig(n=args.n, seed=args.seed, out=args.out, workers=args.workers, executor=args.executor,
                             ray_address=args.ray_address, solver=args.solver, stc_aoa=args.stc_aoa,
-                            time_limit_s=args.time_limit, dynamics=args.dynamics, warm_start=args.warm_start)
+                            time_limit_s=args.time_limit, dynamics=args.dynamics, warm_start=args.warm_start,
+                            distribution=Distribution.from_file(args.distribution) if args.distribution
+                            else PAPER_DISTRIBUTION)
     try:
         with CountsProgress("generate") as progress:
             summary = generate(config, progress)
@@ -547,6 +553,9 @@ def _add_distill(sub, fmt) -> None:
                         "(default 0: the teacher's samples only)")
     p.add_argument("--init-from", metavar="DIR",
                    help="start from the student in DIR (an earlier distill OUT of the same teacher) and use its pairs")
+    p.add_argument("--extra-data", metavar="DATA", action="append", default=[],
+                   help="another store whose problems join the pairs (repeatable), e.g. a region of the problem "
+                        "space DATA rarely reaches (`generate --distribution`)")
     _add_training_args(p, batch=256, seed_help="seed of the pairs and of training", out="OUT")
     p.add_argument("--json", action="store_true", help="print the final summary as one JSON object")
     p.set_defaults(func=cmd_distill)
@@ -573,7 +582,7 @@ def cmd_distill(args: argparse.Namespace) -> int:
                            noises=args.noises, problems=args.problems, steps=args.steps, batch=args.batch,
                            lr=args.lr, seed=args.seed, device=args.device, physics=args.physics,
                            t_f_weight=args.t_f_weight, init_from=args.init_from,
-                           optimum_weight=args.optimum_weight)
+                           optimum_weight=args.optimum_weight, extra_data=tuple(args.extra_data))
     distiller = Distiller(config, resume=args.resume)
     try:
         with StepsProgress("teacher pairs") as progress:

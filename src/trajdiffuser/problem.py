@@ -212,8 +212,53 @@ class Distribution:
     T_max: tuple[float, float] = (3.0, 10.0)
     T_min: tuple[float, float] = (0.01, 1.0)
 
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            try:
+                lo, hi = (float(x) for x in value)
+            except (TypeError, ValueError):
+                raise UserError(f"distribution field '{f.name}' = {value!r}: must be a range [low, high]") from None
+            if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
+                raise UserError(f"distribution field '{f.name}' = {[lo, hi]}: must be finite with low <= high")
+            object.__setattr__(self, f.name, (lo, hi))
+        # ranges whose every draw must make a valid problem (Problem's own checks, per field)
+        for name, rule, ok in (("r_up", "low > 0 (start above the ground)", self.r_up[0] > 0),
+                               ("m_dry", "low > 0", self.m_dry[0] > 0),
+                               ("m_dry", f"high <= m_wet low = {self.m_wet[0]:g}", self.m_dry[1] <= self.m_wet[0]),
+                               ("T_min", "low > 0 (the engine stays on)", self.T_min[0] > 0),
+                               ("T_min", f"high <= T_max low = {self.T_max[0]:g}", self.T_min[1] <= self.T_max[0]),
+                               ("delta_max_deg", "within (0, 90]",
+                                0 < self.delta_max_deg[0] and self.delta_max_deg[1] <= 90)):
+            if not ok:
+                raise UserError(f"distribution field '{name}' = {list(getattr(self, name))}: must have {rule}")
+
     def to_dict(self) -> dict[str, list[float]]:
         return {k: list(v) for k, v in dataclasses.asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> "Distribution":
+        """The paper's distribution with the ranges in `data` replaced (any subset of fields)."""
+        allowed = [f.name for f in dataclasses.fields(cls)]
+        for key in data:
+            if key not in allowed:
+                near = difflib.get_close_matches(str(key), allowed, n=1)
+                hint = f"; did you mean '{near[0]}'?" if near else ""
+                raise UserError(f"distribution field '{key}' is not known{hint} (allowed: {', '.join(allowed)})")
+        return dataclasses.replace(PAPER_DISTRIBUTION, **data)
+
+    @classmethod
+    def from_file(cls, path: str | Path) -> "Distribution":
+        path = Path(path)
+        try:
+            data = json.loads(path.read_text())
+        except OSError as exc:
+            raise UserError(f"{path}: cannot read the distribution ({exc.strerror})") from None
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise UserError(f"{path}: not valid JSON ({exc})") from None
+        if not isinstance(data, dict):
+            raise UserError(f"{path}: a distribution is a JSON object of ranges, e.g. {{\"T_max\": [9, 10]}}")
+        return cls.from_dict(data)
 
 
 PAPER_DISTRIBUTION = Distribution()

@@ -16,7 +16,7 @@ from typing import Any, Callable
 from .. import __version__
 from ..dynamics import DragPD
 from ..optimizer import Settings
-from ..problem import PAPER_DISTRIBUTION, Problem, StcAoa
+from ..problem import PAPER_DISTRIBUTION, Distribution, Problem, StcAoa
 from ..signals import stop_signals_as_interrupt
 from .executors import make_executor
 from .records import DRAG_ROWS, PROBLEM_VECTOR_FIELDS, START_CODES, START_NAMES, STATUS_CODES, STATUS_NAMES, Task
@@ -42,6 +42,7 @@ class GenerateConfig:
     flush_interval_s: float = 5.0
     hard_limit_s: float | None = None  # default 2 * time_limit_s + 10
     dynamics: str = "6dof"  # 6dof: solve by SCvx | drag3dof: simulate the paper's 3-DoF drag model
+    distribution: Distribution = PAPER_DISTRIBUTION  # the ranges problems are drawn from
     # a model directory ("" = the shipped model): TrajDiffuser draws each problem's initial guess
     # (warm.py); None: the cold start
     warm_start: str | Path | None = None
@@ -95,7 +96,7 @@ def store_identity(config: GenerateConfig, warm: WarmStarts | None = None) -> di
                        stc_aoa=StcAoa() if config.stc_aoa else None).to_dict()
     for name, _ in PROBLEM_VECTOR_FIELDS:  # per-record fields are not part of the template
         template.pop(name)
-    identity = {"root_seed": int(config.seed), "distribution": PAPER_DISTRIBUTION.to_dict(),
+    identity = {"root_seed": int(config.seed), "distribution": config.distribution.to_dict(),
                 "problem_template": template, "settings": settings, "K": int(config.K)}
     if config.dynamics == "drag3dof":  # (6dof stores, older ones included, carry no such key)
         identity.update(dynamics="drag3dof", settings=DragPD(K=config.K).to_dict(), rows=list(DRAG_ROWS))

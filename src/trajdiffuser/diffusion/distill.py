@@ -27,13 +27,15 @@ close them. `optimum_weight` > 0 adds the MSE to the optimizer's solution of the
 problem, where the training store has one: the teacher's samples are not on the dynamics, so
 the defect alone pulls the student away from them to the nearest trajectory that is, not to
 the optimum; the optimum is on the dynamics, so the two terms agree. `init_from` starts the
-student from an earlier run's (a fine-tune) and uses that run's pairs.
+student from an earlier run's (a fine-tune) and uses that run's pairs. `extra_data` adds the
+problems of more stores (with their own pairs, and their own optima for `optimum_weight`).
 
 TEACHER_DIR/distilled/ (DISTILLED_DIR)
     student.json, student.safetensors   EMA weights, network config, the teacher's weights
                                         hash, the teacher map (DDIM steps), training summary
     pairs/chunk_NNNNN.npz   (distillation only) teacher pairs, one file per chunk of problems:
                             an interrupted run keeps every finished chunk
+    pairs-extra/FPR/        the same, for the problems of each --extra-data store
     train_state.*, loss.png (distillation only) for an exact --resume
 """
 
@@ -91,6 +93,9 @@ class DistillConfig:
     t_f_weight: float = 1.0  # weight of the t_f row in the MSE to the teacher (the defect pulls on it)
     init_from: str | None = None  # a distilled dir of the same teacher: its student starts the run, its pairs serve
     optimum_weight: float = 0.0  # weight of the MSE to the optimizer's solution of the pair's problem (0: off)
+    # more stores whose problems join the pairs (a region of the problem space `data` rarely
+    # reaches); their pairs are drawn into OUT/pairs-extra/<store fingerprint>/
+    extra_data: tuple[str, ...] = ()
 
     def run_identity(self) -> dict[str, Any]:
         """What a resumed training run must agree on beyond the pairs."""
@@ -211,6 +216,13 @@ class Pairs:
         has = None if self.has_optimum is None else self.has_optimum[idx]
         return Pairs(self.x_T[idx], self.cond[idx], self.values[idx], self.x0[idx], optimum, has)
 
+    @staticmethod
+    def concatenate(parts: list["Pairs"]) -> "Pairs":
+        if len(parts) == 1:
+            return parts[0]
+        cat = lambda name: None if getattr(parts[0], name) is None else torch.cat([getattr(p, name) for p in parts])  # noqa: E731
+        return Pairs(*(cat(f.name) for f in fields(Pairs)))
+
 
 def _pairs_of(run: Path) -> Path:
     """The pairs of a distill run: its own, or those of the run it was fine-tuned from."""
@@ -266,7 +278,19 @@ class DefectLoss:
 
 RUN_IDENTITY_FIELDS = ("physics", "t_f_weight", "init_from", "optimum_weight")
 # a run saved before these settings existed had their defaults
-RUN_IDENTITY_DEFAULTS = {f.name: f.default for f in fields(DistillConfig) if f.name in RUN_IDENTITY_FIELDS}
+RUN_IDENTITY_DEFAULTS = {**{f.name: f.default for f in fields(DistillConfig) if f.name in RUN_IDENTITY_FIELDS},
+                         "extra_fingerprints": []}
+
+
+@dataclass
+class _PairSource:
+    """One store whose problems condition pairs, and where those pairs are kept."""
+
+    store: Any  # dataset.TrajectoryStore
+    pairs_dir: Path
+    identity: dict[str, Any]  # what its pairs depend on (checked against pairs_dir/identity.json)
+    index: np.ndarray | None = None  # the problems' indices in the store, in chunk order
+    problems: list | None = None
 
 
 class Distiller:
@@ -284,8 +308,19 @@ class Distiller:
         self.pairs_dir = _pairs_of(Path(config.init_from)) if config.init_from is not None else self.out / "pairs"
         store = TrajectoryStore.open(config.data)
         self.store = store
-        self.identity = {"teacher_sha256": weights_sha256(self.teacher_dir), "dataset_fingerprint": store.fingerprint(),
+        teacher_sha = weights_sha256(self.teacher_dir)
+        self.identity = {"teacher_sha256": teacher_sha, "dataset_fingerprint": store.fingerprint(),
                          **config.pair_identity()}
+        self.sources = [_PairSource(store, self.pairs_dir, self.identity)]
+        for path in config.extra_data:
+            extra = TrajectoryStore.open(path)
+            fpr = extra.fingerprint()
+            self.sources.append(_PairSource(extra, self.out / "pairs-extra" / fpr[:16],
+                                            {"teacher_sha256": teacher_sha, "dataset_fingerprint": fpr,
+                                             **config.pair_identity()}))
+        # the run's identity beyond the pairs: the extra stores by content (their paths may move)
+        self.run_identity = {**config.run_identity(),
+                             "extra_fingerprints": [src.identity["dataset_fingerprint"] for src in self.sources[1:]]}
         state = read_training_state(self.out) if resume else None
         if state is None and (self.out / "train_state.json").exists():
             raise UserError(f"{self.out}: holds a distillation run already; pass --resume to continue it, "
@@ -293,8 +328,10 @@ class Distiller:
         if state is not None:
             stored = state["json"].get("identity", {})
             self._check_same_run(stored)
-            self._check_same_run(stored, config.run_identity(), RUN_IDENTITY_DEFAULTS)
-        self.index, self.problems = self._feasible_problems(store)
+            self._check_same_run(stored, self.run_identity, RUN_IDENTITY_DEFAULTS)
+        for src in self.sources:
+            src.index, src.problems = self._feasible_problems(src)
+        self.index, self.problems = self.sources[0].index, self.sources[0].problems
         self.device = _device(config.device)
         self.cfg = self.teacher.config
         torch.manual_seed(config.seed)
@@ -333,14 +370,14 @@ class Distiller:
             raise UserError(f"--init-from {init_from}: that student was distilled from another teacher")
         return read_weights(init_from / STUDENT_WEIGHTS)
 
-    def _feasible_problems(self, store) -> tuple[np.ndarray, list]:
+    def _feasible_problems(self, src: _PairSource) -> tuple[np.ndarray, list]:
         """The problems the pairs are drawn for, in chunk order. The list is saved with the pairs'
         identity when the first chunk is written and read back from there afterwards, so that a
         later change of what counts as infeasible (feasibility.py) cannot remap chunks to other
         problems. Pairs saved without the list were drawn when T/W >= 1 was the only test."""
-        index = store.read(None, fields=["index"])["index"]
-        problems = store.problems(None)
-        saved = self._saved_pair_identity()
+        index = src.store.read(None, fields=["index"])["index"]
+        problems = src.store.problems(None)
+        saved = self._saved_pair_identity(src)
         if saved is not None and "problem_indices" in saved:
             position = {int(i): k for k, i in enumerate(index)}
             keep = [position[int(i)] for i in saved["problem_indices"]]
@@ -351,55 +388,66 @@ class Distiller:
             if self.config.problems is not None:
                 keep = keep[: self.config.problems]
         if len(keep) < 2:
-            raise UserError(f"{self.config.data}: needs at least 2 feasible problems with K = {self.teacher.K}, has {len(keep)}")
+            raise UserError(f"{src.store.path}: needs at least 2 feasible problems with K = {self.teacher.K}, has {len(keep)}")
         return index[keep], [problems[i] for i in keep]
 
     # --- pairs ---------------------------------------------------------------------------
-    @property
-    def n_chunks(self) -> int:
-        return -(-len(self.problems) // self.config.chunk)
+    def n_chunks(self, src: _PairSource) -> int:
+        return -(-len(src.problems) // self.config.chunk)
 
-    def _chunk_path(self, c: int) -> Path:
-        return self.pairs_dir / f"chunk_{c:05d}.npz"
+    @staticmethod
+    def _chunk_path(src: _PairSource, c: int) -> Path:
+        return src.pairs_dir / f"chunk_{c:05d}.npz"
 
     def make_pairs(self, progress: Callable[[int, int], None] | None = None) -> None:
         """Every chunk of teacher pairs not on disk yet (each chunk from its own seeded
         generator, so the pairs do not depend on where a run was interrupted)."""
         cfg = self.config
-        self.pairs_dir.mkdir(parents=True, exist_ok=True)
-        self._write_identity_if_new()
+        total, done = sum(self.n_chunks(src) for src in self.sources), 0
         with stop_signals_as_interrupt():
-            for c in range(self.n_chunks):
-                path = self._chunk_path(c)
-                if not path.is_file():
-                    sl = slice(c * cfg.chunk, (c + 1) * cfg.chunk)
-                    g = torch.Generator().manual_seed(cfg.seed * 1_000_003 + c)
-                    arrays = teacher_pairs(self.teacher, self.problems[sl], cfg.noises, cfg.teacher_steps, g)
-                    arrays["index"] = np.repeat(self.index[sl], cfg.noises)
-                    _save_npz_atomic(path, arrays)
-                if progress:
-                    progress(c + 1, self.n_chunks)
+            for k, src in enumerate(self.sources):
+                src.pairs_dir.mkdir(parents=True, exist_ok=True)
+                self._write_identity_if_new(src)
+                for c in range(self.n_chunks(src)):
+                    path = self._chunk_path(src, c)
+                    if not path.is_file():
+                        sl = slice(c * cfg.chunk, (c + 1) * cfg.chunk)
+                        # the base store's chunks keep their seeds; each extra store's have their own
+                        g = torch.Generator().manual_seed(cfg.seed * 1_000_003 + c + k * 1_000_000_007)
+                        arrays = teacher_pairs(self.teacher, src.problems[sl], cfg.noises, cfg.teacher_steps, g)
+                        arrays["index"] = np.repeat(src.index[sl], cfg.noises)
+                        _save_npz_atomic(path, arrays)
+                    done += 1
+                    if progress:
+                        progress(done, total)
 
-    def _saved_pair_identity(self) -> dict[str, Any] | None:
-        path = self.pairs_dir / "identity.json"
+    @staticmethod
+    def _saved_pair_identity(src: _PairSource) -> dict[str, Any] | None:
+        path = src.pairs_dir / "identity.json"
         return json.loads(path.read_text()) if path.is_file() else None
 
-    def _write_identity_if_new(self) -> None:
-        saved = self._saved_pair_identity()
+    def _write_identity_if_new(self, src: _PairSource) -> None:
+        saved = self._saved_pair_identity(src)
         if saved is not None:
-            self._check_same_run(saved)
+            self._check_same_run(saved, src.identity)
         else:
-            write_json_atomic(self.pairs_dir / "identity.json",
-                              {**self.identity, "problem_indices": [int(i) for i in self.index]})
+            write_json_atomic(src.pairs_dir / "identity.json",
+                              {**src.identity, "problem_indices": [int(i) for i in src.index]})
 
     def load_pairs(self) -> None:
+        every = [self._load_source(src) for src in self.sources]
+        self.train = Pairs.concatenate([train for train, _ in every])
+        self.val = Pairs.concatenate([val for _, val in every])
+
+    def _load_source(self, src: _PairSource) -> tuple["Pairs", "Pairs"]:
+        """One store's pairs, split into training and validation by problem index."""
         parts = []
-        for c in range(self.n_chunks):
+        for c in range(self.n_chunks(src)):
             try:
-                with np.load(self._chunk_path(c), allow_pickle=False) as f:
+                with np.load(self._chunk_path(src, c), allow_pickle=False) as f:
                     parts.append({k: f[k] for k in ("x_T", "cond", "values", "x0", "index")})
             except (OSError, ValueError, KeyError) as exc:
-                raise ModelError(f"{self._chunk_path(c)}: unreadable teacher pairs ({exc}); remove it and "
+                raise ModelError(f"{self._chunk_path(src, c)}: unreadable teacher pairs ({exc}); remove it and "
                                  f"rerun to regenerate it") from None
         arrays = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
         pair_index = arrays.pop("index")
@@ -409,14 +457,14 @@ class Distiller:
             is_val[0] = True
         tensors = {k: torch.as_tensor(v, device=self.device) for k, v in arrays.items()}
         if self.config.optimum_weight > 0:
-            tensors["optimum"], tensors["has_optimum"] = self._optima_of(pair_index)
+            tensors["optimum"], tensors["has_optimum"] = self._optima_of(src.store, pair_index)
         every = Pairs(**tensors)
-        self.train = every.take(torch.as_tensor(~is_val, device=self.device))
-        self.val = every.take(torch.as_tensor(is_val, device=self.device))
+        return (every.take(torch.as_tensor(~is_val, device=self.device)),
+                every.take(torch.as_tensor(is_val, device=self.device)))
 
-    def _optima_of(self, pair_index: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+    def _optima_of(self, store, pair_index: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
         """The scaled optimizer solution of each pair's problem (zeros where it did not converge)."""
-        done = self.store.read("converged", fields=["index", "z", "t_f"])
+        done = store.read("converged", fields=["index", "z", "t_f"])
         row = {int(i): k for k, i in enumerate(done["index"])}
         where = np.array([row.get(int(i), -1) for i in pair_index])
         has = where >= 0
@@ -503,7 +551,9 @@ class Distiller:
         meta = {"teacher": {"sha256": self.identity["teacher_sha256"], "sampler": "ddim",
                             "steps": self.config.teacher_steps, "path": str(self.teacher_dir)},
                 "dataset": {"path": str(self.config.data), "fingerprint": self.identity["dataset_fingerprint"],
-                            "problems": len(self.problems)},
+                            "problems": len(self.problems),
+                            "extra": [{"path": str(src.store.path), "fingerprint": src.identity["dataset_fingerprint"],
+                                       "problems": len(src.problems)} for src in self.sources[1:]]},
                 "train": {"step": self.step, "val_loss": self.history[-1]["val_loss"] if self.history else None,
                           "config": asdict(self.config)},
                 "optimum_weight": self.config.optimum_weight,
@@ -512,6 +562,6 @@ class Distiller:
                                                               "group_scales": self.defects.group_scales}}
         save_student(self.out, self.ema.module, self.cfg, meta)
         save_training_state(self.out, self.net, self.ema, self.opt, {
-            "step": self.step, "identity": {**self.identity, **self.config.run_identity()},
+            "step": self.step, "identity": {**self.identity, **self.run_identity},
             "config": asdict(self.config), "history": self.history})
         plot_loss_curve(self.history, self.out / "loss.png", ylabel="distillation loss (scaled MSE)")
