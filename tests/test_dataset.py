@@ -309,3 +309,29 @@ def test_a_store_from_before_the_start_array_reads_as_cold(reference, tmp_path):
     assert old.info()["converged_by_start"]["cold"] == reference.info()["n_converged"]
     generate(_config(out, n=N + 2))  # resumes, writing the arrays it has
     assert TrajectoryStore.open(out).info()["n_total"] == N + 2
+
+
+def test_generate_draws_from_the_ranges_of_a_distribution_file(tmp_path, capsys):
+    from trajdiffuser.problem import Distribution
+
+    ranges = tmp_path / "corner.json"
+    ranges.write_text(json.dumps({"T_max": [9.0, 10.0], "delta_max_deg": [80, 90]}))
+    out = tmp_path / "data"
+    assert main(["generate", "--n", "3", "--seed", "0", "--out", str(out), "--workers", "1",
+                 "--distribution", str(ranges)]) == 0
+    store = TrajectoryStore.open(out)
+    dist = Distribution.from_file(ranges)
+    assert store.meta["distribution"] == dist.to_dict()
+    for i, p in zip(store.read(None)["index"], store.problems(None)):
+        assert 9.0 <= p.T_max <= 10.0 and 80 <= p.delta_max_deg <= 90
+        assert p == sample_problem(0, int(i), dist)
+    capsys.readouterr()
+    assert main(["generate", "--n", "3", "--seed", "0", "--out", str(out)]) == 2  # the paper's ranges: refused
+    assert "different distribution" in capsys.readouterr().err
+    for bad, says in (({"T_mx": [1, 2]}, "did you mean 'T_max'"), ({"T_min": [0.5, 4]}, "T_min"),
+                      ({"m_dry": [3, 1]}, "low <= high"), ({"delta_max_deg": 45}, "must be a range")):
+        ranges.write_text(json.dumps(bad))
+        assert main(["generate", "--n", "2", "--seed", "0", "--out", str(tmp_path / "bad"),
+                     "--distribution", str(ranges)]) == 2
+        assert says in capsys.readouterr().err
+        assert not (tmp_path / "bad").exists()
