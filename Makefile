@@ -16,12 +16,16 @@ TRAIN_ARGS := --arch unet1d --batch 100 --steps 14000 --seed 0 --scaler-from src
 # Its one-step distilled sampler (land's warm starts): teacher pairs ~8 min, training ~1 h;
 # then fine-tunes in which the student's samples also pay their dynamics defects (~20 min),
 # and then, in three rounds of ~22 min with a growing defect weight, also their distance to
-# the optimizer's solutions of the training problems (the shipped student is OPT3's).
+# the optimizer's solutions of the training problems; a last round adds problems from the corner
+# of the paper's box at its widest bounds (T_max ~10, 90 deg gimbal, m_dry ~0.1, T_min ~0.01),
+# which the training set rarely reaches (the shipped student is OPT4's).
 DISTILL_ARGS := --steps 20000 --batch 256 --seed 0
 PHYSICS_ARGS := --physics 0.1 --steps 6000 --batch 256 --lr 1e-4 --seed 0
 OPT1_ARGS    := --physics 1 --optimum-weight 1 --steps 6000 --batch 256 --lr 3e-4 --seed 0
 OPT2_ARGS    := --physics 3 --optimum-weight 2 --steps 8000 --batch 256 --lr 2e-4 --seed 0
 OPT3_ARGS    := --physics 10 --optimum-weight 3 --steps 8000 --batch 256 --lr 2e-4 --seed 0
+CORNER_DATA  := data/corner-seed8
+OPT4_ARGS    := --extra-data $(CORNER_DATA) --physics 10 --optimum-weight 3 --steps 6000 --batch 256 --lr 2e-4 --seed 0
 # one fine-tune: $(call finetune,FROM,TO,ARGS), resumed when a run exists
 finetune = $(VENV)/bin/trajdiffuser distill --data $(DATA) --model $(MODEL_DIR) --init-from $(MODEL_DIR)/$(1) \
 	--out $(MODEL_DIR)/$(2) $(3) $$(test -f $(MODEL_DIR)/$(2)/train_state.json && echo --resume)
@@ -63,8 +67,11 @@ model: dataset
 	$(call finetune,distilled-physics,distilled-opt1,$(OPT1_ARGS))
 	$(call finetune,distilled-opt1,distilled-opt2,$(OPT2_ARGS))
 	$(call finetune,distilled-opt2,distilled-opt3,$(OPT3_ARGS))
+	$(VENV)/bin/trajdiffuser generate --n 4000 --seed 8 --out $(CORNER_DATA) --workers 2 \
+		--distribution configs/widest-bound-corner.json
+	$(call finetune,distilled-opt3,distilled-opt4,$(OPT4_ARGS))
 	mkdir -p src/trajdiffuser/models/default/distilled
-	cp $(MODEL_DIR)/distilled-opt3/student.json $(MODEL_DIR)/distilled-opt3/student.safetensors \
+	cp $(MODEL_DIR)/distilled-opt4/student.json $(MODEL_DIR)/distilled-opt4/student.safetensors \
 		src/trajdiffuser/models/default/distilled/
 
 drag-model: install
