@@ -216,6 +216,7 @@ def test_data_info_json_and_plot(reference, tmp_path, capsys):
     assert main(["data", "info", str(reference.path), "--json"]) == 0
     info = json.loads(capsys.readouterr().out)
     assert info["n_total"] == N and info["fingerprint"] == reference.fingerprint()
+    assert info["distribution_changes"] == {}  # the paper's ranges
     assert set(info["status_counts"]) == set(STATUS_CODES)
     png = tmp_path / "panels.png"
     assert main(["data", "plot", str(reference.path), "--out", str(png), "--n", "50"]) == 0
@@ -322,6 +323,7 @@ def test_generate_draws_from_the_ranges_of_a_distribution_file(tmp_path, capsys)
     store = TrajectoryStore.open(out)
     dist = Distribution.from_file(ranges)
     assert store.meta["distribution"] == dist.to_dict()
+    assert store.info()["distribution_changes"] == {"T_max": [9.0, 10.0], "delta_max_deg": [80.0, 90.0]}
     for i, p in zip(store.read(None)["index"], store.problems(None)):
         assert 9.0 <= p.T_max <= 10.0 and 80 <= p.delta_max_deg <= 90
         assert p == sample_problem(0, int(i), dist)

@@ -249,6 +249,13 @@ class TrajectoryStore:
                                    "rate_excluding_proven_infeasible": n_conv / (n - n_inf) if n > n_inf else None}
         return out
 
+    def _distribution_changes(self) -> dict[str, list[float]]:
+        """The ranges this store was drawn from that are not the paper's ({}: the paper's)."""
+        from ..problem import PAPER_DISTRIBUTION
+
+        paper = PAPER_DISTRIBUTION.to_dict()
+        return {k: v for k, v in (self.meta.get("distribution") or {}).items() if paper.get(k) != v}
+
     def info(self) -> dict[str, Any]:
         rec = self.read(status=None, fields=["index", "problem", "status", "iterations", "t_f", "wall_s", "start"])
         status = rec["status"]
@@ -272,6 +279,7 @@ class TrajectoryStore:
             "warm_start": self.meta.get("warm_start"),
             "fingerprint": self.fingerprint(),
             "root_seed": self.meta.get("root_seed"),
+            "distribution_changes": self._distribution_changes(),
             "K": self.meta.get("K"),
             "solver": (self.meta.get("settings") or {}).get("solver"),
             "stc_aoa": (self.meta.get("problem_template") or {}).get("stc_aoa"),
