@@ -15,8 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from ..diffusion.checkpoint import ModelError, load_model
-
-SHIPPED_DRAG_MODEL = Path(__file__).resolve().parent.parent / "models" / "drag"
+from ..models import SHIPPED_DRAG_MODEL
 
 
 def load_drag_model(model_dir: str | Path | None, partner) -> "TrajDiffuser":  # noqa: F821

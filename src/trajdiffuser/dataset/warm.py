@@ -25,6 +25,7 @@ import numpy as np
 
 from ..errors import UserError
 from ..guidance import DEFAULT_STEPS
+from ..models import DISTILLED_DIR, MODEL_JSON, MODEL_WEIGHTS, SHIPPED_MODEL, STUDENT_JSON, STUDENT_WEIGHTS
 from .records import Task, task_problem
 
 
@@ -36,11 +37,11 @@ class WarmStarts:
     while the workers start, and the first draw waits for it."""
 
     def __init__(self, model_dir: str | Path | None) -> None:
-        self.model_dir = Path(model_dir) if model_dir else _shipped_model()
-        weights, doc = self.model_dir / "model.safetensors", self.model_dir / "model.json"
+        self.model_dir = Path(model_dir) if model_dir else SHIPPED_MODEL
+        weights, doc = self.model_dir / MODEL_WEIGHTS, self.model_dir / MODEL_JSON
         if not (doc.is_file() and weights.is_file()):
-            raise UserError(f"--warm-start {self.model_dir}: not a trajdiffuser model directory (no model.json "
-                            f"and model.safetensors)")
+            raise UserError(f"--warm-start {self.model_dir}: not a trajdiffuser model directory (no {MODEL_JSON} "
+                            f"and {MODEL_WEIGHTS})")
         self.K = int(_read_json(doc).get("net", {}).get("K", 0))
         model_sha = _sha256(weights)
         student = _student_sha256(self.model_dir, model_sha)
@@ -128,15 +129,11 @@ def _student_sha256(model_dir: Path, model_sha: str) -> str | None:
     """The distilled sampler's weights hash, or None where the model has none. A student of
     other teacher weights is refused here already (the loader refuses it too), so that the
     store is not created for a model that then fails to load."""
-    doc_path = model_dir / "distilled" / "student.json"
+    doc_path = model_dir / DISTILLED_DIR / STUDENT_JSON
     if not doc_path.is_file():
         return None
     teacher = (_read_json(doc_path).get("teacher") or {}).get("sha256")
     if teacher != model_sha:
         raise UserError(f"--warm-start: {doc_path.parent} was distilled from other teacher weights than "
-                        f"{model_dir / 'model.safetensors'}; run `trajdiffuser distill` again or remove it")
-    return _sha256(model_dir / "distilled" / "student.safetensors")
-
-
-def _shipped_model() -> Path:
-    return Path(__file__).resolve().parent.parent / "models" / "default"  # diffusion.checkpoint.SHIPPED_MODEL
+                        f"{model_dir / MODEL_WEIGHTS}; run `trajdiffuser distill` again or remove it")
+    return _sha256(model_dir / DISTILLED_DIR / STUDENT_WEIGHTS)

@@ -22,6 +22,7 @@ import torch
 
 from .. import __version__
 from ..errors import UserError
+from ..models import MODEL_JSON, MODEL_WEIGHTS, SHIPPED_MODEL
 from .model import TrajDiffuser
 from .networks import EnergyModel, NetConfig
 from .representation import TrajectoryScaler
@@ -29,8 +30,6 @@ from .schedule import cosine_schedule
 
 FORMAT = "trajdiffuser.model"
 FORMAT_VERSION = 1
-MODEL_JSON, MODEL_WEIGHTS = "model.json", "model.safetensors"
-SHIPPED_MODEL = Path(__file__).resolve().parent.parent / "models" / "default"
 
 
 class ModelError(UserError):

@@ -55,6 +55,7 @@ from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
 from .. import __version__
 from ..errors import UserError
+from ..models import DISTILLED_DIR, STUDENT_JSON, STUDENT_WEIGHTS
 from ..signals import stop_signals_as_interrupt
 from .checkpoint import MODEL_WEIGHTS, SHIPPED_MODEL, ModelError, read_weights, write_json_atomic
 from .networks import BACKBONES, NetConfig, cpu_kernels_for
@@ -63,8 +64,6 @@ from .samplers import sample_ddim
 from .train import (TrainInterrupted, _device, cosine_lr, plot_loss_curve, read_training_state,
                     restore_training_state, save_training_state)
 
-DISTILLED_DIR = "distilled"
-STUDENT_JSON, STUDENT_WEIGHTS = "student.json", "student.safetensors"
 FORMAT = "trajdiffuser.distilled"
 FORMAT_VERSION = 1
 
