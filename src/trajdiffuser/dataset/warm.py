@@ -33,7 +33,7 @@ class WarmStarts:
     """The model that draws the warm starts of a generation, and how it draws them.
 
     What the store's identity needs (the weights' hashes, the sampler, K) is read from the
-    model's files at once; the model itself (torch and the weights, ~2 s) loads in a thread,
+    model's files at once; the model itself (torch and the weights, ~1 s) loads in a thread,
     while the workers start, and the first draw waits for it."""
 
     def __init__(self, model_dir: str | Path | None) -> None:
