@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import platform
+import subprocess
+import sys
 import time
 from datetime import datetime, timezone
 
@@ -13,6 +16,7 @@ from . import __version__
 from .errors import UserError
 from .optimizer import Settings, solve
 from .problem import Problem, sample_problem
+from .threads import resolve_threads
 
 TW_TARGET = 1.05  # the convergence-rate target is over problems with T/W >= this
 
@@ -280,3 +284,89 @@ def bench_sample(model=None, repeats: int = 9, ddpm: bool = True, seed: int = 0)
     if ddpm:
         out["ddpm1000_n100_s"] = model.sample(problem, n=100, sampler="ddpm", seed=seed).wall_s
     return out
+
+
+# ---------------------------------------------------------------------------------------
+# under load: the same work with other processes owning the cores
+# ---------------------------------------------------------------------------------------
+
+LOAD_RATIO_TARGET = 4.0  # issue "Hardening": loaded time <= 4x idle
+
+
+@contextlib.contextmanager
+def busy_loops(count: int):
+    """`count` processes that spin on a core each (what `generate --workers 2` or a second
+    job does to a shared machine), stopped however the block ends."""
+    procs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(count)]
+    try:
+        time.sleep(0.5 if procs else 0.0)  # let them reach their cores
+        yield procs
+    finally:
+        for p in procs:
+            p.kill()
+        for p in procs:
+            p.wait()
+
+
+def bench_load(seed: int = 20261216, busy: int = 2, landings: int = 8, progress=None) -> dict:
+    """Idle against loaded (`busy` spinning processes beside it): `land` in-process on
+    `landings` feasible problems of `seed` (the slowest loaded landing against the idle
+    median), and as whole processes with the user's defaults `solve`, `sample --n 100`,
+    `generate --n 40` and `train --steps 30` (on the store that `generate` wrote)."""
+    import tempfile
+    from pathlib import Path
+
+    from .diffusion import TrajDiffuser
+    from .guidance import LandSettings, land
+
+    problems = [p for p in (sample_problem(seed, i) for i in range(4 * landings))
+                if p.infeasibility_reason() is None][:landings]
+    model = TrajDiffuser.load()
+    land(problems[0], model, LandSettings())  # start-up (model warm-up, kernels) is not timed
+    phases: dict[str, dict] = {}
+    with tempfile.TemporaryDirectory(prefix="trajdiffuser-load-") as tmp:
+        tmp_path = Path(tmp)
+        problem_file = tmp_path / "problem.json"
+        problem_file.write_text(problems[0].to_json())
+        for phase, count in (("idle", 0), ("loaded", busy)):
+            with busy_loops(count):
+                times = []
+                for p in problems:
+                    times.append(land(p, model, LandSettings()).wall_s)
+                out = {"land_s": times}
+                commands = {
+                    "solve": ["solve", str(problem_file)],
+                    "sample": ["sample", "--problem", str(problem_file), "--n", "100",
+                               "--out", str(tmp_path / f"samples-{phase}.npz")],
+                    "generate": ["generate", "--n", "40", "--seed", str(seed),
+                                 "--out", str(tmp_path / f"data-{phase}")],
+                    "train": ["train", "--data", str(tmp_path / "data-idle"), "--out", str(tmp_path / f"model-{phase}"),
+                              "--steps", "30", "--batch", "16"],
+                }
+                for name, argv in commands.items():
+                    out[f"{name}_s"] = _process_wall(argv)
+                phases[phase] = out
+            if progress is not None:
+                progress(phase)
+    idle, loaded = phases["idle"], phases["loaded"]
+    idle_median = float(np.median(idle["land_s"]))
+    ratios = {"land_slowest_vs_idle_median": max(loaded["land_s"]) / idle_median}
+    for name in ("solve", "sample", "generate", "train"):
+        ratios[name] = loaded[f"{name}_s"] / idle[f"{name}_s"]
+    return {"seed": seed, "busy_processes": busy, "landings": len(problems), "version": __version__,
+            "machine": machine_info(), "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+            "threads": resolve_threads(), "idle": idle, "loaded": loaded,
+            "land_idle_median_s": idle_median, "land_loaded_max_s": max(loaded["land_s"]),
+            "ratios": ratios, "target_ratio": LOAD_RATIO_TARGET,
+            "all_met": all(r <= LOAD_RATIO_TARGET for r in ratios.values())}
+
+
+def _process_wall(argv: list[str]) -> float:
+    """Wall time of `trajdiffuser ARGV` as a user runs it (a new process, default settings)."""
+    t0 = time.perf_counter()
+    done = subprocess.run([sys.executable, "-m", "trajdiffuser", *argv], capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    if done.returncode not in (0, 1):  # 1: a solve that did not converge is still a measurement
+        tail = (done.stderr.strip().splitlines() or ["(no output)"])[-1][:200]
+        raise UserError(f"bench load: `trajdiffuser {argv[0]}` exited {done.returncode}: {tail}")
+    return wall

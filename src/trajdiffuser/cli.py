@@ -46,6 +46,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except SystemExit as exc:  # --help (0) and argparse's own usage errors (2)
         return int(exc.code or 0)
     try:
+        from .threads import limit_process
+
+        limit_process(args.threads)  # first: before torch or scipy's BLAS start their pools
         return args.func(args)
     except UserError as exc:
         return _fail(str(exc))
@@ -86,7 +89,22 @@ def build_parser() -> argparse.ArgumentParser:
     _add_evaluate(sub, fmt)
     _add_report(sub, fmt)
     _add_bench(sub, fmt)
+    _add_threads_option(parser)
     return parser
+
+
+def _add_threads_option(parser: argparse.ArgumentParser) -> None:
+    """--threads on every (sub)command: the one thread policy of threads.py."""
+    from .threads import DEFAULT_THREADS, ENV_VAR
+
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sub in action.choices.values():
+                _add_threads_option(sub)
+            return
+    parser.add_argument("--threads", type=_positive_int, default=None, metavar="N",
+                        help=f"BLAS / torch threads of this process (default ${ENV_VAR} or {DEFAULT_THREADS}: "
+                             "small work is fastest on one thread, and one thread cannot spin against other processes)")
 
 
 # ---------------------------------------------------------------------------------------
@@ -133,7 +151,7 @@ def cmd_solve(args: argparse.Namespace) -> int:
     problem = _load_problem(args.problem)
     guess = Trajectory.load_npz(args.init) if args.init else None
     settings = Settings(solver=args.solver)
-    _check_writable(args.out, args.plot)
+    _check_writable(args.plot, npz=(args.out,))
     result = solve(problem, guess, settings)
     written = _write_outputs(result, problem, args.out, args.plot)
     if args.json:
@@ -157,16 +175,24 @@ def _load_problem(path: str):
         raise UserError(f"{path}: {exc}") from None
 
 
-def _check_writable(*paths: str | None) -> None:
-    """Fail before a solve, not after it, when an output's folder does not exist."""
-    for p in paths:
-        if p is not None and not Path(p).resolve().parent.is_dir():
+def _check_writable(*paths: str | None, npz: tuple[str | None, ...] = ()) -> None:
+    """Fail before the work, not after it, when an output cannot be written as named: its
+    folder does not exist, it is a folder, or (the `npz` outputs) it does not end in .npz,
+    the file that would be written under another name."""
+    for p in (*paths, *npz):
+        if p is None:
+            continue
+        if Path(p).is_dir():
+            raise UserError(f"cannot write {p}: it is a folder; give a file name")
+        if not Path(p).resolve().parent.is_dir():
             raise UserError(f"cannot write {p}: folder {Path(p).resolve().parent} does not exist")
+    for p in npz:
+        if p is not None and Path(p).suffix.lower() != ".npz":
+            raise UserError(f"cannot write {p}: an .npz archive is written, so the name must end in .npz")
 
 
 def _write_outputs(result, problem, out: str | None, plot: str | None) -> list[Path]:
     from .artifacts import save_solution
-    from .plotting import plot_trajectory
 
     if result.trajectory is None:
         for flag, path in (("--out", out), ("--plot", plot)):
@@ -177,6 +203,8 @@ def _write_outputs(result, problem, out: str | None, plot: str | None) -> list[P
     if out is not None:
         written.append(save_solution(result, out, problem))
     if plot is not None:
+        from .plotting import plot_trajectory  # matplotlib: ~0.5 s of start-up, only when a figure is asked for
+
         title = f"{result.status} ({result.iterations} SCvx iterations, {result.solver})"
         written.append(plot_trajectory(result.trajectory, plot, problem, title=title))
     return written
@@ -367,9 +395,12 @@ def _add_generate(sub, fmt) -> None:
     p.add_argument("--n", type=_positive_int, required=True, help="number of problems")
     p.add_argument("--seed", type=int, required=True, help="root seed")
     p.add_argument("--out", metavar="DATA", required=True, help="store directory (created, or resumed)")
-    p.add_argument("--workers", type=_positive_int, default=2, help="worker processes (default 2)")
+    p.add_argument("--workers", type=_positive_int, default=None,
+                   help="worker processes (default 2; with --executor ray: the Ray cluster's CPUs)")
     p.add_argument("--executor", choices=("local", "ray"), default="local", help="local process pool or Ray")
-    p.add_argument("--ray-address", metavar="ADDR", help="Ray cluster address (default: a local Ray instance)")
+    p.add_argument("--ray-address", metavar="ADDR",
+                   help="Ray cluster address, or 'local' for a private instance (default: as ray.init(): "
+                        "RAY_ADDRESS, else a cluster `ray start` started on this machine, else a private one)")
     p.add_argument("--solver", choices=SOLVER_CHOICES, default="clarabel", help="conic solver (default clarabel)")
     p.add_argument("--stc-aoa", action="store_true", help="add the angle-of-attack cSTC (V_alpha 2, 10 deg)")
     p.add_argument("--dynamics", choices=("6dof", "drag3dof"), default="6dof",
@@ -400,7 +431,9 @@ def cmd_generate(args: argparse.Namespace) -> int:
 
     if not args.time_limit > 0:
         raise UserError(f"--time-limit must be > 0 seconds, got {args.time_limit}")
-    config = GenerateConfig(n=args.n, seed=args.seed, out=args.out, workers=args.workers, executor=args.executor,
+    # --workers unset: 2 local processes; on Ray, as many tasks as the cluster has CPUs (None)
+    workers = args.workers if args.workers is not None else (None if args.executor == "ray" else 2)
+    config = GenerateConfig(n=args.n, seed=args.seed, out=args.out, workers=workers, executor=args.executor,
                             ray_address=args.ray_address, solver=args.solver, stc_aoa=args.stc_aoa,
                             time_limit_s=args.time_limit, dynamics=args.dynamics, warm_start=args.warm_start,
                             distribution=Distribution.from_file(args.distribution) if args.distribution
@@ -512,12 +545,10 @@ def cmd_train(args: argparse.Namespace) -> int:
     from .diffusion.train import TrainConfig, Trainer, TrainInterrupted
     from .progress import LossProgress
 
-    if not args.lr > 0:
-        raise UserError(f"--lr must be > 0, got {args.lr}")
     config = TrainConfig(data=args.data, out=args.out, arch=args.arch, steps=args.steps, batch=args.batch,
                          lr=args.lr, seed=args.seed, device=args.device, scaler_from=args.scaler_from,
                          net={"dims": list(args.dims)} if args.dims else {})
-    trainer = Trainer(config, resume=args.resume)
+    trainer = Trainer(config, resume=args.resume, overwrite=args.overwrite)
     try:
         with LossProgress("train", start=trainer.step, total=config.steps) as progress:
             summary = trainer.run(progress)
@@ -565,9 +596,15 @@ def _add_training_args(p: argparse.ArgumentParser, batch: int, seed_help: str, o
     """The optimizer-run options train and distill share."""
     p.add_argument("--steps", type=_positive_int, default=20000, help="total optimizer steps (default 20000)")
     p.add_argument("--batch", type=_positive_int, default=batch, help=f"batch size (default {batch})")
-    p.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (default 1e-3)")
+    p.add_argument("--lr", type=float, default=1e-3,
+                   help="peak learning rate, a finite number > 0 (default 1e-3; checked by the library)")
     p.add_argument("--seed", type=int, default=0, help=f"{seed_help} (default 0)")
-    p.add_argument("--resume", action="store_true", help=f"continue the run in {out} exactly where it stopped")
+    again = p.add_mutually_exclusive_group()
+    again.add_argument("--resume", action="store_true",
+                       help=f"continue the run in {out} exactly where it stopped, with the settings it was "
+                            f"started with (only --steps may change, e.g. to extend it)")
+    again.add_argument("--overwrite", action="store_true",
+                       help=f"replace the model or run in {out} (refused without this when {out} holds one)")
     p.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="device (default cpu)")
 
 
@@ -576,14 +613,12 @@ def cmd_distill(args: argparse.Namespace) -> int:
     from .diffusion.train import TrainInterrupted
     from .progress import LossProgress, StepsProgress
 
-    if not args.lr > 0:
-        raise UserError(f"--lr must be > 0, got {args.lr}")
     config = DistillConfig(data=args.data, teacher=args.model, out=args.out, teacher_steps=args.teacher_steps,
                            noises=args.noises, problems=args.problems, steps=args.steps, batch=args.batch,
                            lr=args.lr, seed=args.seed, device=args.device, physics=args.physics,
                            t_f_weight=args.t_f_weight, init_from=args.init_from,
                            optimum_weight=args.optimum_weight, extra_data=tuple(args.extra_data))
-    distiller = Distiller(config, resume=args.resume)
+    distiller = Distiller(config, resume=args.resume, overwrite=args.overwrite)
     try:
         with StepsProgress("teacher pairs") as progress:
             distiller.make_pairs(progress)
@@ -619,7 +654,7 @@ def _add_sample(sub, fmt) -> None:
 def cmd_sample(args: argparse.Namespace) -> int:
     from .diffusion import TrajDiffuser
 
-    _check_writable(args.out)
+    _check_writable(npz=(args.out,))
     problem = _load_problem(args.problem) if args.problem else None
     model = TrajDiffuser.load(args.model)
     if args.sampler == "ddpm" and args.steps not in (None, model.schedule.T):
@@ -635,7 +670,9 @@ def cmd_sample(args: argparse.Namespace) -> int:
     if sampling is not None:  # composed or MCMC sampling (a composition always comes with its settings)
         extra = {"compose": describe(compose) if compose else None, "sampling": sampling.to_dict(),
                  "mcmc": result.stats or None}
-    np.savez(args.out, z=result.z, t_f=result.t_f)
+    from .layout import save_npz_atomic
+
+    save_npz_atomic(args.out, z=result.z, t_f=result.t_f)
     report = {"n": args.n, "wall_s": result.wall_s, "sampler": result.sampler, "steps": result.steps,
               "conditional": result.conditional, "out": args.out,
               "t_f_median": float(np.median(result.t_f)), **extra}
@@ -856,6 +893,16 @@ def _add_bench(sub, fmt) -> None:
     sm.add_argument("--no-ddpm", action="store_true", help="skip the 1000-step DDPM run")
     sm.add_argument("--json", action="store_true", help="print one JSON object")
     sm.set_defaults(func=cmd_bench_sample)
+    ld = kinds.add_parser("load", formatter_class=fmt, epilog=EXIT_CODES_EPILOG,
+                          help="the same work idle and beside busy processes: land, solve, sample, generate, train",
+                          description="Runs land in-process on 8 problems of SEED and solve, sample, generate and "
+                                      "train as whole processes (user defaults), first on an idle machine, then "
+                                      "with BUSY spinning processes beside them; reports loaded / idle ratios "
+                                      "(target <= 4x; land: the slowest loaded landing against the idle median).")
+    ld.add_argument("--seed", type=_nonneg_int, default=20261216, help="root seed of the problems (default 20261216)")
+    ld.add_argument("--busy", type=_nonneg_int, default=2, help="spinning processes beside the work (default 2)")
+    ld.add_argument("--json", action="store_true", help="print one JSON object")
+    ld.set_defaults(func=cmd_bench_load)
 
 
 def _add_sample_args(p: argparse.ArgumentParser, n_default: int, seed_default: int = 0) -> None:
@@ -911,6 +958,20 @@ def cmd_bench_sample(args: argparse.Namespace) -> int:
 
     report = bench_sample(TrajDiffuser.load(args.model), ddpm=not args.no_ddpm)
     print(_dumps(report) if args.json else _table(list(_flatten(report))))
+    return EXIT_OK
+
+
+def cmd_bench_load(args: argparse.Namespace) -> int:
+    from .bench import bench_load
+
+    report = bench_load(seed=args.seed, busy=args.busy,
+                        progress=lambda phase: print(f"bench load: {phase} done", file=sys.stderr, flush=True))
+    if args.json:
+        print(_dumps(report))
+    else:
+        for phase in ("idle", "loaded"):
+            report[phase]["land_s"] = f"max {max(report[phase]['land_s']):.3f}, median {np.median(report[phase]['land_s']):.3f}"
+        print(_table(list(_flatten(report))))
     return EXIT_OK
 
 

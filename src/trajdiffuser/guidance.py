@@ -20,11 +20,13 @@ from typing import Any
 import numpy as np
 
 from .dynamics import Vehicle
+from .errors import UserError
 from .layout import Trajectory
 from .optimizer import Settings, SolveResult, cold_start, prepare, solve
 from .optimizer.check import node_violations
 from .optimizer.discretize import propagate_intervals
 from .problem import PAPER_DISTRIBUTION, Distribution, Problem
+from .threads import limited
 
 # Defaults, measured on held-out problems (docs/benchmarks.md, scripts/warmstart_variants.py).
 # With the model's distilled one-step sampler (diffusion/distill.py) a draw is one forward pass:
@@ -36,6 +38,9 @@ from .problem import PAPER_DISTRIBUTION, Distribution, Problem
 # the sampling time; 3 steps cost an iteration, 4 samples three. Trying a second candidate
 # before the cold fallback rescues most bad first picks.
 DEFAULT_SAMPLES, DEFAULT_TRIES, DEFAULT_STEPS, DEFAULT_PROJECT = 8, 2, 5, 2
+# Each warm start is scored (a propagation, ~1 ms); past a few dozen the ranking gains nothing
+# (16 rank no better than 8), so one sampling batch is the most a landing draws.
+MAX_LAND_SAMPLES = 1024
 
 
 @dataclass(frozen=True)
@@ -51,6 +56,13 @@ class LandSettings:
     solver: Settings = field(default_factory=Settings)
     compose: dict | None = None  # a composition spec (compose/spec.py): sample that energy instead
     sampling: Any = None  # compose.SamplerSettings for composed or MCMC sampling (None: reverse DDIM, `steps`)
+
+    def __post_init__(self) -> None:
+        for name, value, high in (("samples", self.samples, MAX_LAND_SAMPLES), ("tries", self.tries, MAX_LAND_SAMPLES),
+                                  ("project", self.project, 100)):
+            low = 0 if name == "project" else 1
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not low <= value <= high:
+                raise UserError(f"land {name} must be an integer in [{low}, {high}], got {str(value)[:40]}")
 
     def resolved(self, model) -> "LandSettings":
         """These settings with `sampler` and `steps` made concrete for `model`."""
@@ -100,6 +112,7 @@ class LandResult:
         return out
 
 
+@limited()  # one thread for the projection's banded solves and the network (threads.py)
 def land(problem: Problem, model=None, settings: LandSettings = LandSettings(), compare: bool = False) -> LandResult:
     """Solve `problem`, warm-started from TrajDiffuser samples (model: a TrajDiffuser; None
     loads the shipped one)."""

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import GuessError
+from .errors import GuessError, excerpt
 
 R, V, Q, OMEGA, M, T = slice(0, 3), slice(3, 6), slice(6, 10), slice(10, 13), slice(13, 14), slice(14, 17)
 STATE = slice(0, 14)
@@ -37,6 +37,24 @@ def times(t_f: float, K: int) -> np.ndarray:
     return np.linspace(0.0, t_f, K)
 
 
+MAX_GUESS_BYTES = 1 << 22  # 4 MiB: a 17 x K guess is ~3 kB at K = 20
+
+
+def save_npz_atomic(path: str | Path, **arrays) -> Path:
+    """np.savez to exactly `path`, through a temporary file renamed over it at the end."""
+    import os
+
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        with open(tmp, "wb") as f:
+            np.savez(f, **arrays)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return path
+
+
 @dataclass(frozen=True)
 class Trajectory:
     """A trajectory in the paper's layout: z (17 x K, physical units) and the final time t_f."""
@@ -51,7 +69,7 @@ class Trajectory:
         if not np.all(np.isfinite(z)):
             raise GuessError("trajectory 'z' must be finite")
         if not (np.isfinite(self.t_f) and self.t_f > 0):
-            raise GuessError(f"trajectory 't_f' must be a finite number > 0, got {self.t_f!r}")
+            raise GuessError(f"trajectory 't_f' must be a finite number > 0, got {excerpt(self.t_f)}")
         z.setflags(write=False)
         object.__setattr__(self, "z", z)
         object.__setattr__(self, "t_f", float(self.t_f))
@@ -75,17 +93,38 @@ class Trajectory:
     def times(self) -> np.ndarray:
         return times(self.t_f, self.K)
 
-    def save_npz(self, path: str | Path, **extra) -> None:
-        np.savez(path, z=self.z, t_f=self.t_f, **extra)
+    def save_npz(self, path: str | Path, **extra) -> Path:
+        """Write exactly `path` (numpy would append '.npz' to any other name), atomically: a
+        file that is there is either the old one or the whole new one."""
+        return save_npz_atomic(path, z=self.z, t_f=self.t_f, **extra)
 
     @classmethod
     def load_npz(cls, path: str | Path) -> "Trajectory":
+        """A guess or solution .npz (arrays z: 17 x K, t_f), refused with one line if it is
+        anything else: missing, empty, truncated, an .npy, too large, of the wrong shape."""
+        import zipfile
+
+        path = Path(path)
         try:
-            with np.load(path, allow_pickle=False) as data:
+            if path.is_dir():
+                raise GuessError(f"{path}: is a folder, not a guess file")
+            if path.stat().st_size > MAX_GUESS_BYTES:
+                raise GuessError(f"{path}: larger than {MAX_GUESS_BYTES // 1024} KiB; a guess (17 x K, t_f) is small")
+            data = np.load(path, allow_pickle=False)
+            if not isinstance(data, np.lib.npyio.NpzFile):
+                raise GuessError(f"{path}: an .npy array, not an .npz archive with 'z' and 't_f' (np.savez)")
+            with data:
                 if "z" not in data or "t_f" not in data:
                     raise GuessError(f"{path}: guess file must hold arrays 'z' (17 x K) and 't_f'")
-                return cls(z=data["z"], t_f=float(np.asarray(data["t_f"]).reshape(-1)[0]))
-        except (OSError, ValueError) as exc:
-            if isinstance(exc, GuessError):
-                raise
-            raise GuessError(f"{path}: not a readable .npz guess file ({exc})") from None
+                t_f = np.asarray(data["t_f"])
+                if t_f.size != 1 or t_f.dtype.kind not in "fiu":
+                    raise GuessError(f"{path}: 't_f' must be one number, got {t_f.dtype} of shape {t_f.shape}")
+                z = data["z"]
+                if z.dtype.kind not in "fiu":
+                    raise GuessError(f"{path}: 'z' must be numbers, got {z.dtype}")
+                return cls(z=z, t_f=float(t_f.reshape(-1)[0]))
+        except GuessError:
+            raise
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as exc:
+            why = getattr(exc, "strerror", None) or str(exc)[:80] or type(exc).__name__
+            raise GuessError(f"{path}: not a readable .npz guess file ({why})") from None

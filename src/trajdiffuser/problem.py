@@ -26,12 +26,17 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from .errors import ProblemError, UserError
+from .errors import ProblemError, UserError, excerpt
 
 Vec3 = tuple[float, float, float]
 Quat = tuple[float, float, float, float]
 
 QUATERNION_NORM_TOL = 1e-6  # |q| must be 1 within this
+
+
+# Nodes: the paper flies K = 20; flight formulations use 20-50. The subproblem grows with K
+# (K = 200: ~3,400 variables, seconds per solve), so a larger K is a mistake, not a mission.
+MAX_K = 200
 
 
 @dataclass(frozen=True)
@@ -103,10 +108,10 @@ class Problem:
         if not 0.0 < self.delta_max_deg <= 90.0:
             raise ProblemError("delta_max_deg", self.delta_max_deg, "must be in (0, 90] deg")
         if isinstance(self.K, bool) or not isinstance(self.K, (int, np.integer)) or int(self.K) != self.K:
-            raise ProblemError("K", self.K, "must be an integer >= 3")
+            raise ProblemError("K", self.K, f"must be an integer in [3, {MAX_K}]")
         object.__setattr__(self, "K", int(self.K))
-        if self.K < 3:
-            raise ProblemError("K", self.K, "must be an integer >= 3")
+        if not 3 <= self.K <= MAX_K:
+            raise ProblemError("K", self.K, f"must be an integer in [3, {MAX_K}]")
         if self.t_f_guess <= 0:
             raise ProblemError("t_f_guess", self.t_f_guess, "must be > 0")
         if self.alpha_m < 0:
@@ -175,21 +180,16 @@ class Problem:
         return cls(**kwargs)
 
     @classmethod
-    def from_json(cls, text: str) -> "Problem":
-        try:
-            data = json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise UserError(f"problem file is not valid JSON: {exc}") from None
-        return cls.from_dict(data)
+    def from_json(cls, text: str, where: str = "problem file") -> "Problem":
+        from .jsonio import loads_user_json
+
+        return cls.from_dict(loads_user_json(text, where))
 
     @classmethod
     def load(cls, path: str | Path) -> "Problem":
-        path = Path(path)
-        try:
-            text = path.read_text()
-        except OSError as exc:
-            raise UserError(f"cannot read problem file '{path}': {exc.strerror}") from None
-        return cls.from_json(text)
+        from .jsonio import read_text_file
+
+        return cls.from_json(read_text_file(path, "problem file"), where=str(path))
 
 
 # ---------------------------------------------------------------------------------------
@@ -218,7 +218,7 @@ class Distribution:
             try:
                 lo, hi = (float(x) for x in value)
             except (TypeError, ValueError):
-                raise UserError(f"distribution field '{f.name}' = {value!r}: must be a range [low, high]") from None
+                raise UserError(f"distribution field '{f.name}' = {excerpt(value)}: must be a range [low, high]") from None
             if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
                 raise UserError(f"distribution field '{f.name}' = {[lo, hi]}: must be finite with low <= high")
             object.__setattr__(self, f.name, (lo, hi))
@@ -249,13 +249,10 @@ class Distribution:
 
     @classmethod
     def from_file(cls, path: str | Path) -> "Distribution":
+        from .jsonio import loads_user_json, read_text_file
+
         path = Path(path)
-        try:
-            data = json.loads(path.read_text())
-        except OSError as exc:
-            raise UserError(f"{path}: cannot read the distribution ({exc.strerror})") from None
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise UserError(f"{path}: not valid JSON ({exc})") from None
+        data = loads_user_json(read_text_file(path, "distribution file"), str(path))
         if not isinstance(data, dict):
             raise UserError(f"{path}: a distribution is a JSON object of ranges, e.g. {{\"T_max\": [9, 10]}}")
         return cls.from_dict(data)
@@ -264,8 +261,17 @@ class Distribution:
 PAPER_DISTRIBUTION = Distribution()
 
 
+def check_root_seed(root_seed: Any) -> int:
+    """A root seed as an int, refused unless an integer >= 0 (numpy's SeedSequence takes no
+    negative entropy: a negative seed used to fail in every worker, each record `crashed`)."""
+    if isinstance(root_seed, bool) or not isinstance(root_seed, (int, np.integer)) or root_seed < 0:
+        raise UserError(f"seed {excerpt(root_seed)}: a root seed must be an integer >= 0")
+    return int(root_seed)
+
+
 def problem_seed(root_seed: int, index: int) -> np.random.SeedSequence:
     """The seed of problem `index` of `root_seed`: child `index` of SeedSequence(root).spawn(n)."""
+    check_root_seed(root_seed)
     if index < 0:
         raise ProblemError("index", index, "must be >= 0")
     return np.random.SeedSequence(int(root_seed), spawn_key=(int(index),))

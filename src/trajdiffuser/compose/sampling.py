@@ -7,16 +7,18 @@
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 
-from ..diffusion.model import SampleResult, check_projectable, impose_boundary
+from ..diffusion.model import SAMPLE_CHUNK, SampleResult, check_projectable, check_sample_count, impose_boundary
 from ..diffusion.representation import N_CHANNELS
 from ..errors import UserError
 from ..problem import Problem
+from ..threads import limited
 from .energy import Energy
 from .mcmc import SAMPLERS
 
@@ -88,6 +90,7 @@ def sample_composed(model, energy: Energy, problem: Problem | None, n: int,
                           _json_stats(stats))
 
 
+@limited()
 def draw(model, problem: Problem | None, n: int, seed: int = 0, steps: int | None = None, sampler: str = "ddim",
          compose: dict | None = None, sampling: SamplerSettings | None = None, project: int = 0) -> SampleResult:
     """n samples for `problem` (None: unconditional): the model's own sampler (ddim | ddpm |
@@ -98,9 +101,18 @@ def draw(model, problem: Problem | None, n: int, seed: int = 0, steps: int | Non
     from .spec import build
 
     check_projectable(problem, project)
+    check_sample_count(n)
     sampling = sampling or SamplerSettings(steps=steps)
-    energy = build(compose or {"energy": "model"}, model, problem, n).energy
-    result = sample_composed(model, energy, problem, n, sampling, seed=seed)
+    # in batches of SAMPLE_CHUNK (bounded memory); batch b draws with seed + b, so a call of
+    # <= SAMPLE_CHUNK samples is one batch with `seed` itself
+    parts = []
+    for b, start in enumerate(range(0, n, SAMPLE_CHUNK)):
+        size = min(SAMPLE_CHUNK, n - start)
+        energy = build(compose or {"energy": "model"}, model, problem, size).energy
+        parts.append(sample_composed(model, energy, problem, size, sampling, seed=seed + b))
+    result = parts[0] if len(parts) == 1 else dataclasses.replace(
+        parts[0], z=np.concatenate([p.z for p in parts]), t_f=np.concatenate([p.t_f for p in parts]),
+        wall_s=sum(p.wall_s for p in parts))
     if project:
         t0 = time.perf_counter()
         result.stats["projection_defects"] = model.project(problem, result.z, result.t_f, project)

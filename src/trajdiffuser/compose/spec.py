@@ -38,7 +38,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from ..errors import UserError
+from ..errors import UserError, excerpt
 from ..problem import Problem
 from .constraints import gimbal, glideslope, max_time, stc_aoa, thrust_bounds
 from .energy import ConstraintEnergy, Energy, Mixture, ModelEnergy, Negation, Product
@@ -68,6 +68,9 @@ _OP_KEYS = {"product": {"op", "terms", "weight"}, "mixture": {"op", "terms", "we
             "negation": {"op", "terms", "alpha0", "alpha1", "weight"}}
 
 
+MAX_DEPTH = 16  # nested operators; a real composition is 2-3 deep, a deeper one is a mistake or an attack
+
+
 class ComposeError(UserError):
     """A composition spec that cannot be built; the message names the field."""
 
@@ -90,14 +93,14 @@ def parse_spec(text: str) -> dict[str, Any]:
         op, _, names = text.partition(":")
         terms = [n.strip() for n in names.split(",") if n.strip()]
         if op not in ("product", "negation", "mixture") or not terms:
-            raise ComposeError(f"--compose '{text}' is not known (allowed: {', '.join(SHORTHANDS)}, "
+            raise ComposeError(f"composition '{excerpt(text)}' is not known (allowed: {', '.join(SHORTHANDS)}, "
                                f"op:term[,term...] with op in {', '.join(OPS)}, or a .json / .toml spec file)")
         for name in terms:
             if name not in LEAVES or name == "model":
-                raise ComposeError(f"--compose '{text}': term '{name}' is not known (allowed: "
+                raise ComposeError(f"composition '{excerpt(text)}': term '{name}' is not known (allowed: "
                                    f"{', '.join(n for n in LEAVES if n != 'model')})")
         if op == "negation" and len(terms) != 1:
-            raise ComposeError(f"--compose '{text}': negation takes exactly one term (the model is negated by it)")
+            raise ComposeError(f"composition '{excerpt(text)}': negation takes exactly one term (the model is negated by it)")
         spec = {"op": op, "terms": [{"energy": "model"}] + [{"energy": n} for n in terms]}
         if op == "negation":
             spec.update(alpha0=1.3, alpha1=0.3)
@@ -106,20 +109,23 @@ def parse_spec(text: str) -> dict[str, Any]:
 
 
 def load_spec_file(path: Path) -> dict[str, Any]:
+    from ..jsonio import loads_user_json, read_text_file
+
     if not path.is_file():
-        raise ComposeError(f"--compose {path}: no such spec file (and not one of {', '.join(SHORTHANDS)})")
-    try:
-        if path.suffix.lower() == ".toml":
-            doc = tomllib.loads(path.read_text())
-            doc = doc.get("compose", doc)
-        elif path.suffix.lower() == ".json":
-            doc = json.loads(path.read_text())
-        else:
-            raise ComposeError(f"--compose {path}: spec files must end in .json or .toml")
-    except (json.JSONDecodeError, tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise ComposeError(f"--compose {path}: not valid {path.suffix[1:].upper()} ({exc})") from None
+        raise ComposeError(f"composition {excerpt(str(path))}: no such spec file (and not one of {', '.join(SHORTHANDS)})")
+    if path.suffix.lower() not in (".json", ".toml"):
+        raise ComposeError(f"composition {path}: spec files must end in .json or .toml")
+    text = read_text_file(path, "composition spec")
+    if path.suffix.lower() == ".json":
+        doc = loads_user_json(text, f"composition {path}")
+    else:
+        try:
+            doc = tomllib.loads(text)
+        except (tomllib.TOMLDecodeError, RecursionError) as exc:
+            raise ComposeError(f"composition {path}: not valid TOML ({str(exc)[:80]})") from None
+        doc = doc.get("compose", doc)
     if not isinstance(doc, dict):
-        raise ComposeError(f"--compose {path}: the spec must be an object (a node with 'op' or 'energy')")
+        raise ComposeError(f"composition {path}: the spec must be an object (a node with 'op' or 'energy')")
     return doc
 
 
@@ -155,6 +161,8 @@ class _Builder:
     def node(self, spec: Any, where: str, second_of_negation: bool) -> Energy:
         if not isinstance(spec, dict):
             raise ComposeError(f"{where}: must be an object with 'op' or 'energy', got {type(spec).__name__}")
+        if where.count(".terms[") > MAX_DEPTH:
+            raise ComposeError(f"{where[:60]}...: nested more than {MAX_DEPTH} operators deep")
         if "op" in spec and "energy" in spec:
             raise ComposeError(f"{where}: has both 'op' and 'energy'; a node is one or the other")
         if "op" in spec:
@@ -230,7 +238,7 @@ class _Builder:
             stc = p.stc_aoa if p is not None and p.stc_aoa is not None else None
             form = spec.get("form", "min")
             if form not in ("min", "cstc"):
-                raise ComposeError(f"{where}.form: must be 'min' or 'cstc', got {form!r}")
+                raise ComposeError(f"{where}.form: must be 'min' or 'cstc', got {excerpt(form)}")
             return stc_aoa(_number(spec, "V_alpha", where, stc.V_alpha if stc else 2.0, minimum=0.0, strict=True),
                            _number(spec, "alpha_max_deg", where, stc.alpha_max_deg if stc else 10.0, 0.0, True, 90.0),
                            form)
@@ -251,7 +259,7 @@ class _Builder:
 
         substeps = spec.get("substeps", 2)
         if isinstance(substeps, bool) or not isinstance(substeps, int) or not 1 <= substeps <= 20:
-            raise ComposeError(f"{where}.substeps: must be an integer in [1, 20], got {substeps!r}")
+            raise ComposeError(f"{where}.substeps: must be an integer in [1, 20], got {excerpt(substeps)}")
         constants = self.problem if self.problem is not None else _PAPER_CONSTANTS
         return dynamics_defect(constants, _number(spec, "tol", where, 0.0, minimum=0.0), substeps)
 
@@ -273,7 +281,7 @@ def _number(spec: dict, key: str, where: str, default: float | None, minimum: fl
     if value is None:
         raise ComposeError(f"{where}.{key}: required (no problem to take it from)")
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise ComposeError(f"{where}.{key}: must be a finite number, got {value!r}")
+        raise ComposeError(f"{where}.{key}: must be a finite number, got {excerpt(value)}")
     if minimum is not None and (value <= minimum if strict else value < minimum):
         raise ComposeError(f"{where}.{key}: must be {'>' if strict else '>='} {minimum:g}, got {value:g}")
     if maximum is not None and value > maximum:

@@ -10,8 +10,8 @@ so one bad problem never stops a run.
   pool rather than concurrent.futures, because a hung task must be killable on its own (a
   ProcessPoolExecutor can only be torn down whole). Workers import the optimizer once and
   reuse its compiled subproblem; each runs BLAS/OpenMP with one thread.
-* RayExecutor: the same tasks as Ray remote functions on a cluster (`ray.init(address=...)`)
-  or on a local Ray instance.
+* RayExecutor: the same tasks as Ray remote functions on a Ray cluster (--ray-address,
+  RAY_ADDRESS, or one `ray start` started on this machine) or on a private local instance.
 """
 
 from __future__ import annotations
@@ -19,6 +19,7 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import signal
+import socket
 import time
 from multiprocessing.connection import wait
 from typing import Any, Callable, Collection, Iterator
@@ -168,35 +169,61 @@ def _submit_next(worker: _Worker, queue: Iterator[Task]) -> None:
 # ---------------------------------------------------------------------------------------
 
 class RayExecutor:
-    """Tasks as Ray remote functions; at most `in_flight` outstanding at once."""
+    """Tasks as Ray remote functions; at most `in_flight` outstanding at once.
+
+    Where they run follows `ray.init`'s own rules: at `address` (--ray-address) if given
+    ("auto": the cluster running on this machine, "local": a private instance); else on the
+    cluster Ray finds by itself (RAY_ADDRESS, which `ray job submit` sets, or the latest one
+    `ray start` started on this machine); else on a private local instance of `workers` CPUs
+    (all CPUs when None). In flight: `workers` tasks, never more than the cluster's CPUs,
+    and the cluster's CPUs when `workers` is None."""
 
     name = "ray"
+    connect_timeout_s = 10.0  # a cluster address that does not answer by then is refused
 
     def __init__(self, address: str | None, workers: int | None, hard_limit_s: float) -> None:
         try:
             import ray
         except ImportError:
             raise UserError("--executor ray needs Ray: pip install 'trajdiffuser[cluster]'") from None
+        if workers is not None and workers < 1:
+            raise UserError(f"workers must be >= 1, got {workers}")
         self._ray = ray
-        self.address = address
+        self.address = address or None
         self.workers = workers
         self.hard_limit_s = hard_limit_s
+        self.in_flight: int | None = None  # set by run(): the concurrency it used
+        # the cluster to join (what a bare ray.init() would join when no address is given);
+        # None or "local": a private instance. Checked now, before any progress is shown.
+        self._target = None
+        if not ray.is_initialized():
+            self._target = self.address or _ray_cluster_to_join()
+            if self._target not in (None, "local"):
+                _check_reachable(self._target, "--ray-address" if self.address else _where_found(self._target),
+                                 self.connect_timeout_s)
 
     def _init(self) -> int:
         ray = self._ray
         if not ray.is_initialized():
             kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False,
                                       "runtime_env": {"env_vars": _THREAD_ENV}}
-            if self.address:
-                ray.init(address=self.address, **kwargs)
-            else:  # a local instance sized to the requested workers
-                ray.init(num_cpus=self.workers or os.cpu_count(), **kwargs)
+            target = self._target
+            try:
+                if target is None or target == "local":  # a private instance, sized to the workers
+                    ray.init(address="local", num_cpus=self.workers or os.cpu_count(), **kwargs)
+                else:  # an existing cluster has its own size: no num_cpus
+                    ray.init(address=self.address, **kwargs)  # None: Ray's own auto-detection
+            except (ConnectionError, RuntimeError, ValueError, TimeoutError) as exc:
+                if target is None or target == "local":
+                    raise UserError(f"cannot start a local Ray instance: {_first_sentence(exc)}") from None
+                shown = target if target != _LET_RAY_DECIDE else "found by ray.init()"
+                raise UserError(f"cannot connect to the Ray cluster ({shown}): {_first_sentence(exc)}") from None
         return max(int(ray.cluster_resources().get("CPU", 1)), 1)
 
     def run(self, tasks: Collection[Task]) -> Iterator[dict[str, Any]]:
         ray = self._ray
         cpus = self._init()
-        in_flight = cpus if self.workers is None else min(self.workers, cpus)
+        in_flight = self.in_flight = cpus if self.workers is None else min(self.workers, cpus)
         remote = ray.remote(num_cpus=1, max_retries=0)(_ray_solve)
         queue = iter(tasks)
         pending: dict[Any, tuple[Task, float]] = {}
@@ -227,12 +254,60 @@ class RayExecutor:
                 ray.cancel(ref, force=True)
 
 
+_LET_RAY_DECIDE = "auto-detect"  # Ray's internals moved: call ray.init() bare and let it choose
+
+
+def _ray_cluster_to_join() -> str | None:
+    """The cluster a bare `ray.init()` joins: RAY_ADDRESS, else the one `ray start` last started
+    on this machine (the address file in Ray's temp dir); None when there is none."""
+    address = os.environ.get("RAY_ADDRESS")
+    if address:
+        return address
+    try:  # Ray's own lookup of the `ray start` address file, so both agree on what is found
+        from ray._private.services import find_bootstrap_address
+
+        return find_bootstrap_address(None)
+    except Exception:
+        return _LET_RAY_DECIDE
+
+
+def _where_found(address: str) -> str:
+    if os.environ.get("RAY_ADDRESS") == address:
+        return "RAY_ADDRESS"
+    return "the address `ray start` left on this machine"
+
+
+def _check_reachable(address: str, source: str, timeout_s: float) -> None:
+    """Fail in seconds: ray.init retries an address that does not answer for many minutes.
+    Checks host:port and ray://host:port; other forms ("auto", ...) are left to Ray."""
+    scheme, sep, rest = address.rpartition("://")
+    if sep and scheme != "ray":
+        return
+    host, sep, port = rest.rpartition(":")
+    if not sep or not host or not port.isdigit():
+        return
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s).close()
+    except OSError as exc:
+        reason = exc.strerror or str(exc) or type(exc).__name__
+        raise UserError(f"no Ray cluster answers at {address} ({source}): {reason}; start one with "
+                        f"`ray start --head`, or pass --ray-address local for a private instance") from None
+
+
+def _first_sentence(exc: BaseException) -> str:
+    lines = str(exc).strip().splitlines()
+    text = lines[0] if lines else type(exc).__name__
+    head, dot, _ = text.partition(". ")
+    text = head + dot.strip()
+    return text if len(text) <= 200 else text[:197] + "..."
+
+
 def _ray_solve(task: Task) -> dict[str, Any]:
     limit_threads()
     return solve_task(task)
 
 
-def make_executor(kind: str, workers: int, hard_limit_s: float, ray_address: str | None = None,
+def make_executor(kind: str, workers: int | None, hard_limit_s: float, ray_address: str | None = None,
                   task_fn: TaskFn = solve_task):
     if kind == "local":
         return LocalExecutor(workers, hard_limit_s, task_fn)

@@ -16,7 +16,7 @@ from typing import Any, Callable
 from .. import __version__
 from ..dynamics import DragPD
 from ..optimizer import Settings
-from ..problem import PAPER_DISTRIBUTION, Distribution, Problem, StcAoa
+from ..problem import PAPER_DISTRIBUTION, Distribution, Problem, StcAoa, check_root_seed
 from ..signals import stop_signals_as_interrupt
 from .executors import make_executor
 from .records import DRAG_ROWS, PROBLEM_VECTOR_FIELDS, START_CODES, START_NAMES, STATUS_CODES, STATUS_NAMES, Task
@@ -31,7 +31,7 @@ class GenerateConfig:
     n: int
     seed: int
     out: str | Path
-    workers: int = 2
+    workers: int | None = 2  # None: the Ray executor uses the cluster's CPUs (the local one needs a number)
     executor: str = "local"  # local | ray
     ray_address: str | None = None
     solver: str = "clarabel"
@@ -48,6 +48,7 @@ class GenerateConfig:
     warm_start: str | Path | None = None
 
     def __post_init__(self) -> None:
+        check_root_seed(self.seed)  # refused here, before a store is made, not in every worker
         if self.dynamics not in DYNAMICS:
             raise StoreError(f"--dynamics '{self.dynamics}' is not known (allowed: {', '.join(DYNAMICS)})")
         if self.dynamics == "drag3dof" and self.stc_aoa:
@@ -123,7 +124,9 @@ def open_or_create(config: GenerateConfig, warm: WarmStarts | None = None) -> Tr
 
 
 def pending_tasks(store: TrajectoryStore, config: GenerateConfig) -> list[Task]:
-    """The tasks of the indices the store does not hold yet (cold; warm.py adds the guesses)."""
+    """The tasks of the indices the store does not hold yet, and of those it holds as `crashed`
+    (their worker died: solved again, each overwriting its row; see store.done_indices), cold
+    (warm.py adds the guesses)."""
     done = set(store.done_indices().tolist())
     identity = store_identity(config)
     settings = {**identity["settings"], "time_limit_s": config.time_limit_s}

@@ -37,6 +37,12 @@ TEACHER_DIR/distilled/ (DISTILLED_DIR)
                             an interrupted run keeps every finished chunk
     pairs-extra/FPR/        the same, for the problems of each --extra-data store
     train_state.*, loss.png (distillation only) for an exact --resume
+
+The guards of diffusion/train.py apply here too: an OUT holding a student or a run is refused
+unless `overwrite` (the pairs are kept: they are checked against their identity and reused);
+`resume` needs a run or pairs in OUT and the run's settings (only `steps` may change); the
+batch's measured memory must fit; a non-finite loss, gradient or weight stops the run and keeps
+the last checkpoint.
 """
 
 from __future__ import annotations
@@ -59,13 +65,18 @@ from ..models import DISTILLED_DIR, STUDENT_JSON, STUDENT_WEIGHTS
 from ..signals import stop_signals_as_interrupt
 from .checkpoint import MODEL_WEIGHTS, SHIPPED_MODEL, ModelError, read_weights, write_json_atomic
 from .networks import BACKBONES, NetConfig, cpu_kernels_for
-from .representation import N_CHANNELS, TF_ROW, limits_of
+from .representation import N_CHANNELS, N_COND, TF_ROW, limits_of
 from .samplers import sample_ddim
-from .train import (TrainInterrupted, _device, cosine_lr, plot_loss_curve, read_training_state,
-                    restore_training_state, save_training_state)
+from .train import (LOSS_PLOT, RESUME_MAY_CHANGE, TRAIN_JSON, TRAIN_WEIGHTS, NonFiniteStep, TrainInterrupted,
+                    _device, check_batch_memory, check_finite_step, check_finite_weights, check_output_dir,
+                    check_resumed_config, check_run_settings, cosine_lr, diverged, plot_loss_curve,
+                    read_training_state, replace_outputs, restore_training_state, save_training_state)
 
 FORMAT = "trajdiffuser.distilled"
 FORMAT_VERSION = 1
+DISTILL_OUTPUTS = (STUDENT_JSON, STUDENT_WEIGHTS, TRAIN_JSON, TRAIN_WEIGHTS, LOSS_PLOT)  # what save() writes
+# beyond train's: the teacher and the extra stores are checked by content (weights hash, fingerprints)
+DISTILL_MAY_CHANGE = RESUME_MAY_CHANGE | {"teacher", "extra_data"}
 
 
 @dataclass(frozen=True)
@@ -95,6 +106,9 @@ class DistillConfig:
     # more stores whose problems join the pairs (a region of the problem space `data` rarely
     # reaches); their pairs are drawn into OUT/pairs-extra/<store fingerprint>/
     extra_data: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        check_run_settings(self)
 
     def run_identity(self) -> dict[str, Any]:
         """What a resumed training run must agree on beyond the pairs."""
@@ -296,14 +310,20 @@ class Distiller:
     """Makes the teacher's pairs (resumable by chunk), then trains the student to
     config.steps with EMA, validation and exact resume, like diffusion/train.py's Trainer."""
 
-    def __init__(self, config: DistillConfig, resume: bool = False) -> None:
+    def __init__(self, config: DistillConfig, resume: bool = False, overwrite: bool = False) -> None:
+        """`resume`: continue the run in OUT; `overwrite`: replace the student and run there (at
+        the first checkpoint). Without either, an OUT holding one is refused."""
         from .checkpoint import load_model
         from ..dataset import TrajectoryStore
 
         self.config = config
         self.teacher_dir = Path(config.teacher) if config.teacher is not None else SHIPPED_MODEL
-        self.teacher = load_model(self.teacher_dir)
         self.out = Path(config.out) if config.out is not None else self.teacher_dir / DISTILLED_DIR
+        resumable = ((self.out / TRAIN_JSON).is_file() or any((self.out / "pairs").glob("chunk_*.npz"))
+                     or any((self.out / "pairs-extra").glob("*/chunk_*.npz")))
+        self._replace = check_output_dir(self.out, DISTILL_OUTPUTS, resume=resume, overwrite=overwrite,
+                                         resumable=resumable, what="distillation run")
+        self.teacher = load_model(self.teacher_dir)
         self.pairs_dir = _pairs_of(Path(config.init_from)) if config.init_from is not None else self.out / "pairs"
         store = TrajectoryStore.open(config.data)
         self.store = store
@@ -321,13 +341,12 @@ class Distiller:
         self.run_identity = {**config.run_identity(),
                              "extra_fingerprints": [src.identity["dataset_fingerprint"] for src in self.sources[1:]]}
         state = read_training_state(self.out) if resume else None
-        if state is None and (self.out / "train_state.json").exists():
-            raise UserError(f"{self.out}: holds a distillation run already; pass --resume to continue it, "
-                            f"or choose another --out")
+        self.steps_changes: list[dict[str, int]] = []
         if state is not None:
             stored = state["json"].get("identity", {})
             self._check_same_run(stored)
             self._check_same_run(stored, self.run_identity, RUN_IDENTITY_DEFAULTS)
+            self.steps_changes = check_resumed_config(self.out, state["json"], config, DISTILL_MAY_CHANGE)
         for src in self.sources:
             src.index, src.problems = self._feasible_problems(src)
         self.index, self.problems = self.sources[0].index, self.sources[0].problems
@@ -342,12 +361,15 @@ class Distiller:
         self.mask = torch.as_tensor(self.teacher.scaler.boundary(self.problems[:1])[0], device=self.device)
         self.defects = DefectLoss(self.teacher.scaler, self.problems, self.device) if config.physics > 0 else None
         self.step = 0
+        self.saved_step: int | None = None  # the step of the checkpoint on disk (None: none yet)
         self.history: list[dict[str, float]] = []
         self.train: Pairs | None = None
         self.val: Pairs | None = None
         if state is not None:
             restore_training_state(state, self.net, self.ema, self.opt)
             self.step, self.history = int(state["json"]["step"]), list(state["json"]["history"])
+            self.saved_step = self.step
+        check_batch_memory(self._probe_step, config.batch, self.device)  # before the pairs are drawn
 
     def _check_same_run(self, stored: dict[str, Any], now: dict[str, Any] | None = None,
                         defaults: dict[str, Any] | None = None) -> None:
@@ -492,7 +514,19 @@ class Distiller:
             loss = loss + self.config.physics * self.defects(sample)
         return loss
 
+    def _probe_step(self, n: int) -> None:
+        """The loss and weight gradients of a training step on n made-up pairs (memory
+        measurement: touches no weight, gradient buffer or random state of the run)."""
+        x = torch.randn((n, N_CHANNELS, self.teacher.K), generator=torch.Generator().manual_seed(0)).to(self.device)
+        cond = torch.zeros((n, N_COND), device=self.device)
+        has = torch.ones(n, dtype=torch.bool, device=self.device) if self.config.optimum_weight > 0 else None
+        pairs = Pairs(x, cond, x.clone(), x.clone(), x.clone() if has is not None else None, has)
+        loss = self.loss_on(self.net, pairs)
+        torch.autograd.grad(loss, [p for p in self.net.parameters() if p.requires_grad])
+
     def train_step(self) -> float:
+        """One optimizer step; raises NonFiniteStep (and applies nothing) if the loss or the
+        gradient is not finite."""
         cfg = self.config
         g = torch.Generator().manual_seed(cfg.seed * 1_000_003 + self.step)
         idx = torch.randint(0, len(self.train), (cfg.batch,), generator=g).to(self.device)
@@ -500,7 +534,8 @@ class Distiller:
         loss = self.loss_on(self.net, self.train.take(idx))
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(self.net.parameters(), 1.0)
+        norm = torch.nn.utils.clip_grad_norm_(self.net.parameters(), 1.0)
+        check_finite_step(self.step + 1, loss, norm)
         for group in self.opt.param_groups:
             group["lr"] = cosine_lr(self.step, cfg.steps, cfg.lr, cfg.lr_min_fraction)
         self.opt.step()
@@ -525,28 +560,38 @@ class Distiller:
         stop = cfg.steps if stop_after is None else min(cfg.steps, self.step + stop_after)
         window: list[float] = []
         try:
-            with stop_signals_as_interrupt():
-                while self.step < stop:
-                    window.append(self.train_step())
-                    if self.step % cfg.eval_every == 0 or self.step == cfg.steps:
-                        self.history.append({"step": self.step, "train_loss": float(np.mean(window)),
-                                             "val_loss": self.validation_loss(), "wall_s": time.perf_counter() - t0})
-                        window.clear()
-                    if self.step % cfg.checkpoint_every == 0 or self.step == stop:
+            try:
+                with stop_signals_as_interrupt():
+                    while self.step < stop:
+                        window.append(self.train_step())
+                        if self.step % cfg.eval_every == 0 or self.step == cfg.steps:
+                            self.history.append({"step": self.step, "train_loss": float(np.mean(window)),
+                                                 "val_loss": self.validation_loss(),
+                                                 "wall_s": time.perf_counter() - t0})
+                            window.clear()
+                        if self.step % cfg.checkpoint_every == 0 or self.step == stop:
+                            self.save()
+                        if progress:
+                            progress(self.step, cfg.steps, window[-1] if window else self.history[-1]["train_loss"],
+                                     self.history[-1]["val_loss"] if self.history else None)
+                    if self.step == step0:
                         self.save()
-                    if progress:
-                        progress(self.step, cfg.steps, window[-1] if window else self.history[-1]["train_loss"],
-                                 self.history[-1]["val_loss"] if self.history else None)
-                if self.step == step0:
-                    self.save()
-        except KeyboardInterrupt:
-            self.save()
-            raise TrainInterrupted(self.step) from None
+            except KeyboardInterrupt:
+                self.save()
+                raise TrainInterrupted(self.step) from None
+        except NonFiniteStep as exc:
+            raise diverged(self.out, exc, cfg, self.saved_step) from None
         return {"step": self.step, "steps_per_s": (self.step - step0) / max(time.perf_counter() - t0, 1e-9),
                 "val_loss": self.history[-1]["val_loss"] if self.history else None, "pairs_train": len(self.train),
                 "pairs_val": len(self.val), "out": str(self.out)}
 
     def save(self) -> None:
+        """Checkpoint: the EMA student, the training state and the loss curve. Weights that are
+        not finite are not written (NonFiniteStep): the checkpoint on disk stays the last good one."""
+        check_finite_weights(self.step, self.net, self.ema)
+        self.out.mkdir(parents=True, exist_ok=True)
+        replace_outputs(self._replace)
+        self._replace = []
         meta = {"teacher": {"sha256": self.identity["teacher_sha256"], "sampler": "ddim",
                             "steps": self.config.teacher_steps, "path": str(self.teacher_dir)},
                 "dataset": {"path": str(self.config.data), "fingerprint": self.identity["dataset_fingerprint"],
@@ -554,7 +599,7 @@ class Distiller:
                             "extra": [{"path": str(src.store.path), "fingerprint": src.identity["dataset_fingerprint"],
                                        "problems": len(src.problems)} for src in self.sources[1:]]},
                 "train": {"step": self.step, "val_loss": self.history[-1]["val_loss"] if self.history else None,
-                          "config": asdict(self.config)},
+                          "config": asdict(self.config), "steps_changes": self.steps_changes},
                 "optimum_weight": self.config.optimum_weight,
                 "physics": None if self.defects is None else {"weight": self.config.physics,
                                                               "t_f_weight": self.config.t_f_weight,
@@ -562,5 +607,6 @@ class Distiller:
         save_student(self.out, self.ema.module, self.cfg, meta)
         save_training_state(self.out, self.net, self.ema, self.opt, {
             "step": self.step, "identity": {**self.identity, **self.run_identity},
-            "config": asdict(self.config), "history": self.history})
-        plot_loss_curve(self.history, self.out / "loss.png", ylabel="distillation loss (scaled MSE)")
+            "config": asdict(self.config), "history": self.history, "steps_changes": self.steps_changes})
+        plot_loss_curve(self.history, self.out / LOSS_PLOT, ylabel="distillation loss (scaled MSE)")
+        self.saved_step = self.step

@@ -18,6 +18,7 @@ import torch
 
 from ..errors import UserError
 from ..problem import Problem
+from ..threads import limited
 from .networks import EnergyModel, NetConfig
 from ..layout import N_ROWS, N_STATE
 from .representation import N_CHANNELS, TrajectoryScaler, boundary_mask, final_values, limits_of
@@ -94,6 +95,7 @@ class TrajDiffuser:
                 self.sample(problem, n=n, sampler="distilled")
             self._warmed_up = True
 
+    @limited()  # small network passes: one torch thread unless asked (threads.py)
     def sample(self, problem: Problem | None = None, n: int = 1, steps: int | None = None,
                sampler: str = "ddim", seed: int = 0, return_scaled: bool = False,
                project: int = 0, boundary: bool = True) -> SampleResult:
@@ -108,20 +110,16 @@ class TrajDiffuser:
                             "neither projection nor the distilled sampler (both need the boundary values)")
         check_projectable(problem, project)
         self._check_sampler(sampler, problem, steps)
-        if n < 1:
-            raise ValueError(f"n must be >= 1, got {n}")
+        check_sample_count(n)
         if problem is not None and problem.K != self.K:
-            raise ValueError(f"the model was trained with K = {self.K} nodes; the problem has K = {problem.K}")
+            raise UserError(f"the model was trained with K = {self.K} nodes; the problem has K = {problem.K}")
         steps = steps or DEFAULT_STEPS[sampler]
         t0 = time.perf_counter()
         generator = torch.Generator().manual_seed(int(seed))
         x = torch.randn((n, N_CHANNELS, self.K), generator=generator)
-        cond, inpaint = self.condition(problem, n), self.inpainter(problem if boundary else None, n)
-        if sampler == "distilled":
-            x = self.student.draw(x, cond, inpaint or (lambda v: v), self.scaler.clip_x0())
-        else:
-            x = SAMPLERS[sampler](self.eps_fn(cond), x, self.schedule, steps=steps, generator=generator,
-                                  inpaint=inpaint, clip_x0=self.scaler.clip_x0())
+        # in chunks: memory stays bounded, and a call of <= SAMPLE_CHUNK samples is one batch
+        x = torch.cat([self._reverse(chunk, problem, boundary, sampler, steps, generator)
+                       for chunk in x.split(SAMPLE_CHUNK)])
         z, t_f = self.scaler.decode(x)
         stats = {}
         if problem is not None and boundary:
@@ -129,6 +127,16 @@ class TrajDiffuser:
         if project:
             stats["projection_defects"] = self.project(problem, z, t_f, project)
         return SampleResult(z, t_f, time.perf_counter() - t0, sampler, steps, problem is not None, stats)
+
+    def _reverse(self, x: torch.Tensor, problem: Problem | None, boundary: bool, sampler: str, steps: int,
+                 generator: torch.Generator) -> torch.Tensor:
+        """One batch of start noise -> scaled samples."""
+        n = len(x)
+        cond, inpaint = self.condition(problem, n), self.inpainter(problem if boundary else None, n)
+        if sampler == "distilled":
+            return self.student.draw(x, cond, inpaint or (lambda v: v), self.scaler.clip_x0())
+        return SAMPLERS[sampler](self.eps_fn(cond), x, self.schedule, steps=steps, generator=generator,
+                                 inpaint=inpaint, clip_x0=self.scaler.clip_x0())
 
     def project(self, problem: Problem, z: np.ndarray, t_f: np.ndarray, iterations: int) -> list[list[float]]:
         """Project physical samples (N, 17, K), (N,) onto the dynamics in place (projection.py),
@@ -164,6 +172,18 @@ class TrajDiffuser:
                              "starts); give a problem, or use ddim / ddpm")
         if steps not in (None, 1):
             raise UserError(f"sampler 'distilled' takes one step, got steps={steps}")
+
+
+# Samples per batch: the energy's gradient keeps ~0.2 MB of activations per sample, so a batch of
+# 1024 peaks near 0.5 GB (measured: 1000 samples 0.46 GB, 3000 0.88 GB in one batch).
+SAMPLE_CHUNK = 1024
+# Samples per call: 100,000 are ~0.3 GB of float64 output and ~10 CPU-minutes of DDIM 20.
+MAX_SAMPLES = 100_000
+
+
+def check_sample_count(n: int) -> None:
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not 1 <= n <= MAX_SAMPLES:
+        raise UserError(f"number of samples must be an integer in [1, {MAX_SAMPLES}], got {str(n)[:40]}")
 
 
 def check_projectable(problem: Problem | None, project: int) -> None:

@@ -16,6 +16,8 @@ from typing import Callable
 
 import torch
 
+from ..errors import UserError
+
 from .schedule import NoiseSchedule
 
 EpsFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
@@ -40,7 +42,7 @@ def sample_ddpm(eps_fn: EpsFn, x: torch.Tensor, schedule: NoiseSchedule, steps: 
     The posterior mean is taken in its x_0 form, mu = c0 x_0 + c1 x_t (equal to the eps form
     without clipping)."""
     if steps not in (None, schedule.T):
-        raise ValueError(f"DDPM runs all T = {schedule.T} steps; use DDIM for fewer (got steps={steps})")
+        raise UserError(f"DDPM runs all T = {schedule.T} steps; use DDIM for fewer (got steps={steps})")
     inpaint = inpaint or _identity
     x = inpaint(x)
     var = schedule.posterior_variance()
@@ -62,7 +64,7 @@ def ddim_timesteps(T: int, steps: int) -> list[int]:
     schedule's last level (alpha_bar ~ 2e-9) would amplify the noise-prediction error of the
     first x_0 estimate ~2e4-fold. Returned from high to low."""
     if not 1 <= steps <= T:
-        raise ValueError(f"steps must be in [1, {T}], got {steps}")
+        raise UserError(f"steps must be in [1, {T}], got {steps}")
     return sorted({round(i * T / steps) for i in range(steps)}, reverse=True)
 
 

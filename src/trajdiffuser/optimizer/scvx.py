@@ -48,6 +48,7 @@ from ..dynamics import Vehicle
 from ..errors import GuessError, UserError
 from ..layout import ROW_NAMES, Trajectory, join
 from ..problem import Problem
+from ..threads import limited
 from .check import CheckReport, check_solution
 from .discretize import DEFAULT_SUBSTEPS, Discretization, discretize, propagate_intervals
 from .conic import ClarabelSubproblem
@@ -200,9 +201,22 @@ def cold_start(problem: Problem) -> Trajectory:
     return Trajectory(join(X, U), problem.t_f_guess)
 
 
-def solve(problem: Problem, warm_start: Trajectory | None = None, settings: Settings = Settings()) -> SolveResult:
-    """Solve the landing problem by SCvx from a cold start or from `warm_start` (and polish a
-    point that converged under the freeze; see the module docstring)."""
+@limited()  # small BLAS work: one thread, never spinning against other processes (threads.py)
+def solve(problem: Problem, warm_start: Trajectory | tuple | None = None,
+          settings: Settings = Settings()) -> SolveResult:
+    """Solve the landing problem by SCvx from a cold start or from `warm_start` (a Trajectory
+    or a pair (z 17 x K, t_f)), and polish a point that converged under the freeze (see the
+    module docstring)."""
+    if not isinstance(problem, Problem):
+        raise TypeError(f"solve: problem must be a Problem (Problem.load, Problem.from_dict), "
+                        f"got {type(problem).__name__}")
+    if isinstance(warm_start, (tuple, list)) and len(warm_start) == 2:
+        warm_start = Trajectory(*warm_start)
+    elif warm_start is not None and not isinstance(warm_start, Trajectory):
+        raise TypeError(f"solve: warm_start must be a Trajectory, a pair (z, t_f) or None, "
+                        f"got {type(warm_start).__name__}")
+    if not isinstance(settings, Settings):
+        raise TypeError(f"solve: settings must be an optimizer Settings, got {type(settings).__name__}")
     result = _scvx(problem, warm_start, settings)
     # the weight of iteration i comes from the update after i - 1, frozen once i - 1 > freeze_after
     froze = result.iterations >= settings.freeze_after + 2
