@@ -37,12 +37,13 @@ DRAG_ARGS      := --batch 100 --steps 6000 --seed 0
 
 install: $(STAMP)
 
-# Re-installs when the dependency list or the pinned versions change.
-$(STAMP): pyproject.toml constraints.txt
+# Re-installs when the dependency list, the pinned versions or the compiled kernels change.
+$(STAMP): pyproject.toml constraints.txt src/trajdiffuser/optimizer/kernels.py
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install $(PIP_FLAGS) -c constraints.txt -e '.[test,cluster]'
-	@# compile the numba discretization kernels once (cached beside the source, ~10 s)
-	$(PY) -c "from trajdiffuser.demo import DEFAULT_PROBLEM as p; from trajdiffuser.optimizer import solve; solve(p)" >/dev/null
+	@# the discretization kernels compiled ahead of time (~10-20 s; optimizer/aot.py): a process
+	@# then starts without numba. A failed build says so and the numba JIT is used instead.
+	$(PY) -c "import sys; from trajdiffuser.optimizer.aot import main; sys.exit(main())"
 	@touch $(STAMP)
 
 demo: install

@@ -124,10 +124,11 @@ def test_ray_executor_writes_the_same_store(reference, warm_store, tmp_path):
     out = tmp_path / "data"
     # a generous per-problem limit (not part of a record's identity): on a loaded machine the
     # first task of each new Ray worker (start-up, imports, subproblem compile) ran past 20 s
-    generate(_config(out, executor="ray", time_limit_s=300.0))
+    # a private instance ("local"), whatever cluster the machine may run
+    generate(_config(out, executor="ray", ray_address="local", time_limit_s=300.0))
     assert TrajectoryStore.open(out).fingerprint() == reference.fingerprint()
     # warm-started: the guesses travel in the tasks, so Ray workers need no model
-    generate(_config(tmp_path / "warm", executor="ray", time_limit_s=300.0, warm_start=""))
+    generate(_config(tmp_path / "warm", executor="ray", ray_address="local", time_limit_s=300.0, warm_start=""))
     assert TrajectoryStore.open(tmp_path / "warm").fingerprint() == warm_store.fingerprint()
 
 

@@ -303,3 +303,14 @@ def test_evaluate_cli(small_store, trained, tmp_path, capsys):
                  "--out", str(tmp_path / "composed"), "--json"]) == 0
     composed = json.loads(capsys.readouterr().out)
     assert composed["compose"] == "product(model, dynamics)" and composed["sampling"]["steps"] == 3
+
+
+def test_robust_scaling_is_median_and_interquartile_range():
+    """The scaler's rule (scikit-learn's RobustScaler defaults, in numpy): median, 25-75 %
+    range with linear interpolation, a constant column scaled by 1."""
+    from trajdiffuser.diffusion.representation import robust_center_scale
+
+    x = np.array([[1.0, 5.0, 2.0], [2.0, 5.0, 100.0], [3.0, 5.0, 4.0], [4.0, 5.0, 3.0], [10.0, 5.0, 1.0]])
+    center, scale = robust_center_scale(x)
+    np.testing.assert_allclose(center, [3.0, 5.0, 3.0])
+    np.testing.assert_allclose(scale, [4.0 - 2.0, 1.0, 4.0 - 2.0])

@@ -124,6 +124,11 @@ def test_distill_refuses_to_overwrite_a_student_unless_asked(small_store, teache
     assert (out / "student.json").read_text() == "a student someone made"
     assert main(_distill(small_store, teacher, out, "--overwrite")) == 0
     assert json.loads((out / "student.json").read_text())["train"]["step"] == 2
+    resume = _distill(small_store, teacher, out, "--resume")
+    del resume[resume.index("--steps"):resume.index("--batch") + 2]  # options left out: the run's own
+    assert main(resume + ["--steps", "3"]) == 0
+    train = json.loads((out / "student.json").read_text())["train"]
+    assert train["step"] == 3 and train["config"]["batch"] == 4
 
 
 # --- 2. memory -------------------------------------------------------------------------------
@@ -248,14 +253,16 @@ def test_resume_refuses_other_settings_and_records_more_steps(small_store, tmp_p
     capsys.readouterr()
     before = (out / "train_state.json").read_text()
     for change, field in ((["--lr", "1e-2"], "lr 0.001 (now 0.01)"), (["--batch", "8"], "batch 4 (now 8)"),
-                          (["--seed", "5"], "seed 0 (now 5)")):
+                          (["--seed", "5"], "seed 0 (now 5)"), (["--dims", "8,32"], "net {'dims': [8, 16]} (now")):
         assert main(_train(small_store, out, "--resume", *change)) == 2
         err = _error(capsys)
         assert field in err and "only steps may change" in err, err
-    args = _train(small_store, out, "--resume")
-    no_dims = args[:args.index("--dims")] + args[args.index("--dims") + 2:]
-    assert main(no_dims) == 2 and "net {'dims': [8, 16]} (now {})" in _error(capsys)
     assert (out / "train_state.json").read_text() == before  # nothing was changed by the refusals
+    # the options left out of a resume are the run's own, not the defaults
+    assert main(["train", "--data", str(small_store.path), "--out", str(out), "--resume", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["step"] == 2
+    saved = json.loads((out / "train_state.json").read_text())
+    assert saved["config"]["batch"] == 4 and saved["config"]["net"] == {"dims": [8, 16]}
     assert main(_train(small_store, out, "--resume", "--steps", "3", "--json")) == 0
     assert json.loads(capsys.readouterr().out)["step"] == 3
     doc = json.loads((out / "model.json").read_text())

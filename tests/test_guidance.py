@@ -122,7 +122,8 @@ def test_land_cli_writes_everything(small_store, tmp_path, capsys):
     problem_path = tmp_path / "p.json"
     problem_path.write_text(sample_problem(3, 1).replace(r0=(6.0, 0.0, 0.0)).to_json())
     out = tmp_path / "land"
-    code = main(["land", str(problem_path), "--model", str(model_dir), "--samples", "4", "--out", str(out), "--json"])
+    code = main(["land", str(problem_path), "--model", str(model_dir), "--samples", "4", "--out", str(out), "--json",
+                 "--plot"])
     summary = json.loads(capsys.readouterr().out)
     assert code == (0 if summary["converged"] else 1)
     for key in ("status", "converged", "iterations", "t_f", "sample_s", "solve_s", "wall_s", "fallback"):

@@ -141,4 +141,47 @@ def test_any_input_layout_gives_the_same_result_and_one_specialization():
     for X_in, U_in in ((np.asfortranarray(X), np.asfortranarray(U)), (wide[:, ::2], U.tolist())):
         assert np.array_equal(discretize(X_in, U_in, sigma, veh).A, d.A)
     discretize(X.round(), U.round().astype(int), int(round(sigma)), veh, np.int32(2))
-    assert len(kernels.foh_discretize.signatures) == 1
+    from trajdiffuser.optimizer import discretize as discretize_module
+
+    if discretize_module.kernels is kernels:  # the JIT (no ahead-of-time build): one specialization
+        assert len(kernels.foh_discretize.signatures) == 1
+    else:  # the ahead-of-time build takes exactly the one layout: the conversions above reached it
+        assert discretize_module.kernels.__name__.endswith("_kernels_aot")
+
+
+def test_ahead_of_time_kernels_equal_the_jit_ones(tmp_path):
+    """The ahead-of-time build (make install) computes exactly what the JIT kernels do, and
+    a build of another kernels.py is not loaded."""
+    from trajdiffuser.optimizer import aot
+
+    pytest.importorskip("numba.pycc")
+    out = aot.build(tmp_path)
+    import importlib.util
+
+    so = next(out.glob(f"{aot.MODULE}*.so"))
+    spec = importlib.util.spec_from_file_location(aot.MODULE, so)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    rng = np.random.default_rng(5)
+    from trajdiffuser.demo import DEFAULT_PROBLEM
+    from trajdiffuser.dynamics import Vehicle
+    from trajdiffuser.optimizer.discretize import _vehicle_args
+    from trajdiffuser.optimizer.scvx import cold_start
+
+    guess = cold_start(DEFAULT_PROBLEM)
+    X = np.ascontiguousarray(guess.x + 0.01 * rng.standard_normal(guess.x.shape))
+    U = np.ascontiguousarray(guess.u)
+    args = (X, U, float(guess.t_f), 4, *_vehicle_args(Vehicle.from_problem(DEFAULT_PROBLEM)))
+    for got, want in zip(module.foh_discretize(*args), kernels.foh_discretize(*args)):
+        np.testing.assert_array_equal(got, want)
+    np.testing.assert_array_equal(module.foh_propagate(*args), kernels.foh_propagate(*args))
+    assert (tmp_path / aot.STAMP.name).read_text().strip() == aot.source_hash()
+
+
+def test_a_stale_ahead_of_time_build_is_not_used(monkeypatch, tmp_path):
+    from trajdiffuser.optimizer import aot
+
+    stamp = tmp_path / "stamp"
+    stamp.write_text("0" * 64)
+    monkeypatch.setattr(aot, "STAMP", stamp)
+    assert aot.load_kernels() is kernels

@@ -40,11 +40,12 @@ def write_problem(problem: Problem, path: str | Path) -> Path:
     return path
 
 
-def write_land_outputs(outcome, problem: Problem, out_dir: str | Path) -> list[Path]:
-    """What `land` writes: DIR/problem.json, solution.npz, trajectory.png (when there is a
-    trajectory) and report.json (LandResult.summary())."""
+def write_land_outputs(outcome, problem: Problem, out_dir: str | Path, plot: bool = False) -> list[Path]:
+    """What `land` writes: DIR/problem.json, solution.npz (when there is a trajectory),
+    report.json (LandResult.summary()) and, with `plot`, trajectory.png. The figure is asked
+    for, not default: drawing it takes longer (~1.2 s with matplotlib's import) than the
+    whole landing (~0.05 s) and the rest of the process's start-up."""
     from .jsonio import dumps
-    from .plotting import plot_trajectory
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -52,8 +53,12 @@ def write_land_outputs(outcome, problem: Problem, out_dir: str | Path) -> list[P
     solution = save_solution(outcome.result, out / "solution.npz", problem)
     if solution is not None:
         how = "cold-start fallback" if outcome.fallback else "TrajDiffuser warm start"
-        paths += [solution, plot_trajectory(outcome.result.trajectory, out / "trajectory.png", problem,
-                                            title=f"land: {outcome.result.status} via {how}")]
+        paths.append(solution)
+        if plot:
+            from .plotting import plot_trajectory
+
+            paths.append(plot_trajectory(outcome.result.trajectory, out / "trajectory.png", problem,
+                                         title=f"land: {outcome.result.status} via {how}"))
     report = out / "report.json"
     report.write_text(dumps(outcome.summary(), indent=2) + "\n")
     paths.append(report)

@@ -241,7 +241,8 @@ def _add_land(sub, fmt) -> None:
                        description="Draw N warm starts from TrajDiffuser conditioned on the problem, rank them "
                                    "(dynamics defect + constraint violation), warm-start SCvx from the best (then "
                                    "the next best), and fall back to a cold start if none converges. Writes "
-                                   "DIR/solution.npz, DIR/report.json, DIR/problem.json and DIR/trajectory.png.")
+                                   "DIR/solution.npz, DIR/report.json, DIR/problem.json and, with --plot, "
+                                   "DIR/trajectory.png.")
     p.add_argument("problem", metavar="PROBLEM.json", help="problem file (see README: problem-file format)")
     p.add_argument("--samples", type=_positive_int, default=8, help="warm starts to draw (default 8)")
     p.add_argument("--tries", type=_positive_int, default=2, help="best samples tried before the cold fallback (default 2)")
@@ -250,6 +251,7 @@ def _add_land(sub, fmt) -> None:
     p.add_argument("--seed", type=int, default=0, help="sampling seed (default 0)")
     p.add_argument("--out", metavar="DIR", default="out/land", help="output folder (default out/land)")
     p.add_argument("--compare", action="store_true", help="also solve from a cold start and report both")
+    p.add_argument("--plot", action="store_true", help="also draw DIR/trajectory.png (~1 s: matplotlib)")
     _add_project_arg(p, "each tried sample before its solve (default: land's, guidance.DEFAULT_PROJECT)", None)
     _add_compose_args(p, steps_default="5 DDIM steps", land=True)  # guidance.DEFAULT_STEPS (not imported: it loads CVXPY)
     p.add_argument("--json", action="store_true", help="print one JSON object")
@@ -320,7 +322,7 @@ def cmd_land(args: argparse.Namespace) -> int:
     outcome = land(problem, model, settings, compare=args.compare)
     from .artifacts import write_land_outputs
 
-    paths = write_land_outputs(outcome, problem, args.out)
+    paths = write_land_outputs(outcome, problem, args.out, plot=args.plot)
     summary = outcome.summary()
     if args.json:
         print(_dumps(summary))
@@ -519,7 +521,7 @@ def _add_train(sub, fmt) -> None:
                                    "state for --resume, and MODEL_DIR/loss.png.")
     p.add_argument("--data", metavar="DATA", required=True, help="dataset store (trajdiffuser generate)")
     p.add_argument("--out", metavar="MODEL_DIR", required=True, help="model directory")
-    p.add_argument("--arch", choices=("unet1d", "unet2d"), default="unet1d", help="backbone (default unet1d)")
+    p.add_argument("--arch", choices=("unet1d", "unet2d"), help="backbone (default unet1d)")
     _add_training_args(p, batch=50, seed_help="training seed", out="MODEL_DIR")
     p.add_argument("--dims", type=_dims, metavar="C1,C2,...",
                    help="channels per U-Net level (default: the architecture's, 32,64,128 for unet1d)")
@@ -542,12 +544,15 @@ def _dims(text: str) -> tuple[int, ...]:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from .diffusion.train import TrainConfig, Trainer, TrainInterrupted
+    from .diffusion.train import RESUME_TAKES, TrainConfig, Trainer, TrainInterrupted, saved_settings
     from .progress import LossProgress
 
-    config = TrainConfig(data=args.data, out=args.out, arch=args.arch, steps=args.steps, batch=args.batch,
-                         lr=args.lr, seed=args.seed, device=args.device, scaler_from=args.scaler_from,
-                         net={"dims": list(args.dims)} if args.dims else {})
+    given = {"arch": args.arch, "steps": args.steps, "batch": args.batch, "lr": args.lr, "seed": args.seed,
+             "scaler_from": args.scaler_from, "net": {"dims": list(args.dims)} if args.dims else None}
+    # on --resume an option left out is the run's own (one given differently is refused, but --steps)
+    saved = saved_settings(args.out, RESUME_TAKES) if args.resume else {}
+    config = TrainConfig(data=args.data, out=args.out, device=args.device,
+                         **{**saved, **{k: v for k, v in given.items() if v is not None}})
     trainer = Trainer(config, resume=args.resume, overwrite=args.overwrite)
     try:
         with LossProgress("train", start=trainer.step, total=config.steps) as progress:
@@ -593,16 +598,17 @@ def _add_distill(sub, fmt) -> None:
 
 
 def _add_training_args(p: argparse.ArgumentParser, batch: int, seed_help: str, out: str) -> None:
-    """The optimizer-run options train and distill share."""
-    p.add_argument("--steps", type=_positive_int, default=20000, help="total optimizer steps (default 20000)")
-    p.add_argument("--batch", type=_positive_int, default=batch, help=f"batch size (default {batch})")
-    p.add_argument("--lr", type=float, default=1e-3,
-                   help="peak learning rate, a finite number > 0 (default 1e-3; checked by the library)")
-    p.add_argument("--seed", type=int, default=0, help=f"{seed_help} (default 0)")
+    """The optimizer-run options train and distill share. Their defaults (None here) are the
+    library config's, or on --resume the saved run's."""
+    p.add_argument("--steps", type=_positive_int, help="total optimizer steps (default 20000)")
+    p.add_argument("--batch", type=_positive_int, help=f"batch size (default {batch})")
+    p.add_argument("--lr", type=float, help="peak learning rate, a finite number > 0 (default 1e-3)")
+    p.add_argument("--seed", type=int, help=f"{seed_help} (default 0)")
     again = p.add_mutually_exclusive_group()
     again.add_argument("--resume", action="store_true",
                        help=f"continue the run in {out} exactly where it stopped, with the settings it was "
-                            f"started with (only --steps may change, e.g. to extend it)")
+                            f"started with: options left out take the run's values, and only --steps may "
+                            f"differ (to extend the run)")
     again.add_argument("--overwrite", action="store_true",
                        help=f"replace the model or run in {out} (refused without this when {out} holds one)")
     p.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="device (default cpu)")
@@ -610,14 +616,18 @@ def _add_training_args(p: argparse.ArgumentParser, batch: int, seed_help: str, o
 
 def cmd_distill(args: argparse.Namespace) -> int:
     from .diffusion.distill import DistillConfig, Distiller
-    from .diffusion.train import TrainInterrupted
+    from .diffusion.train import TrainInterrupted, saved_settings
     from .progress import LossProgress, StepsProgress
 
+    given = {"steps": args.steps, "batch": args.batch, "lr": args.lr, "seed": args.seed}
+    # on --resume a training option left out is the run's own (one given differently is refused, but --steps)
+    out = DistillConfig(data=args.data, teacher=args.model, out=args.out).out_dir()
+    saved = saved_settings(out, tuple(given)) if args.resume else {}
     config = DistillConfig(data=args.data, teacher=args.model, out=args.out, teacher_steps=args.teacher_steps,
-                           noises=args.noises, problems=args.problems, steps=args.steps, batch=args.batch,
-                           lr=args.lr, seed=args.seed, device=args.device, physics=args.physics,
+                           noises=args.noises, problems=args.problems, device=args.device, physics=args.physics,
                            t_f_weight=args.t_f_weight, init_from=args.init_from,
-                           optimum_weight=args.optimum_weight, extra_data=tuple(args.extra_data))
+                           optimum_weight=args.optimum_weight, extra_data=tuple(args.extra_data),
+                           **{**saved, **{k: v for k, v in given.items() if v is not None}})
     distiller = Distiller(config, resume=args.resume, overwrite=args.overwrite)
     try:
         with StepsProgress("teacher pairs") as progress:

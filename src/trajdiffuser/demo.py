@@ -31,4 +31,4 @@ def run_demo(out_dir: str | Path, settings: LandSettings = LandSettings(), probl
     write out_dir/problem.json, solution.npz, trajectory.png, report.json. Returns the outcome
     and the paths written."""
     outcome = land(problem, model, settings, compare=True)
-    return outcome, write_land_outputs(outcome, problem, out_dir)
+    return outcome, write_land_outputs(outcome, problem, out_dir, plot=True)

@@ -37,8 +37,11 @@ def plot_trajectory(traj: Trajectory, path: str | Path, problem: "Problem | None
     Returns the path written.
     """
     path = Path(path)
-    fig = Figure(figsize=(17, 9.5), dpi=110, layout="constrained")
-    grid = fig.add_gridspec(3, 3, width_ratios=[1.7, 1, 1])
+    # a fixed grid, not layout="constrained": the constraint solver took ~40 % of the figure's
+    # time (0.75 of 1.8 s in a `land` process), and this layout does not change
+    fig = Figure(figsize=(17, 9.5), dpi=110)
+    grid = fig.add_gridspec(3, 3, width_ratios=[1.7, 1, 1], left=0.02, right=0.99, bottom=0.06, top=0.89,
+                            wspace=0.22, hspace=0.42)
     _path_panel(fig.add_subplot(grid[:, 0], projection="3d"), traj, problem)
     panels = [_mass_panel, _velocity_panel, _quaternion_panel, _rate_panel, _thrust_panel, _angle_panel]
     for i, draw in enumerate(panels):

@@ -143,15 +143,16 @@ def generate(config: GenerateConfig, progress: ProgressFn | None = None, task_fn
         raise StoreError(f"--n must be >= 1, got {config.n}")
     t0 = time.perf_counter()
     warm = _warm_starts(config)
+    hard_limit = config.hard_limit_s or 2 * config.time_limit_s + 10.0
+    # the executor first: a cluster that cannot be reached is refused before a store is made
+    executor = make_executor(config.executor, config.workers, hard_limit, config.ray_address,
+                             **({"task_fn": task_fn} if task_fn else {}))
     store = open_or_create(config, warm)
     tasks = pending_tasks(store, config)
     summary = GenerateSummary(str(store.path), config.n, n_skipped=config.n - len(tasks), n_solved=0,
                               counts={name: 0 for name in STATUS_CODES}, starts={name: 0 for name in START_CODES})
     if warm is not None:
         tasks = warm.tasks(tasks)
-    hard_limit = config.hard_limit_s or 2 * config.time_limit_s + 10.0
-    executor = make_executor(config.executor, config.workers, hard_limit, config.ray_address,
-                             **({"task_fn": task_fn} if task_fn else {}))
     writer = _BatchWriter(store, config)
     if progress:
         progress(0, len(tasks), summary.counts)
@@ -172,7 +173,7 @@ def generate(config: GenerateConfig, progress: ProgressFn | None = None, task_fn
     finally:
         writer.flush()
         summary.wall_s = time.perf_counter() - t0
-        store.update_meta(generation=_generation_meta(config, executor.name, summary))
+        store.update_meta(generation=_generation_meta(config, executor, summary))
     if summary.interrupted:
         raise Interrupted(summary)
     return summary
@@ -205,9 +206,10 @@ class _BatchWriter:
         self.last_flush = time.perf_counter()
 
 
-def _generation_meta(config: GenerateConfig, executor: str, summary: GenerateSummary) -> dict[str, Any]:
-    return {"last_run": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "executor": executor,
-            "workers": config.workers, "solved": summary.n_solved, "wall_s": round(summary.wall_s, 3),
+def _generation_meta(config: GenerateConfig, executor, summary: GenerateSummary) -> dict[str, Any]:
+    workers = getattr(executor, "in_flight", None) or config.workers  # Ray: the cluster's CPUs by default
+    return {"last_run": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "executor": executor.name,
+            "workers": workers, "solved": summary.n_solved, "wall_s": round(summary.wall_s, 3),
             "interrupted": summary.interrupted, "code_version": __version__,
             "time_limit_s": config.time_limit_s, "converged_by_start": summary.starts}
 

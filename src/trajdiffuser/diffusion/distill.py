@@ -110,6 +110,11 @@ class DistillConfig:
     def __post_init__(self) -> None:
         check_run_settings(self)
 
+    def out_dir(self) -> Path:
+        """Where the run writes: `out`, or by default TEACHER/distilled (where load_student finds it)."""
+        return Path(self.out) if self.out is not None else (
+            Path(self.teacher) if self.teacher is not None else SHIPPED_MODEL) / DISTILLED_DIR
+
     def run_identity(self) -> dict[str, Any]:
         """What a resumed training run must agree on beyond the pairs."""
         return {name: getattr(self, name) for name in RUN_IDENTITY_FIELDS}
@@ -318,7 +323,7 @@ class Distiller:
 
         self.config = config
         self.teacher_dir = Path(config.teacher) if config.teacher is not None else SHIPPED_MODEL
-        self.out = Path(config.out) if config.out is not None else self.teacher_dir / DISTILLED_DIR
+        self.out = config.out_dir()
         resumable = ((self.out / TRAIN_JSON).is_file() or any((self.out / "pairs").glob("chunk_*.npz"))
                      or any((self.out / "pairs-extra").glob("*/chunk_*.npz")))
         self._replace = check_output_dir(self.out, DISTILL_OUTPUTS, resume=resume, overwrite=overwrite,

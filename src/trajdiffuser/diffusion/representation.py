@@ -2,9 +2,10 @@
 
 Image rows 0..16 are the paper's 17 x K matrix (layout.py: r, v, q, omega, m, T); row 17 holds
 t_f, repeated at every node so that both U-Nets treat it like any other row (the sampled t_f
-is the row's mean). Every entry is scaled with scikit-learn's RobustScaler fitted on the
-training split (the paper's choice: optimizer outputs have outliers); entries that never vary
-(the final position, say) get scale 1, as RobustScaler does, and no scale is below MIN_SCALE.
+is the row's mean). Every entry is scaled robustly, by its median and interquartile range over
+the training split (the paper's choice, scikit-learn's RobustScaler: optimizer outputs have
+outliers); entries that never vary (the final position, say) get scale 1, as RobustScaler
+gives them, and no scale is below MIN_SCALE.
 
 Conditioning on a problem (beyond the paper):
   * boundary conditions are inpainted: the known entries (node 0: the whole initial state;
@@ -58,19 +59,17 @@ class TrajectoryScaler:
 
     @classmethod
     def fit(cls, z: np.ndarray, t_f: np.ndarray, limits: np.ndarray) -> "TrajectoryScaler":
-        from sklearn.preprocessing import RobustScaler
-
         n, rows, K = z.shape
         flat = np.concatenate([z.reshape(n, rows * K), t_f.reshape(n, 1)], axis=1)
-        rs = RobustScaler().fit(flat)
-        center = np.vstack([rs.center_[:-1].reshape(rows, K), np.full((1, K), rs.center_[-1])])
-        scale = np.vstack([rs.scale_[:-1].reshape(rows, K), np.full((1, K), rs.scale_[-1])])
-        lim = RobustScaler().fit(limits)
+        flat_center, flat_scale = robust_center_scale(flat)
+        center = np.vstack([flat_center[:-1].reshape(rows, K), np.full((1, K), flat_center[-1])])
+        scale = np.vstack([flat_scale[:-1].reshape(rows, K), np.full((1, K), flat_scale[-1])])
+        lim_center, lim_scale = robust_center_scale(np.asarray(limits, dtype=np.float64))
         scale = np.maximum(scale, MIN_SCALE)
         img = (np.concatenate([z, np.repeat(t_f.reshape(-1, 1, 1), K, axis=2)], axis=1) - center) / scale
         lo, hi = np.percentile(img, BOUNDS_QUANTILE, axis=0)
         margin = BOUNDS_MARGIN * (hi - lo) + 1e-3
-        return cls(center, scale, lim.center_.copy(), np.maximum(lim.scale_, MIN_SCALE), lo - margin, hi + margin)
+        return cls(center, scale, lim_center, np.maximum(lim_scale, MIN_SCALE), lo - margin, hi + margin)
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         return {"scaler.center": self.center, "scaler.scale": self.scale,
@@ -129,6 +128,15 @@ class TrajectoryScaler:
             values[i, :, K - 1][mask[:, K - 1]] = final_values(p)
         scaled = (values - self.center) / self.scale
         return torch.as_tensor(mask), torch.as_tensor(scaled, dtype=torch.float32)
+
+
+def robust_center_scale(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per column of x (n, d): the median and the interquartile range (25-75 %, linear
+    interpolation), with a zero range read as 1, which is what scikit-learn's RobustScaler
+    fits with its defaults (without its 51 MB and 1.3 s import)."""
+    q25, median, q75 = np.percentile(x, (25.0, 50.0, 75.0), axis=0)
+    iqr = q75 - q25
+    return median, np.where(iqr == 0.0, 1.0, iqr)
 
 
 def limits_of(problems: Sequence[Problem]) -> np.ndarray:

@@ -98,6 +98,10 @@ class TrainConfig:
         return NetConfig.from_dict({**base, **self.net, "K": K, "rows": rows})
 
 
+# what a resumed run takes from the saved run where it is not told otherwise (saved_settings)
+RESUME_TAKES = tuple(f.name for f in fields(TrainConfig) if f.name not in ("data", "out", "device"))
+
+
 class TrainInterrupted(Exception):
     def __init__(self, step: int) -> None:
         super().__init__(f"interrupted at step {step}")
@@ -382,6 +386,16 @@ def replace_outputs(paths: list[Path]) -> None:
     (so a run stopped before it leaves the old one whole, and never a mix of both)."""
     for path in paths:
         path.unlink(missing_ok=True)
+
+
+def saved_settings(out: str | Path, names) -> dict[str, Any]:
+    """The settings `names` of the run saved in `out` (its train_state.json), for a resume that
+    leaves them out; empty where no readable run is saved (the resume itself then says why)."""
+    try:
+        stored = json.loads((Path(out) / TRAIN_JSON).read_text()).get("config")
+    except (OSError, ValueError, AttributeError):
+        return {}
+    return {k: v for k, v in stored.items() if k in set(names)} if isinstance(stored, dict) else {}
 
 
 def check_resumed_config(out: Path, state_doc: dict[str, Any], config: Any,

@@ -7,7 +7,8 @@ reference gives, per interval k,
     x_{k+1} = A_k x_k + B_k u_k + C_k u_{k+1} + S_k sigma + z_k
 
 Each of the K-1 intervals is integrated with fixed-step RK4 by the compiled kernels of
-kernels.py (numba; same equations of motion as trajdiffuser.dynamics). Instead of the
+kernels.py (numba, built ahead of time by `make install` where it can be: aot.py; same
+equations of motion as trajdiffuser.dynamics). Instead of the
 inverse-STM formulation we integrate the sensitivities directly,
 
     Phi' = A Phi,   P_B' = A P_B + B lam_minus,   P_C' = A P_C + B lam_plus,   P_S' = A P_S + f,
@@ -23,7 +24,10 @@ import numpy as np
 
 from ..dynamics import Vehicle
 from ..layout import N_CONTROL, N_STATE
-from . import kernels
+from .aot import load_kernels
+from .columns import COL_B, COL_C, COL_S
+
+kernels = load_kernels()  # foh_discretize, foh_propagate: ahead-of-time build or numba JIT
 
 DEFAULT_SUBSTEPS = 6  # RK4 steps per interval; see tests/test_discretize.py for the accuracy check
 
@@ -55,9 +59,9 @@ def discretize(X: np.ndarray, U: np.ndarray, sigma: float, veh: Vehicle,
     X, U = _f64(X), _f64(U)
     M, x_end, z = kernels.foh_discretize(X, U, float(sigma), int(substeps), *_vehicle_args(veh))
     # views of M = [Phi, P_B, P_C, P_S] (K-1, 14, 21), as before
-    B0, C0 = kernels.COL_B, kernels.COL_C
-    return Discretization(A=M[:, :, :N_STATE], B=M[:, :, B0:B0 + N_CONTROL], C=M[:, :, C0:C0 + N_CONTROL],
-                          S=M[:, :, kernels.COL_S], z=z, x_end=x_end, defect=x_end - X[:, 1:].T)
+    return Discretization(A=M[:, :, :N_STATE], B=M[:, :, COL_B:COL_B + N_CONTROL],
+                          C=M[:, :, COL_C:COL_C + N_CONTROL], S=M[:, :, COL_S], z=z, x_end=x_end,
+                          defect=x_end - X[:, 1:].T)
 
 
 def propagate_intervals(X: np.ndarray, U: np.ndarray, sigma: float, veh: Vehicle,

@@ -26,8 +26,7 @@ import numpy as np
 from ..dynamics import _EPS_THRUST  # the same floor on |T| as dynamics.jacobians
 from ..layout import N_CONTROL, N_STATE
 
-N_SENS = N_STATE + 2 * N_CONTROL + 1  # columns of M = [Phi, P_B, P_C, P_S]
-COL_B, COL_C, COL_S = N_STATE, N_STATE + N_CONTROL, N_STATE + 2 * N_CONTROL  # first column of each
+from .columns import COL_B, COL_C, COL_S, N_SENS  # noqa: F401  (the layout of M, numba-free)
 
 # Structural nonzeros of A = df/dx besides the r' = v identity A[0:3, 3:6] (row and column
 # ranges, end exclusive): v' on q and m, q' on q and omega, omega' on omega; m' has none.

@@ -1,0 +1,204 @@
+"""Fault injection at the command line and the library's edges: bad files, bad values, sizes that
+would exhaust memory, output names that would be silently changed. Each case must end in exit 2
+and one short line naming what is wrong (no traceback), before any long work starts.
+
+Run in-process (trajdiffuser.cli.main): an exception that escaped would fail the test itself.
+"""
+
+from __future__ import annotations
+
+import json
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from trajdiffuser.cli import main
+from trajdiffuser.errors import EXCERPT_CHARS, UserError
+from trajdiffuser.layout import Trajectory
+from trajdiffuser.problem import MAX_K, Problem, sample_problem
+
+MAX_LINE = 300  # a one-line error is short
+
+
+@pytest.fixture(scope="module")
+def problem_file(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("problem") / "p.json"
+    path.write_text(sample_problem(0, 1).to_json())
+    return path
+
+
+def fails(capsys, argv: list[str], *needles: str) -> str:
+    code = main([str(a) for a in argv])
+    err = capsys.readouterr().err.strip()
+    assert code == 2, (code, err)
+    lines = err.splitlines()
+    assert len(lines) == 1 and len(lines[0]) <= MAX_LINE, err[:2000]
+    for needle in needles:
+        assert needle in lines[0], (needle, lines[0])
+    return lines[0]
+
+
+# --- problem files ------------------------------------------------------------------------
+
+def test_binary_problem_file(tmp_path, capsys):
+    path = tmp_path / "p.json"
+    path.write_bytes(bytes(range(256)) * 8)
+    fails(capsys, ["solve", path], "not UTF-8")
+
+
+def test_deeply_nested_problem_file(tmp_path, capsys):
+    path = tmp_path / "p.json"
+    path.write_text("[" * 100_000 + "]" * 100_000)
+    fails(capsys, ["solve", path], "nested too deeply")
+
+
+def test_endless_and_oversized_problem_files(tmp_path, capsys):
+    fails(capsys, ["solve", "/dev/zero"], "larger than")  # read with a bound: no 2.4 GB
+    big = tmp_path / "big.json"
+    big.write_text(json.dumps({"r0": [1.0] * 400_000}))
+    fails(capsys, ["solve", big], "larger than")
+
+
+def test_a_huge_bad_value_is_not_echoed(tmp_path, capsys):
+    doc = json.loads(sample_problem(0, 1).to_json())
+    doc["m_wet"] = "x" * 500_000  # a 0.5 MB string, within the size limit
+    path = tmp_path / "p.json"
+    path.write_text(json.dumps(doc))
+    line = fails(capsys, ["solve", path], "m_wet")
+    assert len(line) < 200 + EXCERPT_CHARS
+    doc = json.loads(sample_problem(0, 1).to_json())
+    doc["r0"] = list(range(50_000))
+    path.write_text(json.dumps(doc))
+    fails(capsys, ["solve", path], "r0")
+
+
+@pytest.mark.parametrize("K", [MAX_K + 1, 10_000, 10**12])
+def test_K_has_an_upper_limit(tmp_path, capsys, K):
+    doc = json.loads(sample_problem(0, 1).to_json())
+    doc["K"] = K
+    path = tmp_path / "p.json"
+    path.write_text(json.dumps(doc))
+    fails(capsys, ["solve", path], "'K'", str(MAX_K))
+
+
+# --- guess files --------------------------------------------------------------------------
+
+def test_bad_guess_files(tmp_path, problem_file, capsys):
+    empty = tmp_path / "empty.npz"
+    empty.write_bytes(b"")
+    fails(capsys, ["solve", problem_file, "--init", empty], "empty.npz")
+    good = tmp_path / "good.npz"
+    Trajectory(np.ones((17, 20)), 5.0).save_npz(good)
+    truncated = tmp_path / "truncated.npz"
+    truncated.write_bytes(good.read_bytes()[:100])
+    fails(capsys, ["solve", problem_file, "--init", truncated], "truncated.npz")
+    npy = tmp_path / "guess.npy"
+    np.save(npy, np.ones((17, 20)))
+    fails(capsys, ["solve", problem_file, "--init", npy], ".npy")
+    strings = tmp_path / "strings.npz"
+    np.savez(strings, z=np.ones((17, 20)), t_f=np.array(["five"]))
+    fails(capsys, ["solve", problem_file, "--init", strings], "t_f")
+    fails(capsys, ["solve", problem_file, "--init", tmp_path], "folder")
+
+
+def test_a_guess_round_trips_through_save_npz(tmp_path):
+    t = Trajectory(np.ones((17, 20)), 5.0)
+    path = t.save_npz(tmp_path / "g.npz")
+    assert path == tmp_path / "g.npz" and zipfile.is_zipfile(path)
+    back = Trajectory.load_npz(path)
+    assert back.t_f == 5.0 and np.array_equal(back.z, t.z)
+
+
+# --- output names: write what is said, or refuse -------------------------------------------
+
+def test_solve_out_must_be_an_npz_file_name(tmp_path, problem_file, capsys):
+    fails(capsys, ["solve", problem_file, "--out", tmp_path], "folder")
+    fails(capsys, ["solve", problem_file, "--out", tmp_path / "sol.txt"], ".npz")
+    assert not list(tmp_path.iterdir())  # refused before solving: nothing written
+    assert main(["solve", str(problem_file), "--out", str(tmp_path / "sol.npz")]) == 0
+    out = capsys.readouterr().out
+    assert f"wrote {tmp_path / 'sol.npz'}" in out and (tmp_path / "sol.npz").is_file()
+    assert [p.name for p in tmp_path.iterdir()] == ["sol.npz"]
+
+
+def test_sample_out_must_be_an_npz_file_name(tmp_path, capsys):
+    fails(capsys, ["sample", "--n", "2", "--out", tmp_path / "smp"], ".npz")
+    assert not list(tmp_path.iterdir())
+
+
+# --- sampling sizes and settings -----------------------------------------------------------
+
+def test_sampling_limits(tmp_path, problem_file, capsys):
+    out = tmp_path / "s.npz"
+    fails(capsys, ["sample", "--problem", problem_file, "--steps", "5000", "--out", out], "steps", "1000")
+    fails(capsys, ["sample", "--problem", problem_file, "--n", "100001", "--out", out], "100000")
+    fails(capsys, ["land", problem_file, "--samples", "100000", "--out", tmp_path / "land"], "samples", "1024")
+
+
+def test_sampling_in_chunks_keeps_small_calls_unchanged(monkeypatch):
+    """A call larger than a chunk is drawn in chunks (bounded memory); a call that fits one
+    chunk is the same batch as before."""
+    from trajdiffuser.diffusion import TrajDiffuser, model as model_module
+
+    m = TrajDiffuser.load()
+    p = sample_problem(0, 1)
+    whole = m.sample(p, n=6, steps=2, seed=4)
+    monkeypatch.setattr(model_module, "SAMPLE_CHUNK", 4)
+    chunked = m.sample(p, n=6, steps=2, seed=4)
+    assert chunked.z.shape == (6, 17, 20)
+    # DDIM is deterministic given the start noise, which is drawn once for all n
+    np.testing.assert_allclose(chunked.z, whole.z, atol=1e-4)
+
+
+def test_deeply_nested_composition(tmp_path, problem_file, capsys):
+    spec = '{"energy": "stc_aoa"}'
+    for _ in range(3000):
+        spec = '{"op": "product", "terms": [' + spec + ']}'
+    deep = tmp_path / "deep.json"
+    deep.write_text(spec)
+    fails(capsys, ["sample", "--problem", problem_file, "--compose", deep, "--out", tmp_path / "s.npz"], "nested")
+    spec = '{"energy": "stc_aoa"}'
+    for _ in range(40):  # parses, but deeper than any composition needs
+        spec = '{"op": "product", "terms": [' + spec + ']}'
+    deep.write_text(spec)
+    fails(capsys, ["sample", "--problem", problem_file, "--compose", deep, "--out", tmp_path / "s.npz"], "deep")
+
+
+def test_threads_setting_is_validated(monkeypatch, problem_file, capsys):
+    monkeypatch.setenv("TRAJDIFFUSER_THREADS", "many")
+    fails(capsys, ["solve", problem_file], "TRAJDIFFUSER_THREADS")
+    monkeypatch.delenv("TRAJDIFFUSER_THREADS")
+    code = main(["problem", "--threads", "0"])
+    assert code == 2
+
+
+# --- the library's API ---------------------------------------------------------------------
+
+def test_solve_accepts_a_pair_and_refuses_other_types():
+    from trajdiffuser.optimizer import solve
+
+    p = sample_problem(0, 1)
+    cold = solve(p)
+    warm = solve(p, warm_start=(cold.trajectory.z, cold.trajectory.t_f))
+    assert warm.converged and warm.warm_start and abs(warm.t_f - cold.t_f) < 1e-4
+    with pytest.raises(TypeError, match="warm_start"):
+        solve(p, warm_start="guess.npz")
+    with pytest.raises(TypeError, match="Problem"):
+        solve(p.to_dict())
+
+
+def test_library_errors_do_not_speak_in_cli_flags():
+    from trajdiffuser.compose import parse_spec
+    from trajdiffuser.problem import problem_seed
+
+    for call in (lambda: problem_seed(-1, 0), lambda: parse_spec("product:nonsense")):
+        with pytest.raises(UserError) as info:
+            call()
+        assert "--" not in str(info.value), str(info.value)
+
+
+def test_problem_from_json_names_the_source():
+    with pytest.raises(UserError, match="mine.json"):
+        Problem.from_json("{", where="mine.json")
