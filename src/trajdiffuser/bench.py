@@ -370,3 +370,32 @@ def _process_wall(argv: list[str]) -> float:
         tail = (done.stderr.strip().splitlines() or ["(no output)"])[-1][:200]
         raise UserError(f"bench load: `trajdiffuser {argv[0]}` exited {done.returncode}: {tail}")
     return wall
+
+
+STARTUP_TARGETS_S = {"solve": 1.2, "land": 3.5}  # whole processes, idle machine (issue "Hardening")
+
+
+def bench_startup(seed: int = 20261216, repeats: int = 5) -> dict:
+    """`trajdiffuser solve P.json` and `trajdiffuser land P.json` as whole processes, the way a
+    user runs them (start-up, imports, the work, the output files): wall times of `repeats`
+    runs each on the first feasible problem of `seed`, interleaved."""
+    import tempfile
+    from pathlib import Path
+
+    problem = next(p for p in (sample_problem(seed, i) for i in range(100)) if p.infeasibility_reason() is None)
+    from .optimizer.discretize import kernels
+
+    times: dict[str, list[float]] = {"solve": [], "land": []}
+    with tempfile.TemporaryDirectory(prefix="trajdiffuser-startup-") as tmp:
+        path = Path(tmp) / "problem.json"
+        path.write_text(problem.to_json())
+        for _ in range(repeats):
+            times["solve"].append(_process_wall(["solve", str(path)]))
+            times["land"].append(_process_wall(["land", str(path), "--out", str(Path(tmp) / "land")]))
+    out = {"seed": seed, "repeats": repeats, "version": __version__, "machine": machine_info(),
+           "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+           "kernels": "ahead-of-time" if kernels.__name__.endswith("_kernels_aot") else "numba JIT"}
+    for name, values in times.items():
+        out[name] = {"median_s": float(np.median(values)), "max_s": max(values), "runs_s": values,
+                     "target_s": STARTUP_TARGETS_S[name], "met": float(np.median(values)) <= STARTUP_TARGETS_S[name]}
+    return out

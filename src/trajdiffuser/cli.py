@@ -913,6 +913,15 @@ def _add_bench(sub, fmt) -> None:
     ld.add_argument("--busy", type=_nonneg_int, default=2, help="spinning processes beside the work (default 2)")
     ld.add_argument("--json", action="store_true", help="print one JSON object")
     ld.set_defaults(func=cmd_bench_load)
+    st = kinds.add_parser("startup", formatter_class=fmt, epilog=EXIT_CODES_EPILOG,
+                          help="solve and land as whole processes: what a user waits for",
+                          description="`trajdiffuser solve P.json` and `trajdiffuser land P.json` as new processes "
+                                      "(start-up, imports and the work), REPEATS times each on the first feasible "
+                                      "problem of SEED; median and max wall (targets: solve <= 1.2 s, land <= 3.5 s).")
+    st.add_argument("--seed", type=_nonneg_int, default=20261216, help="root seed of the problem (default 20261216)")
+    st.add_argument("--repeats", type=_positive_int, default=5, help="runs of each (default 5)")
+    st.add_argument("--json", action="store_true", help="print one JSON object")
+    st.set_defaults(func=cmd_bench_startup)
 
 
 def _add_sample_args(p: argparse.ArgumentParser, n_default: int, seed_default: int = 0) -> None:
@@ -967,6 +976,14 @@ def cmd_bench_sample(args: argparse.Namespace) -> int:
     from .diffusion import TrajDiffuser
 
     report = bench_sample(TrajDiffuser.load(args.model), ddpm=not args.no_ddpm)
+    print(_dumps(report) if args.json else _table(list(_flatten(report))))
+    return EXIT_OK
+
+
+def cmd_bench_startup(args: argparse.Namespace) -> int:
+    from .bench import bench_startup
+
+    report = bench_startup(seed=args.seed, repeats=args.repeats)
     print(_dumps(report) if args.json else _table(list(_flatten(report))))
     return EXIT_OK
 

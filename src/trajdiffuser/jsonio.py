@@ -15,34 +15,35 @@ from .errors import UserError
 MAX_INPUT_BYTES = 1 << 20  # a problem, distribution or composition file is a few kB; 1 MiB is generous
 
 
-def read_text_file(path: str | Path, what: str, max_bytes: int = MAX_INPUT_BYTES) -> str:
+def read_text_file(path: str | Path, what: str, max_bytes: int = MAX_INPUT_BYTES,
+                   error: type[UserError] = UserError) -> str:
     """The UTF-8 text of a user's input file, refused with one line (naming the file and `what`
     it should be) when it is missing, not a regular file, larger than `max_bytes` (checked
     while reading, so /dev/zero or a FIFO cannot fill memory) or not text."""
     path = Path(path)
     try:
         if path.is_dir():
-            raise UserError(f"{path}: is a folder, not a {what}")
+            raise error(f"{path}: is a folder, not a {what}")
         with open(path, "rb") as f:
             data = f.read(max_bytes + 1)
     except OSError as exc:
-        raise UserError(f"cannot read {what} '{path}': {exc.strerror or exc}") from None
+        raise error(f"cannot read {what} '{path}': {exc.strerror or exc}") from None
     if len(data) > max_bytes:
-        raise UserError(f"{path}: larger than {max_bytes // 1024} KiB; a {what} is a small text file")
+        raise error(f"{path}: larger than {max_bytes // 1024} KiB; a {what} is a small text file")
     try:
         return data.decode("utf-8")
     except UnicodeDecodeError as exc:
-        raise UserError(f"{path}: not UTF-8 text (byte {exc.start}); a {what} is a JSON text file") from None
+        raise error(f"{path}: not UTF-8 text (byte {exc.start}); a {what} is a JSON text file") from None
 
 
-def loads_user_json(text: str, where: str) -> Any:
+def loads_user_json(text: str, where: str, error: type[UserError] = UserError) -> Any:
     """json.loads for a user's document, with its faults as one-line UserErrors."""
     try:
         return json.loads(text)
     except json.JSONDecodeError as exc:
-        raise UserError(f"{where}: not valid JSON ({exc.msg} at line {exc.lineno}, column {exc.colno})") from None
+        raise error(f"{where}: not valid JSON ({exc.msg} at line {exc.lineno}, column {exc.colno})") from None
     except RecursionError:
-        raise UserError(f"{where}: JSON nested too deeply") from None
+        raise error(f"{where}: JSON nested too deeply") from None
 
 
 def json_safe(obj: Any) -> Any:

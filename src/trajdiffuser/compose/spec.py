@@ -115,9 +115,9 @@ def load_spec_file(path: Path) -> dict[str, Any]:
         raise ComposeError(f"composition {excerpt(str(path))}: no such spec file (and not one of {', '.join(SHORTHANDS)})")
     if path.suffix.lower() not in (".json", ".toml"):
         raise ComposeError(f"composition {path}: spec files must end in .json or .toml")
-    text = read_text_file(path, "composition spec")
+    text = read_text_file(path, "composition spec", error=ComposeError)
     if path.suffix.lower() == ".json":
-        doc = loads_user_json(text, f"composition {path}")
+        doc = loads_user_json(text, f"composition {path}", error=ComposeError)
     else:
         try:
             doc = tomllib.loads(text)
