@@ -1,7 +1,8 @@
 """Independent check of a solution against the nonlinear dynamics and the node constraints.
 
 The first-order-hold controls of the solution are propagated from the initial state with a
-tight-tolerance adaptive integrator (DOP853), interval after interval (the control's kinks are
+tight-tolerance adaptive integrator (LSODA, DOP853 for an interval LSODA does not finish),
+interval after interval (the control's kinks are
 at the nodes), and compared with the solution's nodes. It uses neither the RK4 of the
 discretization nor the vectorized equations of motion, so an error there cannot hide itself.
 """
