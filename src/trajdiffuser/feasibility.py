@@ -23,10 +23,14 @@ ROLL_RATE_TOL = 1e-6  # [rad/s]
 # how far below the ground the best braking must end before it is called infeasible: far above
 # the root finder's and the arithmetic's error, far below any distance that matters
 BRAKING_TOL = 1e-6  # [-]
+MISSION_TOL = 1e-9  # an initial state this far inside a mission constraint's boundary counts as on it
 
 
 def infeasibility_reason(problem: "Problem") -> str | None:
     """The first necessary condition `problem` fails, as a sentence, or None."""
+    reason = initial_state_outside_mission_constraints(problem)
+    if reason is not None:
+        return reason
     if problem.thrust_to_weight < 1.0:
         return (f"maximum thrust-to-weight T_max/(m_wet*|g|) = {problem.thrust_to_weight:.3f} < 1: "
                 "the vehicle cannot stop its descent")
@@ -41,6 +45,23 @@ def infeasibility_reason(problem: "Problem") -> str | None:
                 f"T_max allows, its vertical speed reaches v_f only {-braking:.3g} below the ground "
                 f"(r0 up {_up(problem, problem.r0):.3g}, v0 up {_up(problem, problem.v0):.3g}, "
                 f"T/W {problem.thrust_to_weight:.3f})")
+    return None
+
+
+def initial_state_outside_mission_constraints(problem: "Problem") -> str | None:
+    """The initial state is fixed: outside the glide-slope cone, past the tilt bound or above
+    the rate bound, no trajectory meets the constraint at node 0."""
+    from .optimizer.socp import mission_values
+
+    x0 = problem.x0[:, None]
+    for name, g in mission_values(x0, problem).items():
+        if g[0] > MISSION_TOL:
+            what = {"glideslope": f"the initial position is outside the glide-slope cone of {problem.glideslope_deg:g} deg "
+                                  f"(elevation {math.degrees(math.atan2(x0[0, 0], math.hypot(x0[1, 0], x0[2, 0]))):.3g} deg)",
+                    "tilt": f"the initial attitude tilts body e1 past tilt_max_deg = {problem.tilt_max_deg:g} deg",
+                    "omega_max": f"|omega0| = {math.degrees(float(np.linalg.norm(problem.omega0))):.4g} deg per unit time "
+                                 f"is above omega_max_deg = {problem.omega_max_deg:g}"}[name]
+            return what + ", and the initial state is fixed"
     return None
 
 

@@ -83,8 +83,12 @@ class Problem:
     alpha_m: float = 0.01  # fuel consumption rate: dm/dt = -alpha_m |T| [-]
     r_T_B: Vec3 = (-0.01, 0.0, 0.0)  # thrust application point from the centre of mass, body [-]
     J_B: tuple[Vec3, Vec3, Vec3] = ((0.01, 0.0, 0.0), (0.0, 0.01, 0.0), (0.0, 0.0, 0.01))  # inertia, body [-]
-    # --- optional constraints ---
-    stc_aoa: StcAoa | None = None  # velocity-triggered angle-of-attack constraint; None = off
+    # --- optional constraints (None = off: the paper's problem) ---
+    stc_aoa: StcAoa | None = None  # velocity-triggered angle-of-attack constraint
+    # mission constraints of flight formulations (Szmuk & Acikmese 2018), at every node:
+    glideslope_deg: float | None = None  # gamma_gs in (0, 90): tan(gamma_gs) |(r_2, r_3)| <= r_1 [deg]
+    tilt_max_deg: float | None = None  # theta_max in (0, 180]: angle(body e1, up) <= theta_max [deg]
+    omega_max_deg: float | None = None  # > 0: |omega| <= omega_max [deg per unit time; omega0 is rad]
 
     def __post_init__(self) -> None:
         for name in ("r0", "v0", "omega0", "v_f", "g", "r_T_B"):
@@ -120,12 +124,31 @@ class Problem:
             raise ProblemError("g", list(self.g), "must be non-zero")
         if isinstance(self.stc_aoa, Mapping):
             object.__setattr__(self, "stc_aoa", _stc_from_dict(self.stc_aoa))
+        for name, low, high, closed_high in (("glideslope_deg", 0.0, 90.0, False), ("tilt_max_deg", 0.0, 180.0, True),
+                                             ("omega_max_deg", 0.0, math.inf, False)):
+            value = getattr(self, name)
+            if value is None:
+                continue
+            _check_finite(name, value)
+            value = float(value)
+            inside = low < value and (value <= high if closed_high else value < high)
+            if not inside:
+                bracket = "]" if closed_high else ")"
+                raise ProblemError(name, value, f"must be in ({low:g}, {high:g}{bracket} deg" if high < math.inf
+                                   else "must be > 0 deg per unit time")
+            object.__setattr__(self, name, value)
 
     # --- derived quantities ---
     @property
     def thrust_to_weight(self) -> float:
         """Maximum thrust-to-weight ratio at ignition, T_max / (m_wet |g|)."""
         return self.T_max / (self.m_wet * float(np.linalg.norm(self.g)))
+
+    @property
+    def mission_constraints(self) -> tuple[str, ...]:
+        """The optional mission constraints this problem sets (glide slope, tilt, rate)."""
+        return tuple(name for name in ("glideslope_deg", "tilt_max_deg", "omega_max_deg")
+                     if getattr(self, name) is not None)
 
     @property
     def q_f(self) -> Quat:

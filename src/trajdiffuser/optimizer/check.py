@@ -11,14 +11,14 @@ from __future__ import annotations
 
 import math
 import warnings
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 from scipy.integrate import ODEintWarning, odeint, solve_ivp
 
 from ..layout import CONTROL, STATE
 from ..problem import Problem
-from .socp import stc_value
+from .socp import mission_values, stc_value
 
 TERMINAL_TOL = 1e-3  # terminal position and velocity error of the propagated trajectory
 CONSTRAINT_TOL = 1e-6  # node constraint violation
@@ -34,6 +34,7 @@ class CheckReport:
     max_constraint_violation: float  # max over nodes and constraints (see `violations`)
     violations: dict  # per constraint, max violation at the nodes (>= 0)
     passed: bool
+    violation_nodes: dict = field(default_factory=dict)  # per violated constraint (> tolerance), its worst node
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -119,7 +120,14 @@ def node_violations(problem: Problem, z: np.ndarray) -> dict[str, float]:
     if problem.stc_aoa is not None:
         h = stc_value(X, problem.stc_aoa.V_alpha, math.radians(problem.stc_aoa.alpha_max_deg))
         v["stc_aoa"] = max(0.0, h.max())
+    for name, g in mission_values(X, problem).items():
+        v[name] = max(0.0, float(g.max()))
     return {k: float(val) for k, val in v.items()}
+
+
+def mission_violation_nodes(problem: Problem, z: np.ndarray, tol: float = CONSTRAINT_TOL) -> dict[str, int]:
+    """For each mission constraint violated by more than `tol` at some node, that worst node."""
+    return {name: int(np.argmax(g)) for name, g in mission_values(z[STATE], problem).items() if g.max() > tol}
 
 
 def check_solution(problem: Problem, z: np.ndarray, t_f: float) -> CheckReport:
@@ -131,4 +139,4 @@ def check_solution(problem: Problem, z: np.ndarray, t_f: float) -> CheckReport:
     viol = node_violations(problem, z)
     worst = max(viol.values())
     passed = pos_err <= TERMINAL_TOL and vel_err <= TERMINAL_TOL and worst <= CONSTRAINT_TOL
-    return CheckReport(pos_err, vel_err, node_err, worst, viol, bool(passed))
+    return CheckReport(pos_err, vel_err, node_err, worst, viol, bool(passed), mission_violation_nodes(problem, z))

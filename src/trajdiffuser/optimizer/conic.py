@@ -30,7 +30,7 @@ import scipy.sparse as sp
 from ..layout import N_CONTROL, N_STATE
 from ..problem import Problem
 from .discretize import Discretization
-from .socp import Structure, SubproblemSolution, stc_linearization
+from .socp import Structure, SubproblemSolution, glideslope_cot, stc_linearization, tilt_bound
 
 # The words CVXPY uses for the same outcomes, so that both backends read alike in messages.
 _STATUS = {"Solved": "optimal", "AlmostSolved": "optimal_inaccurate", "PrimalInfeasible": "infeasible",
@@ -143,11 +143,12 @@ class _Assembly:
         n_zero = self._declare_equalities(A, rows)
         n_nonneg = self._declare_inequalities(A, rows) - n_zero
         self._declare_thrust_cones(A, rows)
+        mission_cones = self._declare_mission_cones(A, rows)
         self.n_rows = row = rows.count
         self.A_indices, self.A_indptr, self._A_gather = A.compile((row, self.cols.n))
         self._A_values = A.values()  # NaN where set_problem / set_iterate write
         self.cones = ([clarabel.ZeroConeT(n_zero), clarabel.NonnegativeConeT(n_nonneg)]
-                      + [clarabel.SecondOrderConeT(4)] * structure.K)
+                      + [clarabel.SecondOrderConeT(4)] * structure.K + mission_cones)
         c = self.cols
         self.b = np.zeros(row)
         self.q = np.zeros(c.n)
@@ -212,6 +213,27 @@ class _Assembly:
         A.add(thrust[:, 0], c.tau, -1.0)
         A.add(thrust[:, 1:], c.U.T, -1.0)
 
+    def _declare_mission_cones(self, A: _Pattern, rows: _Indices) -> list:
+        """The optional mission constraints, a second-order cone per node each, in this order:
+        glide slope (cot(gamma) r_1, r_2, r_3), tilt (bound, q_2, q_3), rate (omega_max, omega);
+        each row reads b - A dx = the reference's entry plus the step."""
+        c, K, s = self.cols, self.structure.K, self.structure
+        cones: list = []
+        if s.glideslope:
+            self.rows["glideslope"] = g = rows.take(3 * K).reshape(K, 3)
+            self._glideslope = A.add(g[:, 0], c.X[0])  # - cot(gamma) dr_1 (set_problem)
+            A.add(g[:, 1:], c.X[1:3].T, -1.0)
+            cones += [clarabel.SecondOrderConeT(3)] * K
+        if s.tilt:
+            self.rows["tilt"] = t = rows.take(3 * K).reshape(K, 3)  # row 0: the constant bound
+            A.add(t[:, 1:], c.X[8:10].T, -1.0)
+            cones += [clarabel.SecondOrderConeT(3)] * K
+        if s.rate:
+            self.rows["rate"] = w = rows.take(4 * K).reshape(K, 4)  # row 0: the constant bound
+            A.add(w[:, 1:], c.X[10:13].T, -1.0)
+            cones += [clarabel.SecondOrderConeT(4)] * K
+        return cones
+
     # --- parameters ---------------------------------------------------------------------
     def set_problem(self, problem: Problem) -> None:
         self._solver = None  # each SCvx solve starts from a fresh solver: results never depend on history
@@ -222,6 +244,13 @@ class _Assembly:
         self._A_values[self._gimbal] = max(math.cos(math.radians(problem.delta_max_deg)), 0.0)
         self.b[self.rows["tmax"]] = problem.T_max
         self._stc_params = problem.stc_aoa
+        if self.structure.glideslope:
+            self._cot_glideslope = glideslope_cot(problem.glideslope_deg)
+            self._A_values[self._glideslope] = -self._cot_glideslope
+        if self.structure.tilt:
+            self.b[self.rows["tilt"][:, 0]] = tilt_bound(problem.tilt_max_deg)
+        if self.structure.rate:
+            self.b[self.rows["rate"][:, 0]] = math.radians(problem.omega_max_deg)
 
     def set_weights(self, w_nu: float, w_tr: float, w_sigma: float, w_reg: float = 0.0) -> None:
         c = self.cols
@@ -252,6 +281,13 @@ class _Assembly:
         b[r["sigma"]] = sigma - SIGMA_MIN
         b[r["gimbal"]] = U[0]
         b[r["thrust"][:, 1:]] = U.T
+        if self.structure.glideslope:
+            b[r["glideslope"][:, 0]] = self._cot_glideslope * X[0]
+            b[r["glideslope"][:, 1:]] = X[1:3].T
+        if self.structure.tilt:
+            b[r["tilt"][:, 1:]] = X[8:10].T
+        if self.structure.rate:
+            b[r["rate"][:, 1:]] = X[10:13].T
         if self.structure.stc_aoa:
             stc = self._stc_params
             H, h = stc_linearization(X, stc.V_alpha, math.radians(stc.alpha_max_deg))

@@ -165,10 +165,28 @@ def get_subproblem(structure: Structure, solver: str = "clarabel"):
 
 @functools.lru_cache(maxsize=8)
 def _cvxpy_subproblem(structure: Structure, solver: str):
-    """`solver` is only the cache key: one compiled model per (structure, solver)."""
+    """`solver` is only the cache key: one compiled model per (structure, solver). CVXPY and
+    the ECOS / QOCO solvers are the optional extra `solvers`: missing, they are a UserError."""
+    _require_solver_modules(solver)
     from .subproblem import Subproblem  # imports CVXPY (~1 s), only when a solver needs it
 
     return Subproblem(structure)
+
+
+# the modules a CVXPY-route solver needs beyond the core dependencies (Clarabel is one of those)
+_SOLVER_MODULES = {"clarabel-cvxpy": ("cvxpy",), "ecos": ("cvxpy", "ecos"), "qoco": ("cvxpy", "qoco")}
+SOLVERS_EXTRA_HINT = "pip install 'trajdiffuser[solvers]'"
+
+
+def _require_solver_modules(solver: str) -> None:
+    import importlib
+
+    for module in _SOLVER_MODULES.get(solver, ()):
+        try:
+            importlib.import_module(module)
+        except ImportError as e:
+            raise UserError(f"solver {solver!r} needs {module} (the optional extra 'solvers'): "
+                            f"{SOLVERS_EXTRA_HINT}, or use the default solver 'clarabel'") from e
 
 
 def prepare(problem: Problem, settings: Settings = Settings()) -> None:
@@ -248,7 +266,7 @@ def _scvx(problem: Problem, warm_start: Trajectory | None, settings: Settings) -
         return SolveResult("infeasible", False, 0, math.nan, None, reason=reason, solver=settings.solver,
                            wall_s=time.perf_counter() - t_start, warm_start=warm_start is not None)
     guess = cold_start(problem) if warm_start is None else _fit_guess(problem, warm_start)
-    sub = get_subproblem(Structure(problem.K, problem.stc_aoa is not None), settings.solver)
+    sub = get_subproblem(Structure.of(problem), settings.solver)
     sub.set_problem(problem, exact_first=warm_start is not None and settings.warm_exact_first)
 
     ev = _Evaluator(problem, Vehicle.from_problem(problem), settings)

@@ -21,8 +21,46 @@ SOLVERS = ("clarabel", *CVXPY_SOLVER_NAMES)
 
 @dataclass(frozen=True)
 class Structure:
+    """What fixes a subproblem's shape: nodes and which optional constraints it carries."""
+
     K: int
     stc_aoa: bool
+    glideslope: bool = False
+    tilt: bool = False
+    rate: bool = False
+
+    @staticmethod
+    def of(problem) -> "Structure":
+        return Structure(problem.K, problem.stc_aoa is not None, problem.glideslope_deg is not None,
+                         problem.tilt_max_deg is not None, problem.omega_max_deg is not None)
+
+
+# ---------------------------------------------------------------------------------------
+# mission constraints, each a second-order cone at every node (convex as they stand)
+# ---------------------------------------------------------------------------------------
+
+def glideslope_cot(glideslope_deg: float) -> float:
+    """cot(gamma_gs): the cone tan(gamma) |(r_2, r_3)| <= r_1 is |(r_2, r_3)| <= cot(gamma) r_1."""
+    return 1.0 / math.tan(math.radians(glideslope_deg))
+
+
+def tilt_bound(tilt_max_deg: float) -> float:
+    """The bound on |(q_2, q_3)|: for a unit quaternion the up component of body e1 is
+    1 - 2 (q_2^2 + q_3^2) >= cos(theta_max)  <=>  |(q_2, q_3)| <= sqrt((1 - cos theta_max) / 2),
+    a second-order cone in q (no linearization needed)."""
+    return math.sqrt(max(0.0, (1.0 - math.cos(math.radians(tilt_max_deg))) / 2.0))
+
+
+def mission_values(X: np.ndarray, problem) -> dict[str, np.ndarray]:
+    """Per node, each mission constraint's g(x) with g <= 0 satisfied (the check's measure)."""
+    out: dict[str, np.ndarray] = {}
+    if problem.glideslope_deg is not None:  # in position units: |(r_2, r_3)| tan(gamma) - r_1
+        out["glideslope"] = np.linalg.norm(X[1:3], axis=0) * math.tan(math.radians(problem.glideslope_deg)) - X[0]
+    if problem.tilt_max_deg is not None:  # in units of the cosine: cos(theta_max) - up component of e1
+        out["tilt"] = math.cos(math.radians(problem.tilt_max_deg)) - (1.0 - 2.0 * (X[8] ** 2 + X[9] ** 2))
+    if problem.omega_max_deg is not None:  # in rad per unit time
+        out["omega_max"] = np.linalg.norm(X[10:13], axis=0) - math.radians(problem.omega_max_deg)
+    return out
 
 
 @dataclass(frozen=True)

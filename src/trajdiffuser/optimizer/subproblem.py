@@ -33,7 +33,7 @@ import numpy as np
 from ..layout import N_CONTROL, N_STATE
 from ..problem import Problem
 from .discretize import Discretization
-from .socp import CVXPY_SOLVER_NAMES, Structure, SubproblemSolution, stc_linearization
+from .socp import CVXPY_SOLVER_NAMES, Structure, SubproblemSolution, glideslope_cot, stc_linearization, tilt_bound
 
 CVXPY_SOLVERS = dict(zip(CVXPY_SOLVER_NAMES, (cp.CLARABEL, cp.ECOS, "QOCO")))
 # Clarabel spends ~40 % of its time in iterative refinement, which this (deviation-form, well
@@ -110,6 +110,18 @@ class Subproblem:
             rows = slice(k * nx, (k + 1) * nx)
             cons.append(dX[:, k + 1] == D[rows, cA] @ dX[:, k] + D[rows, cB] @ dU[:, k] + D[rows, cC] @ dU[:, k + 1]
                         + D[rows, cS] * dsigma + D[rows, cS + 1] + self.nu[:, k])
+        # mission constraints (optional), second-order cones at every node
+        if structure.glideslope:  # |(r_2, r_3)| <= cot(gamma) r_1
+            # cot(gamma) r_1 = cot(gamma) r_ref,1 (a parameter of its own: DPP) + cot(gamma) dr_1
+            p["cot_glideslope"] = cp.Parameter(nonneg=True, name="cot_glideslope")
+            p["glideslope_ref"] = cp.Parameter(K, name="glideslope_ref")
+            cons.append(cp.norm(X[1:3, :], 2, axis=0) <= p["glideslope_ref"] + p["cot_glideslope"] * dX[0, :])
+        if structure.tilt:  # |(q_2, q_3)| <= sqrt((1 - cos theta_max) / 2)
+            p["tilt_bound"] = cp.Parameter(nonneg=True, name="tilt_bound")
+            cons.append(cp.norm(X[8:10, :], 2, axis=0) <= p["tilt_bound"])
+        if structure.rate:  # |omega| <= omega_max
+            p["omega_max"] = cp.Parameter(nonneg=True, name="omega_max")
+            cons.append(cp.norm(X[10:13, :], 2, axis=0) <= p["omega_max"])
         penalty = cp.norm1(self.nu)
         if structure.stc_aoa:
             # linearized cSTC h(v, q) <= s (Szmuk et al. 2019): h_ref + H . (dv, dq) <= s
@@ -138,6 +150,12 @@ class Subproblem:
         p["T_max"].value = problem.T_max
         p["cos_delta"].value = max(math.cos(math.radians(problem.delta_max_deg)), 0.0)
         self._stc = problem.stc_aoa
+        if self.structure.glideslope:
+            p["cot_glideslope"].value = glideslope_cot(problem.glideslope_deg)
+        if self.structure.tilt:
+            p["tilt_bound"].value = tilt_bound(problem.tilt_max_deg)
+        if self.structure.rate:
+            p["omega_max"].value = math.radians(problem.omega_max_deg)
 
     def set_weights(self, w_nu: float, w_tr: float, w_sigma: float, w_reg: float = 0.0) -> None:
         self.params["w_reg"].value = w_reg
@@ -154,6 +172,8 @@ class Subproblem:
         p["sigma_ref"].value = sigma
         norms = np.maximum(np.linalg.norm(U, axis=0), 1e-9)
         p["thrust_dir"].value = U / norms
+        if self.structure.glideslope:
+            p["glideslope_ref"].value = p["cot_glideslope"].value * X[0]
         if self.structure.stc_aoa:
             H, h = stc_linearization(X, self._stc.V_alpha, math.radians(self._stc.alpha_max_deg))
             p["H_stc"].value = H
