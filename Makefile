@@ -40,7 +40,7 @@ install: $(STAMP)
 # Re-installs when the dependency list, the pinned versions or the compiled kernels change.
 $(STAMP): pyproject.toml constraints.txt src/trajdiffuser/optimizer/kernels.py
 	$(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install $(PIP_FLAGS) -c constraints.txt -e '.[test,cluster]'
+	$(PY) -m pip install $(PIP_FLAGS) -c constraints.txt -e '.[test,cluster,solvers]'
 	@# the discretization kernels compiled ahead of time (~10-20 s; optimizer/aot.py): a process
 	@# then starts without numba. A failed build says so and the numba JIT is used instead.
 	$(PY) -c "import sys; from trajdiffuser.optimizer.aot import main; sys.exit(main())"

@@ -232,7 +232,7 @@ def test_main_is_callable_in_process(capsys):
 
 
 def test_land_help_states_the_sampling_default():
-    from trajdiffuser.guidance import DEFAULT_STEPS
+    from trajdiffuser.guidance import DEFAULT_LAND_STEPS
 
     out = subprocess.run([sys.executable, "-m", "trajdiffuser", "land", "--help"], capture_output=True, text=True)
-    assert f"{DEFAULT_STEPS} DDIM steps" in " ".join(out.stdout.split())
+    assert f"{DEFAULT_LAND_STEPS} DDIM steps" in " ".join(out.stdout.split())

@@ -18,6 +18,7 @@ from trajdiffuser.cli import main
 from trajdiffuser.dataset import GenerateConfig, StoreError, TrajectoryStore, generate
 from trajdiffuser.dataset.records import STATUS_CODES, problem_to_vector, solve_task
 from trajdiffuser.problem import sample_problem
+from trajdiffuser.warm_starts import WarmStarts
 
 from conftest import SMALL_N as N, SMALL_SEED as SEED
 
@@ -128,7 +129,8 @@ def test_ray_executor_writes_the_same_store(reference, warm_store, tmp_path):
     generate(_config(out, executor="ray", ray_address="local", time_limit_s=300.0))
     assert TrajectoryStore.open(out).fingerprint() == reference.fingerprint()
     # warm-started: the guesses travel in the tasks, so Ray workers need no model
-    generate(_config(tmp_path / "warm", executor="ray", ray_address="local", time_limit_s=300.0, warm_start=""))
+    generate(_config(tmp_path / "warm", executor="ray", ray_address="local", time_limit_s=300.0),
+             guesses=WarmStarts(""))
     assert TrajectoryStore.open(tmp_path / "warm").fingerprint() == warm_store.fingerprint()
 
 
@@ -252,12 +254,12 @@ def _wait_for_commits(out: Path, at_least: int, proc: subprocess.Popen, timeout:
     raise AssertionError("no commits within the timeout")
 
 
-# --- generation warm-started by TrajDiffuser (dataset/warm.py) ---------------------------
+# --- generation warm-started by TrajDiffuser (warm_starts.py) ----------------------------
 
 @pytest.fixture(scope="module")
 def warm_store(tmp_path_factory) -> TrajectoryStore:
     out = tmp_path_factory.mktemp("warm_store") / "data"
-    generate(_config(out, warm_start=""))
+    generate(_config(out), guesses=WarmStarts(""))
     return TrajectoryStore.open(out)
 
 
@@ -282,15 +284,15 @@ def test_warm_started_generation_converges_where_cold_does_in_fewer_iterations(r
 
 def test_warm_started_generation_resumes_to_the_same_store(warm_store, tmp_path):
     out = tmp_path / "data"
-    generate(_config(out, n=4, warm_start="", workers=1))
-    summary = generate(_config(out, warm_start=""))
+    generate(_config(out, n=4, workers=1), guesses=WarmStarts(""))
+    summary = generate(_config(out), guesses=WarmStarts(""))
     assert summary.n_skipped == 4 and summary.n_solved == N - 4
     assert TrajectoryStore.open(out).fingerprint() == warm_store.fingerprint()
 
 
 def test_cold_and_warm_started_stores_do_not_mix(reference, warm_store, tmp_path, capsys):
     with pytest.raises(StoreError, match="different warm_start"):
-        generate(_config(reference.path, warm_start=""))
+        generate(_config(reference.path), guesses=WarmStarts(""))
     with pytest.raises(StoreError, match="different warm_start"):
         generate(_config(warm_store.path))
     assert main(["generate", "--n", "2", "--seed", "0", "--out", str(tmp_path / "d"),

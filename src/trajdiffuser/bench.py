@@ -166,14 +166,18 @@ def _generation_rates(n: int, seed: int, solver: str, workers: tuple[int, ...], 
     label = "warm-started, " if warm_start is not None else ""
     with tempfile.TemporaryDirectory(prefix="trajdiffuser-bench-") as tmp:
         for w in workers:
-            config = GenerateConfig(n=n, seed=seed, out=Path(tmp) / f"w{w}", workers=w, solver=solver,
-                                    warm_start=warm_start)
+            config = GenerateConfig(n=n, seed=seed, out=Path(tmp) / f"w{w}", workers=w, solver=solver)
             progress = progress_factory(f"{label}{w} worker(s)") if progress_factory else None
+            guesses = None
+            if warm_start is not None:  # each run loads the model afresh, as `generate --warm-start` does
+                from .warm_starts import WarmStarts
+
+                guesses = WarmStarts(warm_start)
             if progress is not None:
                 with progress:
-                    summary = generate(config, progress)
+                    summary = generate(config, progress, guesses=guesses)
             else:
-                summary = generate(config)
+                summary = generate(config, guesses=guesses)
             runs[w] = summary
     out: dict = {}
     for w, s in runs.items():
@@ -398,4 +402,67 @@ def bench_startup(seed: int = 20261216, repeats: int = 5) -> dict:
     for name, values in times.items():
         out[name] = {"median_s": float(np.median(values)), "max_s": max(values), "runs_s": values,
                      "target_s": STARTUP_TARGETS_S[name], "met": float(np.median(values)) <= STARTUP_TARGETS_S[name]}
+    return out
+
+
+def bench_mission(n: int = 30, seed: int = 20261217, glideslope_deg: float | None = 10.0,
+                  tilt_max_deg: float | None = 75.0, omega_max_deg: float | None = 90.0, model=None,
+                  progress=None) -> dict:
+    """The mission constraints on problems 0..n-1 of `seed` (the paper's distribution plus
+    the constraints): for each problem not proven infeasible, a cold solve of the paper's
+    problem, a cold solve with the constraints and `land` with them (TrajDiffuser's warm
+    start, drawn by a model that never saw them). Reports convergence, the growth of t_f, warm
+    vs cold iterations, how often each constraint binds (within 1e-6 at some node) and the
+    largest violation the independent check found on a converged solution."""
+    from .diffusion import TrajDiffuser
+    from .guidance import LandSettings, land
+    from .optimizer.socp import mission_values
+
+    model = model or TrajDiffuser.load()
+    settings = Settings()
+    limits = {"glideslope_deg": glideslope_deg, "tilt_max_deg": tilt_max_deg, "omega_max_deg": omega_max_deg}
+    solve(_warmup_problem().replace(**limits), settings=settings)
+    land(_warmup_problem().replace(**limits), model, LandSettings())
+    rows, skipped = [], {}
+    for i in range(n):
+        plain = sample_problem(seed, i)
+        mission = plain.replace(**limits)
+        reason = mission.infeasibility_reason()
+        if reason is not None:
+            key = "initial state outside a mission constraint" if "initial" in reason else "paper's proofs"
+            skipped[key] = skipped.get(key, 0) + 1
+            continue
+        base, cold = solve(plain, settings=settings), solve(mission, settings=settings)
+        warm = land(mission, model, LandSettings())
+        row = {"index": i, "plain": _run_row(base, base.wall_s, base.iterations),
+               "cold": _run_row(cold, cold.wall_s, cold.iterations),
+               "warm": _run_row(warm.result, warm.wall_s, warm.summary()["iterations_total"], fallback=warm.fallback)}
+        if cold.converged:
+            g = mission_values(cold.trajectory.x, mission)
+            row["binding"] = [name for name, values in g.items() if values.max() > -1e-6]
+            row["max_violation"] = max([cold.check.max_constraint_violation] +
+                                       ([warm.result.check.max_constraint_violation] if warm.converged else []))
+        rows.append(row)
+        if progress is not None:
+            progress(i + 1, n)
+    solved = [r for r in rows if r["cold"]["converged"]]
+    both = [r for r in solved if r["plain"]["converged"]]
+    growth = [r["cold"]["t_f"] / r["plain"]["t_f"] - 1.0 for r in both]
+    paired = [r for r in solved if r["warm"]["converged"]]
+    out = {"n": n, "seed": seed, **limits, "version": __version__, "machine": machine_info(),
+           "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+           "skipped_proven_infeasible": skipped, "problems": len(rows),
+           "converged": {k: sum(r[k]["converged"] for r in rows) for k in ("plain", "cold", "warm")},
+           "warm_fallbacks": sum(r["warm"]["fallback"] for r in rows),
+           "t_f_growth": {"median": float(np.median(growth)) if growth else None,
+                          "max": float(max(growth)) if growth else None, "n": len(growth)},
+           "iterations_median": {k: float(np.median([r[k]["iterations"] for r in rows if r[k]["converged"]]))
+                                 if any(r[k]["converged"] for r in rows) else None for k in ("plain", "cold", "warm")},
+           "warm_vs_cold_iterations_paired_median": float(np.median(
+               [r["warm"]["iterations"] / r["cold"]["iterations"] for r in paired])) if paired else None,
+           "t_f_warm_minus_cold_max_abs": max((abs(r["warm"]["t_f"] - r["cold"]["t_f"]) for r in paired), default=None),
+           "binding": {name: sum(name in r.get("binding", []) for r in solved)
+                       for name in ("glideslope", "tilt", "omega_max")},
+           "max_violation_converged": max((r["max_violation"] for r in solved), default=None),
+           "rows": rows}
     return out

@@ -253,7 +253,7 @@ def _add_land(sub, fmt) -> None:
     p.add_argument("--compare", action="store_true", help="also solve from a cold start and report both")
     p.add_argument("--plot", action="store_true", help="also draw DIR/trajectory.png (~1 s: matplotlib)")
     _add_project_arg(p, "each tried sample before its solve (default: land's, guidance.DEFAULT_PROJECT)", None)
-    _add_compose_args(p, steps_default="5 DDIM steps", land=True)  # guidance.DEFAULT_STEPS (not imported: it loads CVXPY)
+    _add_compose_args(p, steps_default="5 DDIM steps", land=True)  # guidance.DEFAULT_LAND_STEPS (not imported: the parser stays light)
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_land)
 
@@ -313,8 +313,6 @@ def cmd_land(args: argparse.Namespace) -> int:
     compose, sampling = _compose_from_args(args)
     if sampling is not None and args.steps is None and sampling.sampler == "reverse":
         sampling = dataclasses.replace(sampling, steps=LandSettings.steps)  # land's few-step default
-    if problem.K != model.K and (compose is not None or sampling is not None):
-        raise UserError(f"--compose / --sampler: the model was trained with K = {model.K} nodes; the problem has K = {problem.K}")
     settings = LandSettings(samples=args.samples, tries=args.tries, seed=args.seed, solver=Settings(solver=args.solver),
                             project=LandSettings.project if args.project is None else args.project,
                             steps=args.steps or LandSettings.steps, sampler=args.sampler if sampling is None else "ddim",
@@ -437,12 +435,17 @@ def cmd_generate(args: argparse.Namespace) -> int:
     workers = args.workers if args.workers is not None else (None if args.executor == "ray" else 2)
     config = GenerateConfig(n=args.n, seed=args.seed, out=args.out, workers=workers, executor=args.executor,
                             ray_address=args.ray_address, solver=args.solver, stc_aoa=args.stc_aoa,
-                            time_limit_s=args.time_limit, dynamics=args.dynamics, warm_start=args.warm_start,
+                            time_limit_s=args.time_limit, dynamics=args.dynamics,
                             distribution=Distribution.from_file(args.distribution) if args.distribution
                             else PAPER_DISTRIBUTION)
+    guesses = None
+    if args.warm_start is not None:
+        from .warm_starts import WarmStarts
+
+        guesses = WarmStarts(args.warm_start)
     try:
         with CountsProgress("generate") as progress:
-            summary = generate(config, progress)
+            summary = generate(config, progress, guesses=guesses)
     except Interrupted as exc:
         s = exc.summary
         print(f"{PROG}: interrupted; {s.n_skipped + s.n_solved} of {s.n_requested} records are in {s.path}. "
@@ -669,8 +672,6 @@ def cmd_sample(args: argparse.Namespace) -> int:
     model = TrajDiffuser.load(args.model)
     if args.sampler == "ddpm" and args.steps not in (None, model.schedule.T):
         raise UserError(f"--sampler ddpm runs all {model.schedule.T} steps; use --sampler ddim for --steps {args.steps}")
-    if problem is not None and problem.K != model.K:
-        raise UserError(f"the model was trained with K = {model.K} nodes; the problem has K = {problem.K}")
     from .compose import describe, draw
 
     compose, sampling = _compose_from_args(args)
@@ -822,8 +823,8 @@ def cmd_evaluate_samples(args: argparse.Namespace) -> int:
     try:
         report = evaluate_samples(model, args.data, args.out, n_problems=args.problems,
                                   samples_per_problem=args.samples, steps=args.steps, sampler=args.sampler,
-                                  project=LandSettings.project if args.project is None else args.project,
-                                  seed=args.seed, progress=_Progress("evaluate"), compose=compose, sampling=sampling)
+                                  project=args.project, seed=args.seed, progress=_Progress("evaluate"),
+                                  compose=compose, sampling=sampling)
     except ValueError as exc:
         raise UserError(str(exc)) from None
     report.pop("model", None)
@@ -903,6 +904,17 @@ def _add_bench(sub, fmt) -> None:
     sm.add_argument("--no-ddpm", action="store_true", help="skip the 1000-step DDPM run")
     sm.add_argument("--json", action="store_true", help="print one JSON object")
     sm.set_defaults(func=cmd_bench_sample)
+    mi = kinds.add_parser("mission", formatter_class=fmt, epilog=EXIT_CODES_EPILOG,
+                          help="glide slope, tilt and rate limits on sampled problems: convergence, t_f, warm vs cold",
+                          description="Problems 0..N-1 of SEED with the mission constraints added: the paper's problem "
+                                      "cold, the mission problem cold and through land; convergence, t_f growth, "
+                                      "iterations, how often each constraint binds, the check's largest violation.")
+    _add_sample_args(mi, n_default=30, seed_default=20261217)
+    mi.add_argument("--glideslope", type=float, default=10.0, metavar="DEG", help="glide slope (default 10 deg)")
+    mi.add_argument("--tilt", type=float, default=75.0, metavar="DEG", help="tilt limit (default 75 deg)")
+    mi.add_argument("--rate", type=float, default=90.0, metavar="DEG", help="rate limit (default 90 deg per unit time)")
+    mi.add_argument("--model", metavar="MODEL_DIR", help="model directory (default: the shipped model)")
+    mi.set_defaults(func=cmd_bench_mission)
     ld = kinds.add_parser("load", formatter_class=fmt, epilog=EXIT_CODES_EPILOG,
                           help="the same work idle and beside busy processes: land, solve, sample, generate, train",
                           description="Runs land in-process on 8 problems of SEED and solve, sample, generate and "
@@ -977,6 +989,21 @@ def cmd_bench_sample(args: argparse.Namespace) -> int:
 
     report = bench_sample(TrajDiffuser.load(args.model), ddpm=not args.no_ddpm)
     print(_dumps(report) if args.json else _table(list(_flatten(report))))
+    return EXIT_OK
+
+
+def cmd_bench_mission(args: argparse.Namespace) -> int:
+    from .bench import bench_mission
+    from .diffusion import TrajDiffuser
+
+    report = bench_mission(n=args.n, seed=args.seed, glideslope_deg=args.glideslope, tilt_max_deg=args.tilt,
+                           omega_max_deg=args.rate, model=TrajDiffuser.load(args.model),
+                           progress=_Progress("bench mission"))
+    if args.json:
+        print(_dumps(report))
+    else:
+        report.pop("rows")
+        print(_table(list(_flatten(report))))
     return EXIT_OK
 
 

@@ -12,6 +12,7 @@ the result says which fields were out of distribution.
 
 from __future__ import annotations
 
+import importlib
 import math
 import time
 from dataclasses import dataclass, field, replace
@@ -37,7 +38,7 @@ from .threads import limited
 # Without a distilled sampler: 8 samples x 5 DDIM steps need the iterations of 8 x 10 at half
 # the sampling time; 3 steps cost an iteration, 4 samples three. Trying a second candidate
 # before the cold fallback rescues most bad first picks.
-DEFAULT_SAMPLES, DEFAULT_TRIES, DEFAULT_STEPS, DEFAULT_PROJECT = 8, 2, 5, 2
+DEFAULT_SAMPLES, DEFAULT_TRIES, DEFAULT_LAND_STEPS, DEFAULT_PROJECT = 8, 2, 5, 2
 # Each warm start is scored (a propagation, ~1 ms); past a few dozen the ranking gains nothing
 # (16 rank no better than 8), so one sampling batch is the most a landing draws.
 MAX_LAND_SAMPLES = 1024
@@ -47,7 +48,7 @@ MAX_LAND_SAMPLES = 1024
 class LandSettings:
     samples: int = DEFAULT_SAMPLES  # warm starts drawn from the model
     tries: int = DEFAULT_TRIES  # best-ranked samples tried before the cold fallback
-    steps: int | None = DEFAULT_STEPS  # reverse (DDIM) steps; the distilled sampler has one
+    steps: int | None = DEFAULT_LAND_STEPS  # reverse (DDIM) steps; the distilled sampler has one
     # auto: the model's distilled sampler if it has one, else ddim; or ddim | ddpm | distilled.
     # Composed sampling: see `sampling`
     sampler: str = "auto"
@@ -124,6 +125,11 @@ def land(problem: Problem, model=None, settings: LandSettings = LandSettings(), 
         return LandResult(r, False, 0.0, r.wall_s, time.perf_counter() - t0, [], [], not ood, ood)
     model = model if model is not None else _load_shipped_model()
     settings = settings.resolved(model)
+    if settings.compose is not None or settings.sampling is not None:
+        # a composition asked for is drawn or refused, not replaced by the cold start
+        from .diffusion.model import check_problem_shape
+
+        check_problem_shape(model, problem, "compose / sampling")
     _start_up(problem, model, settings)
     startup_s = time.perf_counter() - t0
     t0 = time.perf_counter()  # the landing's own clock starts after the once-per-process work
@@ -182,7 +188,8 @@ def _start_up(problem: Problem, model, settings: LandSettings) -> None:
     model.warm_up(problem, settings.samples)
     guess = cold_start(problem)  # loads the ranking's propagation kernel (~0.02 s the first time)
     warm_start_score(problem, guess.z, guess.t_f)
-    from . import compose, projection  # noqa: F401  (their first import, ~0.02 s, is start-up too)
+    for name in ("compose", "projection"):  # their first import (~0.02 s) is start-up too
+        importlib.import_module(f"{__package__}.{name}")
 
 
 def draw_warm_starts(problem: Problem, model, settings: LandSettings):
@@ -242,6 +249,7 @@ def out_of_distribution(problem: Problem, dist: Distribution = PAPER_DISTRIBUTIO
         out.append("q0")
     if problem.stc_aoa is not None:
         out.append("stc_aoa")
+    out += list(problem.mission_constraints)  # the training problems have none: the samples ignore them
     if problem.v_f != Problem.__dataclass_fields__["v_f"].default:
         out.append("v_f")
     return out

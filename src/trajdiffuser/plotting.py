@@ -9,6 +9,7 @@ inertial axes 2 and 3 are the plot's horizontal x and y.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 from pathlib import Path
@@ -92,6 +93,9 @@ def _path_panel(ax, traj: Trajectory, problem: "Problem | None") -> None:
     ax.scatter([0], [0], [0], color="k", marker="x", s=60, depthshade=False, label="landing site")
     _equal_box(ax, np.hstack([r, r + plume, np.zeros((3, 1))]))
     _ground(ax)
+    if problem is not None and problem.glideslope_deg is not None:
+        _glideslope_cone(ax, problem.glideslope_deg, float(r[0].max()))
+        ax.legend(fontsize=8, loc="upper left")
     ax.set_xlabel("r, axis 2 " + _UNIT)
     ax.set_ylabel("r, axis 3 " + _UNIT)
     ax.set_zlabel("r, axis 1 = up " + _UNIT)
@@ -112,6 +116,19 @@ def _equal_box(ax, pts: np.ndarray) -> None:
     ax.set_zlim(z0, z1)
     ax.set_box_aspect((x1 - x0, y1 - y0, z1 - z0))
     ax.locator_params(nbins=5)
+
+
+def _glideslope_cone(ax, glideslope_deg: float, height: float) -> None:
+    """The glide-slope cone over the pad (the vehicle stays inside it, above its surface),
+    drawn up to the path's height or to where it leaves the plot's box."""
+    tan_g = math.tan(math.radians(glideslope_deg))
+    (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
+    box_radius = min(abs(x0), abs(x1), abs(y0), abs(y1))
+    top = min(height, box_radius * tan_g) if box_radius > 0 else height
+    angle, up = np.meshgrid(np.linspace(0, 2 * np.pi, 40), np.linspace(0, top, 6))
+    x, y = up / tan_g * np.cos(angle), up / tan_g * np.sin(angle)
+    ax.plot_surface(x, y, up, color="tab:orange", alpha=0.25, shade=False)
+    ax.plot([], [], color="tab:orange", lw=4, alpha=0.5, label=f"glide-slope cone, {glideslope_deg:g} deg")
 
 
 def _ground(ax) -> None:
@@ -158,6 +175,9 @@ def _quaternion_panel(ax, traj: Trajectory, problem: "Problem | None") -> None:
 
 def _rate_panel(ax, traj: Trajectory, problem: "Problem | None") -> None:
     _series(ax, traj.times, np.rad2deg(traj.z[OMEGA]), ["ω_1", "ω_2", "ω_3"])
+    if problem is not None and problem.omega_max_deg is not None:
+        ax.plot(traj.times, np.rad2deg(np.linalg.norm(traj.z[OMEGA], axis=0)), color="k", lw=1.5, label="|ω|")
+        _bound(ax, problem.omega_max_deg, f"ω_max = {problem.omega_max_deg:.3g} deg / unit", "tab:red")
     ax.set_ylabel("angular rate, body [deg / unit time]")
     ax.set_title("Angular rate")
 
@@ -186,6 +206,8 @@ def _angle_panel(ax, traj: Trajectory, problem: "Problem | None") -> None:
     ax.plot(traj.times, tilt, marker=".", ms=4, lw=1.2, label="tilt (body e1 vs up)")
     if problem is not None:
         _bound(ax, problem.delta_max_deg, f"δ_max = {problem.delta_max_deg:.3g} deg", "tab:red")
+        if problem.tilt_max_deg is not None:
+            _bound(ax, problem.tilt_max_deg, f"tilt_max = {problem.tilt_max_deg:.3g} deg", "tab:orange")
     ax.set_ylabel("angle [deg]")
     ax.set_title("Gimbal and tilt angles")
 

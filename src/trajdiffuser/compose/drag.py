@@ -11,14 +11,18 @@ q, omega, m and t_f, which only TrajDiffuser determines.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from ..diffusion.checkpoint import ModelError, load_model
 from ..models import SHIPPED_DRAG_MODEL
 
+if TYPE_CHECKING:
+    from ..diffusion import TrajDiffuser
 
-def load_drag_model(model_dir: str | Path | None, partner) -> "TrajDiffuser":  # noqa: F821
+
+def load_drag_model(model_dir: str | Path | None, partner) -> TrajDiffuser:
     """Load a drag model and check that it can be composed with `partner` (a TrajDiffuser)."""
     path = Path(model_dir) if model_dir is not None else SHIPPED_DRAG_MODEL
     drag = load_model(path)

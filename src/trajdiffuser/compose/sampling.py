@@ -14,7 +14,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..diffusion.model import SAMPLE_CHUNK, SampleResult, check_projectable, check_sample_count, impose_boundary
+from ..diffusion.model import (SAMPLE_CHUNK, SAMPLER_STEPS, SampleResult, check_problem_shape, check_projectable, check_sample_count,
+                               impose_boundary)
 from ..diffusion.representation import N_CHANNELS
 from ..errors import UserError
 from ..problem import Problem
@@ -23,6 +24,7 @@ from .energy import Energy
 from .mcmc import SAMPLERS
 
 STEP_SCALES = ("beta", "sigma2", "constant")
+MCMC_LEVELS = 50  # annealed MCMC: noise levels when --steps is not given
 
 
 @dataclass(frozen=True)
@@ -30,7 +32,7 @@ class SamplerSettings:
     """How to sample a composed energy (`--sampler` and its options on the CLI)."""
 
     sampler: str = "reverse"  # reverse | ula | mala | hmc
-    steps: int | None = None  # reverse levels: reverse/ddim 20, reverse/ddpm 1000, MCMC 50
+    steps: int | None = None  # reverse levels: the method's default (model.SAMPLER_STEPS), MCMC 50
     method: str = "ddim"  # reverse only: ddim | ddpm
     mcmc_steps: int = 4  # MCMC steps at every intermediate level
     step_size: float = 0.05  # h_t = step_size * step-scale base at level t (mcmc.mcmc_step_sizes)
@@ -57,8 +59,8 @@ class SamplerSettings:
         if self.steps is not None:
             return self.steps
         if self.sampler == "reverse":
-            return 1000 if self.method == "ddpm" else 20
-        return 50
+            return SAMPLER_STEPS[self.method]
+        return MCMC_LEVELS
 
     def to_dict(self) -> dict:
         return {**self.__dict__, "steps": self.resolved_steps()}
@@ -102,6 +104,7 @@ def draw(model, problem: Problem | None, n: int, seed: int = 0, steps: int | Non
 
     check_projectable(problem, project)
     check_sample_count(n)
+    check_problem_shape(model, problem)
     sampling = sampling or SamplerSettings(steps=steps)
     # in batches of SAMPLE_CHUNK (bounded memory); batch b draws with seed + b, so a call of
     # <= SAMPLE_CHUNK samples is one batch with `seed` itself

@@ -17,7 +17,7 @@ Leaves ("energy": ...):
                   counts up to this, default 0.5; "none" is the paper's uncapped form)
     thrust_bounds T_min, T_max (default: the problem's), lam
     gimbal        delta_max_deg (default: the problem's), lam
-    glideslope    gamma_deg (required), lam
+    glideslope    gamma_deg (default: the problem's glideslope_deg), lam
     max_time      t_f_max (required), lam
     dynamics      the 6-DoF equations of motion, |x_k+1 - F(x_k, u; t_f)| <= tol per state and
                   interval (compose/dynamics.py; the problem's constants, else the paper's):
@@ -31,7 +31,6 @@ holding one tree (a TOML file puts it at top level, or under [compose]).
 
 from __future__ import annotations
 
-import json
 import math
 import tomllib
 from dataclasses import dataclass
@@ -248,7 +247,8 @@ class _Builder:
         if name == "gimbal":
             return gimbal(_number(spec, "delta_max_deg", where, p.delta_max_deg if p else None, 0.0, True, 90.0))
         if name == "glideslope":
-            return glideslope(_number(spec, "gamma_deg", where, None, 0.0, False, 90.0))
+            # the problem's own glide slope when it sets one (`--compose product:glideslope`)
+            return glideslope(_number(spec, "gamma_deg", where, p.glideslope_deg if p else None, 0.0, True, 90.0))
         if name == "dynamics":
             return self.dynamics(spec, where)
         return max_time(_number(spec, "t_f_max", where, None, minimum=0.0, strict=True))

@@ -2,7 +2,7 @@
 
 Both executors share one contract, `run(tasks) -> iterator of records` (any order), and both
 take tasks from `tasks` (a sized iterable) only as a worker frees up, so tasks whose warm start
-is drawn on demand (warm.py) are drawn just in time; and both
+is drawn on demand (guesses.GuessedTasks) are drawn just in time; and both
 turn a task that crashes its worker or overruns the hard time limit into a failure record,
 so one bad problem never stops a run.
 
@@ -16,6 +16,7 @@ so one bad problem never stops a run.
 
 from __future__ import annotations
 
+import importlib
 import multiprocessing as mp
 import os
 import signal
@@ -59,7 +60,7 @@ def _worker_main(conn, task_fn: TaskFn) -> None:
     limit_threads()
     # import the optimizer before the first task arrives, while the parent may still be busy
     # (loading the model of a warm-started run): the two overlap instead of adding up
-    from .. import optimizer  # noqa: F401
+    importlib.import_module("trajdiffuser.optimizer")
     while True:
         try:
             task = conn.recv()

@@ -20,8 +20,8 @@ from ..problem import PAPER_DISTRIBUTION, Distribution, Problem, StcAoa, check_r
 from ..signals import stop_signals_as_interrupt
 from .executors import make_executor
 from .records import DRAG_ROWS, PROBLEM_VECTOR_FIELDS, START_CODES, START_NAMES, STATUS_CODES, STATUS_NAMES, Task
+from .guesses import InitialGuesses
 from .store import StoreError, TrajectoryStore
-from .warm import WarmStarts
 
 ProgressFn = Callable[[int, int, dict[str, int]], None]
 
@@ -43,9 +43,6 @@ class GenerateConfig:
     hard_limit_s: float | None = None  # default 2 * time_limit_s + 10
     dynamics: str = "6dof"  # 6dof: solve by SCvx | drag3dof: simulate the paper's 3-DoF drag model
     distribution: Distribution = PAPER_DISTRIBUTION  # the ranges problems are drawn from
-    # a model directory ("" = the shipped model): TrajDiffuser draws each problem's initial guess
-    # (warm.py); None: the cold start
-    warm_start: str | Path | None = None
 
     def __post_init__(self) -> None:
         check_root_seed(self.seed)  # refused here, before a store is made, not in every worker
@@ -53,8 +50,6 @@ class GenerateConfig:
             raise StoreError(f"--dynamics '{self.dynamics}' is not known (allowed: {', '.join(DYNAMICS)})")
         if self.dynamics == "drag3dof" and self.stc_aoa:
             raise StoreError("--stc-aoa applies to the 6dof optimizer only, not to --dynamics drag3dof")
-        if self.dynamics == "drag3dof" and self.warm_start is not None:
-            raise StoreError("--warm-start applies to the 6dof optimizer only, not to --dynamics drag3dof")
 
 
 DYNAMICS = ("6dof", "drag3dof")
@@ -87,9 +82,10 @@ class Interrupted(Exception):
         self.summary = summary
 
 
-def store_identity(config: GenerateConfig, warm: WarmStarts | None = None) -> dict[str, Any]:
-    """What a store records about how its records were made (see store.IDENTITY_KEYS); `warm`:
-    the model drawing the warm starts (stores without one, older ones included, have none)."""
+def store_identity(config: GenerateConfig, guesses: InitialGuesses | None = None) -> dict[str, Any]:
+    """What a store records about how its records were made (see store.IDENTITY_KEYS);
+    `guesses`: the source of the initial guesses (stores without one, older ones included,
+    have none)."""
     settings = dataclasses.asdict(Settings(solver=config.solver))
     settings.pop("time_limit_s")  # how long we wait is not part of what a record is
     template = Problem(r0=(1.0, 0.0, 0.0), v0=(0.0, 0.0, 0.0), q0=(1.0, 0.0, 0.0, 0.0), omega0=(0.0, 0.0, 0.0),
@@ -101,17 +97,17 @@ def store_identity(config: GenerateConfig, warm: WarmStarts | None = None) -> di
                 "problem_template": template, "settings": settings, "K": int(config.K)}
     if config.dynamics == "drag3dof":  # (6dof stores, older ones included, carry no such key)
         identity.update(dynamics="drag3dof", settings=DragPD(K=config.K).to_dict(), rows=list(DRAG_ROWS))
-    if warm is not None:
-        identity["warm_start"] = warm.identity
+    if guesses is not None:
+        identity["warm_start"] = guesses.identity
     return identity
 
 
-def open_or_create(config: GenerateConfig, warm: WarmStarts | None = None) -> TrajectoryStore:
+def open_or_create(config: GenerateConfig, guesses: InitialGuesses | None = None) -> TrajectoryStore:
     """The store at config.out: created if absent or an empty directory, else opened and
     checked to be ours, intact and made with the same arguments. Nothing is written to a
     path that fails these checks."""
     out = Path(config.out)
-    identity = store_identity(config, warm)
+    identity = store_identity(config, guesses)
     if out.exists() and not out.is_dir():
         raise StoreError(f"{out}: exists and is a file, not a dataset store")
     if out.is_dir() and any(out.iterdir()):
@@ -126,7 +122,7 @@ def open_or_create(config: GenerateConfig, warm: WarmStarts | None = None) -> Tr
 def pending_tasks(store: TrajectoryStore, config: GenerateConfig) -> list[Task]:
     """The tasks of the indices the store does not hold yet, and of those it holds as `crashed`
     (their worker died: solved again, each overwriting its row; see store.done_indices), cold
-    (warm.py adds the guesses)."""
+    (a source of initial guesses adds them)."""
     done = set(store.done_indices().tolist())
     identity = store_identity(config)
     settings = {**identity["settings"], "time_limit_s": config.time_limit_s}
@@ -136,23 +132,29 @@ def pending_tasks(store: TrajectoryStore, config: GenerateConfig) -> list[Task]:
             for i in range(config.n) if i not in done]
 
 
-def generate(config: GenerateConfig, progress: ProgressFn | None = None, task_fn=None) -> GenerateSummary:
+def generate(config: GenerateConfig, progress: ProgressFn | None = None, task_fn=None,
+             guesses: InitialGuesses | None = None) -> GenerateSummary:
     """Run (or resume) a generation; raises Interrupted on Ctrl-C after committing.
-    `task_fn` replaces the per-problem work of the local executor (tests inject failures)."""
+    `guesses`: where each problem's initial guess comes from (guesses.InitialGuesses, e.g.
+    trajdiffuser.warm_starts.WarmStarts); None: the cold start. `task_fn` replaces the
+    per-problem work of the local executor (tests inject failures)."""
     if config.n < 1:
         raise StoreError(f"--n must be >= 1, got {config.n}")
+    if guesses is not None:
+        if config.dynamics == "drag3dof":
+            raise StoreError("--warm-start applies to the 6dof optimizer only, not to --dynamics drag3dof")
+        guesses.check(config.K)
     t0 = time.perf_counter()
-    warm = _warm_starts(config)
     hard_limit = config.hard_limit_s or 2 * config.time_limit_s + 10.0
     # the executor first: a cluster that cannot be reached is refused before a store is made
     executor = make_executor(config.executor, config.workers, hard_limit, config.ray_address,
                              **({"task_fn": task_fn} if task_fn else {}))
-    store = open_or_create(config, warm)
+    store = open_or_create(config, guesses)
     tasks = pending_tasks(store, config)
     summary = GenerateSummary(str(store.path), config.n, n_skipped=config.n - len(tasks), n_solved=0,
                               counts={name: 0 for name in STATUS_CODES}, starts={name: 0 for name in START_CODES})
-    if warm is not None:
-        tasks = warm.tasks(tasks)
+    if guesses is not None:
+        tasks = guesses.tasks(tasks)
     writer = _BatchWriter(store, config)
     if progress:
         progress(0, len(tasks), summary.counts)
@@ -177,14 +179,6 @@ def generate(config: GenerateConfig, progress: ProgressFn | None = None, task_fn
     if summary.interrupted:
         raise Interrupted(summary)
     return summary
-
-
-def _warm_starts(config: GenerateConfig) -> WarmStarts | None:
-    if config.warm_start is None:
-        return None
-    warm = WarmStarts(config.warm_start)
-    warm.check(config.K)
-    return warm
 
 
 class _BatchWriter:

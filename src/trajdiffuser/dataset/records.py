@@ -53,7 +53,7 @@ class Task:
     stc_aoa: dict | None  # StcAoa fields, or None
     K: int
     drag: dict | None = None  # DragPD fields: simulate the 3-DoF drag model instead of solving
-    warm_start: tuple[np.ndarray, float] | None = None  # (z 17 x K, t_f) drawn by the model (warm.py)
+    warm_start: tuple[np.ndarray, float] | None = None  # (z 17 x K, t_f) from a source of initial guesses (guesses.py)
 
 
 def problem_to_vector(problem: Problem) -> np.ndarray:

@@ -25,7 +25,7 @@ from .representation import N_CHANNELS, TrajectoryScaler, boundary_mask, final_v
 from .samplers import SAMPLERS
 from .schedule import NoiseSchedule, cosine_schedule
 
-DEFAULT_STEPS = {"ddim": 20, "ddpm": 1000, "distilled": 1}
+SAMPLER_STEPS = {"ddim": 20, "ddpm": 1000, "distilled": 1}  # each sampler's default number of steps
 PROJECT_T_F_WEIGHT = 0.1  # measured: t_f moves 10x less in the weighted norm, so samples keep their t_f (docs/benchmarks.md)
 
 
@@ -111,9 +111,8 @@ class TrajDiffuser:
         check_projectable(problem, project)
         self._check_sampler(sampler, problem, steps)
         check_sample_count(n)
-        if problem is not None and problem.K != self.K:
-            raise UserError(f"the model was trained with K = {self.K} nodes; the problem has K = {problem.K}")
-        steps = steps or DEFAULT_STEPS[sampler]
+        check_problem_shape(self, problem)
+        steps = steps or SAMPLER_STEPS[sampler]
         t0 = time.perf_counter()
         generator = torch.Generator().manual_seed(int(seed))
         x = torch.randn((n, N_CHANNELS, self.K), generator=generator)
@@ -184,6 +183,14 @@ MAX_SAMPLES = 100_000
 def check_sample_count(n: int) -> None:
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not 1 <= n <= MAX_SAMPLES:
         raise UserError(f"number of samples must be an integer in [1, {MAX_SAMPLES}], got {str(n)[:40]}")
+
+
+def check_problem_shape(model, problem: Problem | None, what: str = "") -> None:
+    """Refuse a problem of another K than `model` draws (a model draws one shape only);
+    `what`: what asked for the samples, to begin the message with."""
+    if problem is not None and problem.K != model.K:
+        raise UserError(f"{what + ': ' if what else ''}the model was trained with K = {model.K} nodes; "
+                        f"the problem has K = {problem.K}")
 
 
 def check_projectable(problem: Problem | None, project: int) -> None:

@@ -8,29 +8,24 @@ the sample's own t_f, and compared with the sample's node k+1:
 
 A state group's violation at a node is the Euclidean norm of its slice of d_k (r, v, q, omega,
 m). The reference for "small" is the straight-line guess below, which satisfies the boundary
-conditions but not the dynamics.
+conditions but not the dynamics. (Both build on the optimizer's: node_defects is
+optimizer.discretize's, the guess is the optimizer's cold start with the attitude interpolated.)
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from ..dynamics import Vehicle
-from ..layout import GROUPS, N_STATE, Trajectory
-from ..optimizer.discretize import propagate_intervals
+from ..layout import GROUPS, M_ROW, OMEGA, Q, Trajectory
+from ..optimizer import cold_start
+from ..optimizer.discretize import node_defects
 from ..problem import Problem
 
 STATE_GROUPS = ("r", "v", "q", "omega", "m")
 
 
-def node_defects(z: np.ndarray, t_f: float, problem: Problem) -> np.ndarray:
-    """(K-1, 14) per-variable dynamics errors of one trajectory; NaN if t_f is not positive."""
-    K = z.shape[1]
-    if not (np.isfinite(t_f) and t_f > 0 and np.all(np.isfinite(z))):
-        return np.full((K - 1, N_STATE), np.nan)
-    x, u = z[:N_STATE], z[N_STATE:]
-    end = propagate_intervals(x, u, float(t_f), Vehicle.from_problem(problem))
-    return x[:, 1:].T - end
+__all__ = ["STATE_GROUPS", "node_defects", "group_violations", "straight_line_guess", "quaternion_norm_error",
+           "mass_increase"]
 
 
 def group_violations(defects: np.ndarray) -> dict[str, np.ndarray]:
@@ -39,21 +34,22 @@ def group_violations(defects: np.ndarray) -> dict[str, np.ndarray]:
 
 
 def straight_line_guess(problem: Problem) -> Trajectory:
-    """Boundary-respecting straight line: r, v, omega and m linear from the initial to the final
-    values (final mass m_dry, as Szmuk's initialization), q by normalized linear interpolation
-    from q0 to q_f, thrust m |g| along body e1, t_f = t_f_guess."""
-    K = problem.K
-    a = np.linspace(0.0, 1.0, K)
-    lerp = lambda start, end: np.outer(np.asarray(start, float), 1 - a) + np.outer(np.asarray(end, float), a)  # noqa: E731
-    z = np.zeros((17, K))
-    z[GROUPS["r"]] = lerp(problem.r0, (0.0, 0.0, 0.0))
-    z[GROUPS["v"]] = lerp(problem.v0, problem.v_f)
-    q = lerp(problem.q0, problem.q_f)
-    z[GROUPS["q"]] = q / np.linalg.norm(q, axis=0)
-    z[GROUPS["omega"]] = lerp(problem.omega0, (0.0, 0.0, 0.0))
-    z[13] = (1 - a) * problem.m_wet + a * problem.m_dry
-    z[14] = z[13] * float(np.linalg.norm(problem.g))
+    """Boundary-respecting straight line: the optimizer's cold start (r, v and m linear from the
+    initial to the final values, final mass m_dry; thrust m |g| along body e1; t_f =
+    t_f_guess) with the attitude interpolated too, so that every boundary condition holds: q
+    by normalized linear interpolation from q0 to q_f, omega linear from omega0 to 0. (The
+    cold start's identity attitude and zero rate have no q or omega defect at all, so they
+    could not serve as the reference scale of those groups.)"""
+    z = np.array(cold_start(problem).z)
+    a = np.linspace(0.0, 1.0, problem.K)
+    q = _lerp(problem.q0, problem.q_f, a)
+    z[Q] = q / np.linalg.norm(q, axis=0)
+    z[OMEGA] = _lerp(problem.omega0, (0.0, 0.0, 0.0), a)
     return Trajectory(z, problem.t_f_guess)
+
+
+def _lerp(start, end, a: np.ndarray) -> np.ndarray:
+    return np.outer(np.asarray(start, float), 1 - a) + np.outer(np.asarray(end, float), a)
 
 
 def quaternion_norm_error(z: np.ndarray) -> np.ndarray:
@@ -64,5 +60,5 @@ def quaternion_norm_error(z: np.ndarray) -> np.ndarray:
 
 def mass_increase(z: np.ndarray, tol: float = 1e-9) -> np.ndarray:
     """Number of intervals where the mass grows (it can only fall: dm/dt = -alpha |T|), (...)."""
-    m = z[..., 13, :]
+    m = z[..., M_ROW, :]
     return np.sum(np.diff(m, axis=-1) > tol, axis=-1)

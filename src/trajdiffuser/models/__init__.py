@@ -2,7 +2,7 @@
 
 default/ is what `TrajDiffuser.load()` returns, drag/ the 3-DoF drag model of composition.
 The names live here, free of torch, so that code which only reads a model's files (hashing
-them for a dataset's identity, dataset/warm.py) need not import it.
+them for a dataset's identity, warm_starts.py) need not import it.
 """
 
 from pathlib import Path

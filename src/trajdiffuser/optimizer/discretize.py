@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..dynamics import Vehicle
-from ..layout import N_CONTROL, N_STATE
+from ..layout import CONTROL, N_CONTROL, N_STATE, STATE
 from .aot import load_kernels
 from .columns import COL_B, COL_C, COL_S
 
@@ -69,3 +69,15 @@ def propagate_intervals(X: np.ndarray, U: np.ndarray, sigma: float, veh: Vehicle
     """Each node state propagated alone to the end of its interval (K-1, 14); no sensitivities."""
     X, U = _f64(X), _f64(U)
     return kernels.foh_propagate(X, U, float(sigma), int(substeps), *_vehicle_args(veh))
+
+
+def node_defects(z: np.ndarray, t_f: float, problem) -> np.ndarray:
+    """(K-1, 14) dynamics errors of a trajectory z (17 x K) over its own t_f: node k+1 minus
+    node k propagated under the first-order-hold thrust (d_k = x_{k+1} - F(x_k, u_k, u_{k+1}));
+    NaN where it cannot be propagated (t_f not positive, non-finite entries)."""
+    K = z.shape[1]
+    if not (np.isfinite(t_f) and t_f > 0 and np.all(np.isfinite(z))):
+        return np.full((K - 1, N_STATE), np.nan)
+    x = z[STATE]
+    end = propagate_intervals(x, z[CONTROL], float(t_f), Vehicle.from_problem(problem))
+    return x[:, 1:].T - end

@@ -1,11 +1,13 @@
 """Warm-started generation: TrajDiffuser draws each problem's initial guess for SCvx.
 
-The model runs in the writing process, one problem at a time as the executor asks for the
-next task, and the guess travels in the task, so workers (local or on a Ray cluster) need
-neither torch nor the model files. One draw per problem with the model's `land` sampler (the
-distilled one where the model has it): its draws for one problem are nearly alike
-(docs/benchmarks.md), so ranking several does not pay here. A worker falls back to the cold
-start when the warm start does not converge (records.solve_task).
+`WarmStarts(model_dir)` is a source of initial guesses for `dataset.generate` (the protocol
+dataset.guesses.InitialGuesses): the CLI (`generate --warm-start`) and bench build it and pass
+it in, so that the store never imports the model. The model runs in the writing process, one
+problem at a time as the executor asks for the next task, and the guess travels in the task,
+so workers (local or on a Ray cluster) need neither torch nor the model files. One draw per
+problem with the model's `land` sampler (the distilled one where the model has it): its draws
+for one problem are nearly alike (docs/benchmarks.md), so ranking several does not pay here. A
+worker falls back to the cold start when the warm start does not converge (records.solve_task).
 
 Reproducible like a cold store: the draw for problem i is seeded from (root seed, i) alone and
 made with one torch thread, so a resumed run draws the same guesses as an uninterrupted one.
@@ -19,18 +21,20 @@ import json
 import threading
 from dataclasses import replace
 from pathlib import Path
-from typing import Any, Iterator, Sequence
+from typing import Any, Sequence
 
 import numpy as np
 
-from ..errors import UserError
-from ..guidance import DEFAULT_STEPS
-from ..models import DISTILLED_DIR, MODEL_JSON, MODEL_WEIGHTS, SHIPPED_MODEL, STUDENT_JSON, STUDENT_WEIGHTS
-from .records import Task, task_problem
+from .dataset.guesses import GuessedTasks
+from .dataset.records import Task, task_problem
+from .errors import UserError
+from .guidance import DEFAULT_LAND_STEPS
+from .models import DISTILLED_DIR, MODEL_JSON, MODEL_WEIGHTS, SHIPPED_MODEL, STUDENT_JSON, STUDENT_WEIGHTS
 
 
 class WarmStarts:
-    """The model that draws the warm starts of a generation, and how it draws them.
+    """The model that draws the warm starts of a generation, and how it draws them (a
+    dataset.guesses.InitialGuesses).
 
     What the store's identity needs (the weights' hashes, the sampler, K) is read from the
     model's files at once; the model itself (torch and the weights, ~1 s) loads in a thread,
@@ -46,7 +50,7 @@ class WarmStarts:
         model_sha = _sha256(weights)
         student = _student_sha256(self.model_dir, model_sha)
         # the sampler `land` uses: the distilled one where the model has it (guidance.LandSettings)
-        self.sampler, self.steps = ("distilled", None) if student else ("ddim", DEFAULT_STEPS)
+        self.sampler, self.steps = ("distilled", None) if student else ("ddim", DEFAULT_LAND_STEPS)
         self.identity: dict[str, Any] = {"model_sha256": model_sha, "student_sha256": student,
                                          "sampler": self.sampler, "steps": self.steps, "samples": 1}
         self._model, self._error = None, None
@@ -55,7 +59,7 @@ class WarmStarts:
 
     def _load(self) -> None:
         try:
-            from ..diffusion import TrajDiffuser
+            from .diffusion import TrajDiffuser
 
             self._model = TrajDiffuser.load(self.model_dir)
         except Exception as exc:  # raised again, in the caller's thread, by the first draw
@@ -90,22 +94,9 @@ class WarmStarts:
             torch.set_num_threads(threads)
         return replace(task, warm_start=(draw.z[0], float(draw.t_f[0])))
 
-    def tasks(self, tasks: Sequence[Task]) -> "WarmTasks":
-        return WarmTasks(tasks, self)
-
-
-class WarmTasks:
-    """`tasks`, each given its warm start only when an executor takes it (a sized iterable,
-    so a long run does not wait for every draw before the first solve)."""
-
-    def __init__(self, tasks: Sequence[Task], warm: WarmStarts) -> None:
-        self._tasks, self._warm = tasks, warm
-
-    def __len__(self) -> int:
-        return len(self._tasks)
-
-    def __iter__(self) -> Iterator[Task]:
-        return (self._warm.attach(task) for task in self._tasks)
+    def tasks(self, tasks: Sequence[Task]) -> GuessedTasks:
+        """`tasks`, each given its warm start only when an executor takes it."""
+        return GuessedTasks(tasks, self.attach)
 
 
 def draw_seed(root_seed: int, index: int) -> int:
