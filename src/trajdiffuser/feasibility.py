@@ -56,11 +56,15 @@ def initial_state_outside_mission_constraints(problem: "Problem") -> str | None:
     x0 = problem.x0[:, None]
     for name, g in mission_values(x0, problem).items():
         if g[0] > MISSION_TOL:
-            what = {"glideslope": f"the initial position is outside the glide-slope cone of {problem.glideslope_deg:g} deg "
-                                  f"(elevation {math.degrees(math.atan2(x0[0, 0], math.hypot(x0[1, 0], x0[2, 0]))):.3g} deg)",
-                    "tilt": f"the initial attitude tilts body e1 past tilt_max_deg = {problem.tilt_max_deg:g} deg",
-                    "omega_max": f"|omega0| = {math.degrees(float(np.linalg.norm(problem.omega0))):.4g} deg per unit time "
-                                 f"is above omega_max_deg = {problem.omega_max_deg:g}"}[name]
+            if name == "glideslope":
+                elevation = math.degrees(math.atan2(x0[0, 0], math.hypot(x0[1, 0], x0[2, 0])))
+                what = (f"the initial position is outside the glide-slope cone of {problem.glideslope_deg:g} deg "
+                        f"(its elevation above the pad is {elevation:.3g} deg)")
+            elif name == "tilt":
+                what = f"the initial attitude tilts body e1 past tilt_max_deg = {problem.tilt_max_deg:g} deg"
+            else:
+                what = (f"|omega0| = {math.degrees(float(np.linalg.norm(problem.omega0))):.4g} deg per unit time "
+                        f"is above omega_max_deg = {problem.omega_max_deg:g}")
             return what + ", and the initial state is fixed"
     return None
 
