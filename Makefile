@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 PIP_FLAGS := --disable-pip-version-check -q
 
-.PHONY: install demo test bench dataset model drag-model clean
+.PHONY: install demo test test-fast bench dataset model drag-model clean
 
 # The shipped model, reproduced from scratch (hours on this 2-core CPU; both steps resume).
 DATA       := data/paper-seed1
@@ -51,6 +51,11 @@ demo: install
 
 test: install
 	$(PY) -m pytest -q
+
+# The edit-test loop (~2 min on 2 idle cores): everything but the end-to-end checks marked
+# @pytest.mark.slow, which `make test` (and CI, .ci/run) still runs.
+test-fast: install
+	$(PY) -m pytest -q -m "not slow"
 
 bench: install
 	$(VENV)/bin/trajdiffuser bench solve --n 50 --seed 0

@@ -4,6 +4,7 @@ specs, `--compose` / `--sampler` on the CLI and in land(), and `evaluate compose
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -304,19 +305,160 @@ def test_land_with_a_composed_warm_start(tmp_path, capsys):
         assert s["check"]["passed"]
 
 
-def test_evaluate_compose_small(tmp_path, model, drag_model_dir, small_store):
+# ---------------------------------------------------------------------------------------
+# `evaluate compose --budget small`, run once for the module; one test per experiment
+# ---------------------------------------------------------------------------------------
+
+STC_SETS = ["alone", "product", "negation", "product_mcmc", "negation_mcmc"]
+
+
+@pytest.fixture(scope="module")
+def compose_report(tmp_path_factory, model, drag_model_dir, small_store):
+    """(out dir, report) of one evaluate_compose run with the small budget and a drag model."""
     from trajdiffuser.evaluate.compose import evaluate_compose
 
+    out = tmp_path_factory.mktemp("compose") / "out"
     drag = load_drag_model(drag_model_dir, model)
-    r = evaluate_compose(model, tmp_path, budget="small", data=small_store.path, drag_model=drag)
-    for key in ("alone", "product", "negation", "product_mcmc"):
-        row = r["stc"]["rows"][key]
-        assert 0 <= row["violation_percent"] <= 100 and row["nodes"] == 8 * 20
+    return out, evaluate_compose(model, out, budget="small", data=small_store.path, drag_model=drag)
+
+
+def _small_compose():
+    from trajdiffuser.evaluate.compose import BUDGETS
+
+    return BUDGETS["small"]
+
+
+@pytest.mark.slow
+def test_evaluate_compose_stc_violation(compose_report):
+    from trajdiffuser.evaluate.compose import PAPER_STC_PERCENT, STRESS_V_ALPHA
+
+    _, r = compose_report
+    n = _small_compose()["n"]
+    for key, V_alpha in (("stc", 2.0), ("stc_stress", STRESS_V_ALPHA)):
+        s = r[key]
+        assert s["n"] == n and s["seed"] == 0 and s["V_alpha"] == V_alpha and s["alpha_max_deg"] == 10.0
+        assert list(s["rows"]) == STC_SETS
+        for name, row in s["rows"].items():
+            assert row["nodes"] == n * 20 and 0 <= row["violated_nodes"] <= row["nodes"], (key, name)
+            assert 0 <= row["violation_percent"] <= 100
+            assert row["violation_percent"] == pytest.approx(100 * row["violated_nodes"] / row["nodes"])
+            assert row["paper_percent"] == PAPER_STC_PERCENT.get(name)
+            assert row["wall_s"] > 0
+            dyn = row["dynamics_violation"]
+            assert 0 <= dyn["invalid"] <= n and (dyn["mean"] is None) == (dyn["invalid"] == n)
+            if dyn["mean"] is not None:
+                assert dyn["mean"] >= 0 and dyn["median"] >= 0
+                assert row["dynamics_ratio_to_alone"] == pytest.approx(
+                    dyn["mean"] / s["rows"]["alone"]["dynamics_violation"]["mean"])
+            if name.endswith("_mcmc"):  # annealed MALA: a Metropolis acceptance rate
+                assert 0 <= row["mean_accept"] <= 1 and row["sampling"]["sampler"] == "mala"
+            else:
+                assert row["mean_accept"] is None and row["sampling"]["sampler"] == "reverse"
+        assert s["rows"]["alone"]["dynamics_ratio_to_alone"] == pytest.approx(1.0)
     assert r["stc"]["rows"]["alone"]["paper_percent"] == 15.8
-    assert set(r["stc_warm_start"]["summary"]) == {"cold", "uncomposed", "negation:stc_aoa", "product:stc_aoa"}
-    assert [row["T"] for row in r["bound"]["rows"]] == [200, 400, 600, 800]
-    bounds = [row["bound"] for row in r["bound"]["rows"]]
+    # TrajDiffuser alone draws the same samples for both trigger speeds (same seed, no STC term), and
+    # a lower trigger speed triggers the constraint at a superset of the nodes
+    alone, alone_stress = r["stc"]["rows"]["alone"], r["stc_stress"]["rows"]["alone"]
+    assert alone_stress["dynamics_violation"] == alone["dynamics_violation"]
+    assert alone_stress["violated_nodes"] >= alone["violated_nodes"]
+
+
+@pytest.mark.slow
+def test_evaluate_compose_stc_warm_starts(compose_report):
+    from trajdiffuser.evaluate.compose import STRESS_V_ALPHA
+
+    _, r = compose_report
+    b = _small_compose()
+    feasible = sum(sample_problem(2, i).infeasibility_reason() is None for i in range(b["warm_problems"]))
+    for key, V_alpha in (("stc_warm_start", 2.0), ("stc_warm_start_stress", STRESS_V_ALPHA)):
+        w = r[key]
+        assert w["seed"] == 2 and w["V_alpha"] == V_alpha and w["samples"] == b["warm_samples"]
+        assert w["n_problems"] == feasible >= 1
+        assert list(w["summary"]) == ["cold", "uncomposed", "negation:stc_aoa", "product:stc_aoa"]
+        assert set(w["paired_iterations_median"]) == set(w["summary"])
+        for kind, v in w["summary"].items():
+            assert v["n"] == w["n_problems"] and 0 <= v["converged"] <= v["n"], (key, kind)
+            assert v["converged_rate"] == pytest.approx(v["converged"] / v["n"])
+            assert v["wall_median_s"] > 0
+            if v["converged"]:
+                assert 1 <= v["iterations_median"] <= 50  # scvx.Settings.max_iterations; no fallback here
+            else:
+                assert v["iterations_median"] is None
+        assert 0 <= w["n_paired"] <= min(v["converged"] for v in w["summary"].values())
+        for kind, median in w["paired_iterations_median"].items():
+            assert (median is None) == (w["n_paired"] == 0) and (median is None or 1 <= median <= 50), (key, kind)
+        if w["summary"]["cold"]["converged"]:
+            assert 0 <= w["triggered_fraction"] <= 1
+        else:
+            assert w["triggered_fraction"] is None
+
+
+@pytest.mark.slow
+def test_evaluate_compose_error_bound(compose_report, model, small_store):
+    from trajdiffuser.evaluate.compose import error_bound
+
+    _, r = compose_report
+    bound = r["bound"]
+    n = _small_compose()["n"]
+    converged = len(small_store.read("converged", fields=["t_f"])["t_f"])
+    assert bound["n_optimizer"] == min(n, converged) and bound["n_samples"] == n and bound["N"] == 2
+    assert bound["d"] == 18 * model.K  # the scaled image: 17 rows and t_f, K nodes
+    assert bound["trace_var_x0"] > 0 and bound["trace_var_q0"] > 0
+    assert [row["T"] for row in bound["rows"]] == [200, 400, 600, 800]
+    bounds = [row["bound"] for row in bound["rows"]]
     assert all(np.isfinite(bounds)) and bounds == sorted(bounds)  # more steps, more terms summed
-    assert set(r["targets"]) >= {"product_mcmc_violation_le_1pct", "negation_violation_le_0.6pct"}
-    for name in ("compose.json", "stc_violation.png", "bound.png", "drag_positions.png", "drag_velocity.png"):
-        assert (tmp_path / name).is_file()
+    for row in bound["rows"]:
+        assert 0 < row["bound_paper_d2"] < row["bound"]  # the paper's d = 2 is far below this image's size
+        assert row["bound"] == pytest.approx(
+            error_bound(bound["trace_var_x0"], bound["trace_var_q0"], bound["d"], row["T"]).sum())
+
+
+@pytest.mark.slow
+def test_evaluate_compose_drag(compose_report):
+    _, r = compose_report
+    d = r["drag"]
+    assert d["n"] == _small_compose()["n"] and d["seed"] == 0
+    keys = {"max_horizontal_distance", "horizontal_path_length", "max_speed", "max_horizontal_speed"}
+    for name in ("alone", "product_drag"):
+        m = d[name]["metrics"]
+        assert set(m) == keys and all(0 < v < math.inf for v in m.values()), name
+        assert m["max_horizontal_speed"] <= m["max_speed"]  # a part of the velocity is no faster than all of it
+        assert d[name]["wall_s"] > 0 and not any(k.startswith("_") for k in d[name])  # arrays left out
+    assert set(d["relative_change"]) == keys
+    for k, change in d["relative_change"].items():
+        assert change == pytest.approx(d["product_drag"]["metrics"][k] / d["alone"]["metrics"][k] - 1)
+
+
+@pytest.mark.slow
+def test_evaluate_compose_targets_follow_their_values(compose_report):
+    _, r = compose_report
+    t, rows = r["targets"], r["stc"]["rows"]
+    assert set(t) == {"product_mcmc_violation_le_1pct", "negation_violation_le_0.6pct", "dynamics_ratio_le_1.2",
+                      "composed_fewer_iterations"}
+    assert t["product_mcmc_violation_le_1pct"]["value"] == rows["product_mcmc"]["violation_percent"]
+    assert t["product_mcmc_violation_le_1pct"]["met"] == (rows["product_mcmc"]["violation_percent"] <= 1.0)
+    assert t["negation_violation_le_0.6pct"]["value"] == rows["negation"]["violation_percent"]
+    assert t["negation_violation_le_0.6pct"]["met"] == (rows["negation"]["violation_percent"] <= 0.6)
+    worst = max(rows[k]["dynamics_ratio_to_alone"] or math.inf for k in ("product", "negation", "product_mcmc"))
+    assert t["dynamics_ratio_le_1.2"]["value"] == worst and t["dynamics_ratio_le_1.2"]["met"] == (worst <= 1.2)
+    paired = r["stc_warm_start"]["paired_iterations_median"]
+    value = t["composed_fewer_iterations"]["value"]
+    composed = [paired[k] for k in ("negation:stc_aoa", "product:stc_aoa") if paired[k] is not None]
+    assert value == {"composed": min(composed, default=None), "uncomposed": paired["uncomposed"]}
+    assert t["composed_fewer_iterations"]["met"] == bool(composed and paired["uncomposed"] is not None
+                                                         and min(composed) < paired["uncomposed"])
+
+
+@pytest.mark.slow
+def test_evaluate_compose_writes_its_report_and_figures(compose_report):
+    out, r = compose_report
+    from trajdiffuser.jsonio import dumps
+
+    saved = json.loads((out / "compose.json").read_text())
+    assert saved["budget"] == "small" and saved["wall_s"] == pytest.approx(r["wall_s"]) and r["wall_s"] > 0
+    assert saved["targets"] == json.loads(dumps(r["targets"]))
+    assert saved["stc"]["rows"]["negation"]["violated_nodes"] == r["stc"]["rows"]["negation"]["violated_nodes"]
+    assert "_samples" not in saved["stc"] and "_samples" not in saved["stc_stress"]
+    for name in ("stc_violation.png", "stc_violation_stress.png", "bound.png", "drag_positions.png",
+                 "drag_velocity.png"):
+        assert (out / name).read_bytes()[:4] == b"\x89PNG", name

@@ -100,6 +100,22 @@ def test_land_falls_back_to_a_cold_start(problem_and_solution):
     assert len(outcome.tried) == 1 and outcome.tried[0]["status"] != "converged"
 
 
+def test_a_problem_of_another_K_lands_cold_unless_a_composition_was_asked_for(problem_and_solution):
+    """The model draws K = 20 only: land goes straight to the cold start, but a composition (or
+    an MCMC sampler) asked for is refused (diffusion.model.check_problem_shape), as is drawing one."""
+    from trajdiffuser.compose import draw
+    from trajdiffuser.errors import UserError
+
+    problem, sol = problem_and_solution
+    other = problem.replace(K=15)
+    outcome = land(other, PerturbedSolutions(sol, [0.0]), LandSettings(samples=1, tries=1))
+    assert outcome.fallback and "K" in outcome.out_of_distribution_fields and outcome.scores == []
+    with pytest.raises(UserError, match="compose / sampling: the model was trained with K = 20 nodes; the problem has K = 15"):
+        land(other, PerturbedSolutions(sol, [0.0]), LandSettings(samples=1, tries=1, compose={"energy": "model"}))
+    with pytest.raises(UserError, match="trained with K = 20 nodes; the problem has K = 15"):
+        draw(PerturbedSolutions(sol, [0.0]), other, 1, compose={"energy": "model"})
+
+
 def test_infeasible_problem_is_refused_without_sampling():
     problem = sample_problem(3, 0)  # T/W 0.85
     outcome = land(problem, model=object())  # the model is never touched

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -10,20 +11,278 @@ import pytest
 from trajdiffuser.cli import main
 
 
-def test_small_report_regenerates_everything(tmp_path, capsys):
-    out = tmp_path / "report"
+# ---------------------------------------------------------------------------------------
+# `report --budget small`, generated once for the module; one test per section
+# ---------------------------------------------------------------------------------------
+
+SECTIONS = ["optimizer", "warm-start", "landing", "sample-quality", "optimality", "runtime", "compose",
+            "provenance"]  # the page's sections (their ids), in order
+
+
+def _small():
+    from trajdiffuser.evaluate.report import BUDGETS
+
+    return BUDGETS["small"]
+
+
+@pytest.fixture(scope="module")
+def small_report(tmp_path_factory):
+    """(out dir, report.json, report.html) of one `trajdiffuser report --budget small` run."""
+    out = tmp_path_factory.mktemp("report") / "report"
     assert main(["report", "--out", str(out), "--budget", "small"]) == 0
-    results = json.loads((out / "report.json").read_text())
-    assert set(results) >= {"solve", "warmstart", "samples", "optimality", "runtime", "machine", "model"}
-    assert results["warmstart"]["warm"]["converged_rate"] is not None
-    assert results["warmstart"]["ratios"]["wall_paired_median"] > 0
-    assert results["model"]["dataset"]["root_seed"] == 1  # the shipped model; held-out seed is 2
-    html = (out / "report.html").read_text()
-    for heading in ("Does the warm start pay?", "Sample quality", "Degree of optimality", "Runtime"):
-        assert heading in html
-    assert "paper" in html and "data:image/png;base64," in html  # self-contained, with the paper's numbers
-    for png in ("runtime.png", "samples/dynamics_violation.png", "samples/comparison.png"):
-        assert (out / png).stat().st_size > 0
+    return out, json.loads((out / "report.json").read_text()), (out / "report.html").read_text()
+
+
+def _is_rate(x) -> bool:
+    return x is not None and 0.0 <= x <= 1.0
+
+
+def _feasible_heldout(n: int) -> int:
+    from trajdiffuser.problem import sample_problem
+
+    return sum(sample_problem(2, i).infeasibility_reason() is None for i in range(n))
+
+
+@pytest.mark.slow
+def test_report_records_what_made_it(small_report):
+    import os
+
+    from trajdiffuser import __version__
+
+    out, r, _ = small_report
+    assert set(r) >= {"solve", "warmstart", "landing", "samples", "sample_variants", "optimality", "runtime",
+                      "compose", "machine", "model"}
+    assert r["budget"] == "small" and r["version"] == __version__ and r["wall_s"] > 0
+    assert r["machine"]["cpus"] == os.cpu_count()
+    assert r["model"]["dataset"]["root_seed"] == 1  # the shipped model; held-out seed is 2
+    assert r["model"]["dataset"]["n_train"] > 0 and r["model"]["train"]["step"] > 0
+    assert (out / "heldout-seed2").is_dir()
+
+
+@pytest.mark.slow
+def test_report_cold_solves(small_report):
+    s = small_report[1]["solve"]
+    assert s["n"] == s["n_problems"] == _small()["solve_n"] and s["seed"] == 2 and s["solver"] == "clarabel"
+    assert sum(s["statuses"].values()) == s["n_problems"]
+    assert s["n_tw_ge_1_05"] <= s["n_tw_ge_1"] <= s["n_problems"]
+    assert s["n_tw_ge_1_05_proven_infeasible"] <= s["n_tw_ge_1_05"]
+    converged = s["statuses"].get("converged", 0)
+    assert converged >= 1, s["statuses"]  # held-out problems of the training distribution: SCvx solves some
+    for key in ("converged_rate_tw_ge_1", "converged_rate_tw_ge_1_05"):
+        assert _is_rate(s[key]), key
+    assert s["converged_rate_tw_ge_1"] * s["n_tw_ge_1"] <= converged + 1e-9
+    assert len(s["failures"]) == s["n_problems"] - converged - s["statuses"].get("infeasible", 0)
+    it, wall = s["iterations_converged"], s["wall_s_converged"]
+    assert 1 <= it["median"] <= it["p90"] <= it["max"] <= 50  # scvx.Settings.max_iterations
+    assert 0 < wall["median"] <= wall["p90"] <= wall["max"]
+    assert s["compile_s"] > 0 and all(v >= 0 for v in s["time_split_median_s"].values())
+
+
+@pytest.mark.slow
+def test_report_warm_starts(small_report):
+    w = small_report[1]["warmstart"]
+    assert w["n"] == _small()["warm_n"] and w["seed"] == 2 and w["trained_on_seed"] == 1 and w["samples"] >= 1
+    c, h = w["cold"], w["warm"]
+    for run in (c, h):
+        assert run["n_tw_ge_1"] == c["n_tw_ge_1"] <= w["n"]
+        assert 0 <= run["converged"] <= run["n_tw_ge_1"]
+        assert run["converged_rate"] == pytest.approx(run["converged"] / run["n_tw_ge_1"])
+        assert run["iterations_median"] >= 1 and 0 < run["wall_median_s"] <= run["wall_p90_s"]
+    # land falls back to the same cold solve when no warm start converges: it never converges less
+    assert h["converged"] >= c["converged"]
+    assert c["iterations_median"] <= 50  # scvx.Settings.max_iterations (land's sums its tries and fallback)
+    assert 0 <= h["fallbacks"] <= h["n_tw_ge_1"] and h["sample_median_s"] > 0
+    ratios = w["ratios"]
+    assert ratios["iterations"] == pytest.approx(h["iterations_median"] / c["iterations_median"])
+    assert ratios["wall"] == pytest.approx(h["wall_median_s"] / c["wall_median_s"])
+    assert ratios["wall_paired_median"] > 0
+    t = w["t_f_warm_vs_cold"]  # the same problem's optima, from two starts: about the same final time
+    assert 1 <= t["n"] <= c["converged"] and _is_rate(t["fraction_warm_lower"])
+    assert abs(t["median_relative"]) < 0.05
+
+
+@pytest.mark.slow
+def test_report_landing(small_report):
+    """The page's one landing: land on the first held-out problem it solves, against a cold start."""
+    from trajdiffuser.evaluate.report import LANDING_CANDIDATES
+    from trajdiffuser.problem import Problem, sample_problem
+
+    out, r, _ = small_report
+    L = r["landing"]
+    assert L["seed"] == 2 and L["index"] is not None and 0 <= L["index"] < LANDING_CANDIDATES
+    problem = Problem.from_dict(L["problem"])
+    assert problem == sample_problem(2, L["index"])
+    assert L["thrust_to_weight"] == pytest.approx(problem.thrust_to_weight) and L["thrust_to_weight"] >= 1
+    assert L["converged"] and L["status"] == "converged" and L["check"]["passed"]
+    assert problem.m_dry < L["m_final"] < problem.m_wet and L["t_f"] > 0  # fuel was burnt, none was made
+    assert L["iterations"] >= 1 and L["sample_s"] > 0 and L["wall_s"] >= L["solve_s"] > 0
+    if not L["fallback"]:  # the warm start that converged is the last one tried
+        assert L["tried"][-1]["status"] == "converged" and L["iterations"] == L["tried"][-1]["iterations"]
+    cold = L["cold"]
+    assert cold["converged"]
+    # the same optimum from both starts, the warm one in no more iterations (the figure's caption says so)
+    assert L["t_f"] == pytest.approx(cold["t_f"], rel=1e-3) and L["m_final"] == pytest.approx(cold["m_final"], rel=1e-3)
+    assert L["iterations"] <= cold["iterations"]
+    assert L["figures"] == ["landing_warm.png", "landing_cold.png"]
+    for name in L["figures"]:
+        assert (out / name).read_bytes()[:4] == b"\x89PNG" and (out / name).with_suffix(".svg").stat().st_size > 0
+
+
+@pytest.mark.slow
+def test_report_sample_quality(small_report):
+    from trajdiffuser.evaluate.metrics import STATE_GROUPS
+    from trajdiffuser.evaluate.samples import T_F_TARGET, VIOLATION_RATIO_TARGET
+
+    out, r, _ = small_report
+    q = r["samples"]
+    assert q["n_problems"] == _small()["eval_problems"] and q["samples_per_problem"] == _small()["eval_samples"]
+    assert q["sampler"] == "ddim" and q["project_iterations"] == 0
+    assert list(q["dynamics_violation"]) == list(STATE_GROUPS)
+    for g, v in q["dynamics_violation"].items():
+        assert 0 <= v["diffusion_mean"] < math.inf and 0 < v["straight_line_mean"] < math.inf, g
+        assert v["ratio"] == pytest.approx(v["diffusion_mean"] / v["straight_line_mean"])
+        assert v["meets_target"] == (v["ratio"] <= VIOLATION_RATIO_TARGET)
+    assert q["dynamics_target_met"] == all(v["meets_target"] for v in q["dynamics_violation"].values())
+    t = q["t_f_relative_error"]
+    assert 0 <= t["median"] < 0.5 and 0 <= t["mean"] and _is_rate(t["fraction_within_10pct"])  # t_f near the optimum's
+    assert q["t_f_target_met"] == (t["median"] <= T_F_TARGET)
+    assert 0 <= q["quaternion_norm_error"]["mean"] <= q["quaternion_norm_error"]["max"] < 0.1  # near unit norm
+    assert _is_rate(q["mass_increase_fraction"]) and _is_rate(q["invalid_t_f_fraction"])
+    saved = json.loads((out / "samples" / "evaluation.json").read_text())
+    assert saved["dynamics_violation"] == q["dynamics_violation"]
+    for png in ("samples/dynamics_violation.png", "samples/comparison.png"):
+        assert (out / png).read_bytes()[:4] == b"\x89PNG"
+    variants = r["sample_variants"]
+    assert set(variants) == {"ddim, projected (6 Gauss-Newton steps)", "distilled (one pass)"}  # shipped student
+    projected = variants["ddim, projected (6 Gauss-Newton steps)"]
+    assert projected["project_iterations"] == 6
+    assert projected["n_problems"] == q["n_problems"]
+    for g in STATE_GROUPS:  # Gauss-Newton steps onto the dynamics leave less violation than the raw samples
+        assert projected["dynamics_violation"][g]["diffusion_mean"] < q["dynamics_violation"][g]["diffusion_mean"], g
+    assert variants["distilled (one pass)"]["sampler"] == "distilled"
+
+
+@pytest.mark.slow
+def test_report_degree_of_optimality(small_report):
+    from trajdiffuser.evaluate.paper import PAPER_MSE
+
+    opt = small_report[1]["optimality"]
+    assert set(opt) == {"paper", "paper_vehicle", "conditional", "conditional_projected", "paper_distilled",
+                        "conditional_distilled"}
+    feasible = _feasible_heldout(_small()["mse_n"])
+    for key, run in opt.items():
+        expected = feasible if key.startswith("conditional") else _small()["mse_n"]
+        assert run["n_samples"] == expected, key
+        assert sum(run["statuses"].values()) == run["n_samples"], key
+        assert run["n_converged"] == run["statuses"].get("converged", 0) <= run["n_samples"], key
+        assert list(run["table"]) == list(PAPER_MSE), key
+        for name, row in run["table"].items():
+            assert row["paper_mse"] == PAPER_MSE[name]
+            if run["n_converged"] == 0:
+                assert row["mse"] is None and not row["below_paper"]
+                continue
+            assert 0 <= row["mse"] < math.inf and row["std"] >= 0, (key, name)
+            assert row["below_paper"] == (row["mse"] < row["paper_mse"]), (key, name)
+        for name in ("q0", "q1", "q2", "q3"):  # unit quaternions are at most 2 apart per component
+            assert run["table"][name]["mse"] is None or run["table"][name]["mse"] <= 4.0
+        assert run["all_below_paper"] == bool(run["n_converged"]
+                                              and all(r["below_paper"] for r in run["table"].values()))
+    assert opt["conditional_projected"]["project_iterations"] == 6
+    assert opt["paper_distilled"]["sampler"] == opt["conditional_distilled"]["sampler"] == "distilled"
+    assert opt["conditional"]["n_converged"] >= 1  # held-out problems re-converge from their own samples
+
+
+@pytest.mark.slow
+def test_report_runtime(small_report):
+    from trajdiffuser.evaluate.paper import PAPER_RUNTIME_S
+
+    out, r, _ = small_report
+    rt, b = r["runtime"], _small()
+    assert rt["workers"] == 2 and [row["n"] for row in rt["rows"]] == list(b["runtime_counts"])
+    assert rt["repeats"] == b["runtime_repeats"]
+    for row in rt["rows"]:
+        n = row["n"]
+        assert row.get("diffusion_ddpm_s") is None  # the small budget leaves DDPM out
+        for key in ("diffusion_ddim_s", "optimizer_sequential_s", "optimizer_pool_s"):
+            times = row[f"{key}_repeats"]  # each point: the median of its repeats
+            assert len(times) == rt["repeats"] and min(times) > 0, (n, key)
+            assert row[key] == pytest.approx(float(np.median(times))), (n, key)
+        assert 0 <= row["optimizer_sequential_converged"] <= n
+        # the pool solves the same problems with the same solver: the same ones converge
+        assert row["optimizer_pool_converged"] == row["optimizer_sequential_converged"]
+        assert row["paper_diffusion_s"] == PAPER_RUNTIME_S["diffusion"][n]
+        assert row["paper_optimizer_s"] == PAPER_RUNTIME_S["optimizer"][n]
+    one, ten = rt["rows"]
+    assert ten["optimizer_sequential_s"] > one["optimizer_sequential_s"]  # ten solves take longer than one
+    assert (out / "runtime.png").read_bytes()[:4] == b"\x89PNG" and (out / "runtime.svg").stat().st_size > 0
+
+
+@pytest.mark.slow
+def test_report_composition(small_report):
+    out, r, _ = small_report
+    c = r["compose"]
+    assert c["budget"] == "small"
+    for key in ("stc", "stc_stress"):
+        for name, row in c[key]["rows"].items():
+            assert row["nodes"] == 8 * 20 and 0 <= row["violated_nodes"] <= row["nodes"], (key, name)
+            assert row["violation_percent"] == pytest.approx(100 * row["violated_nodes"] / row["nodes"])
+    assert c["bound"]["n_optimizer"] <= _small()["heldout_n"]  # the report's own held-out store
+    targets = c["targets"]
+    assert targets["product_mcmc_violation_le_1pct"]["met"] == (targets["product_mcmc_violation_le_1pct"]["value"] <= 1)
+    assert targets["negation_violation_le_0.6pct"]["met"] == (targets["negation_violation_le_0.6pct"]["value"] <= 0.6)
+    assert targets["dynamics_ratio_le_1.2"]["met"] == (targets["dynamics_ratio_le_1.2"]["value"] <= 1.2)
+    assert json.loads((out / "compose" / "compose.json").read_text())["targets"] == targets
+    for png in ("stc_violation.png", "stc_violation_stress.png", "bound.png", "drag_positions.png",
+                "drag_velocity.png"):
+        assert (out / "compose" / png).read_bytes()[:4] == b"\x89PNG"
+
+
+def _element(page: str, tag: str, ident: str) -> str:
+    import re
+
+    found = re.findall(rf'<{tag} id="{ident}".*?</{tag}>', page, re.S)
+    assert len(found) == 1, (tag, ident, len(found))
+    return found[0]
+
+
+def _flags(html_text: str) -> tuple[int, int]:
+    return html_text.count('class="met"'), html_text.count('class="missed"')
+
+
+@pytest.mark.slow
+def test_report_html_is_one_self_contained_page_of_every_section(small_report):
+    import base64
+    import re
+
+    out, r, page = small_report
+    assert re.findall(r'<section id="([\w-]+)"><h2>', page) == SECTIONS
+    assert "paper" in page and "<script" not in page
+    # numbered figures and tables: every placeholder and cross-reference resolved
+    assert "⟦" not in page and "Figure ?" not in page and "Table ?" not in page
+    figures = re.findall(r'<figure id="fig-([\w-]+)"', page)
+    assert len(figures) == len(set(figures)) == 2 + 2 + 1 + 5  # landing, samples, runtime, composition
+    images = re.findall(r'src="data:image/png;base64,([^"]+)"', page)
+    assert len(images) == len(figures) and all(base64.b64decode(d)[:4] == b"\x89PNG" for d in images)
+    for rel in re.findall(r'<a href="([^"#]+\.(?:png|svg))">', page):  # the PNG and SVG links lead to files
+        assert (out / rel).stat().st_size > 0, rel
+    # the warm-start table's met / missed cells are the targets of the values beside them
+    w = r["warmstart"]
+    flags = [w["warm"]["converged_rate"] >= w["cold"]["converged_rate"], w["ratios"]["iterations"] <= 0.5,
+             w["ratios"]["wall"] <= 0.7, w["warm"]["wall_median_s"] <= 0.3]
+    assert _flags(_element(page, "table", "tab-warm")) == (sum(flags), len(flags) - sum(flags))
+    groups = [v["meets_target"] for v in r["samples"]["dynamics_violation"].values()]
+    assert _flags(_element(page, "table", "tab-violation")) == (sum(groups), len(groups) - sum(groups))
+    targets = [v["met"] for v in r["compose"]["targets"].values()]
+    assert _flags(_element(page, "table", "tab-compose-targets")) == (sum(targets), len(targets) - sum(targets))
+    # the optimality table: one row per variable of the paper's table (and a summary), a column per protocol
+    mse = _element(page, "table", "tab-mse")
+    assert mse.count("<tr>") == 1 + 16 + 1 and mse.count("<th>") == 2 + len(r["optimality"])
+    assert _element(page, "table", "tab-runtime").count("<tr>") == 1 + len(r["runtime"]["rows"])
+    assert _element(page, "table", "tab-bound").count("<tr>") == 1 + 4
+    for key in ("stc", "stc-stress"):
+        assert _element(page, "table", f"tab-{key}").count("<tr>") == 1 + 5  # header + the five sets
+    landing = _element(page, "section", "landing")
+    assert f"Held-out problem {r['landing']['index']} of seed 2" in landing
 
 
 def test_the_problem_a_sample_poses_has_no_roll_rate():

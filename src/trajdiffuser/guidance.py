@@ -20,16 +20,16 @@ from typing import Any
 
 import numpy as np
 
-from .dynamics import Vehicle
 from .errors import UserError
+from .jsonio import finite_or_none as _num
 from .layout import Trajectory
 from .optimizer import Settings, SolveResult, cold_start, prepare, solve
 from .optimizer.check import node_violations
-from .optimizer.discretize import propagate_intervals
+from .optimizer.discretize import node_defects
 from .problem import PAPER_DISTRIBUTION, Distribution, Problem
 from .threads import limited
 
-# Defaults, measured on held-out problems (docs/benchmarks.md, scripts/warmstart_variants.py).
+# Defaults, measured on held-out problems (docs/benchmarks.md, docs/recipes/warmstart_variants.md).
 # With the model's distilled one-step sampler (diffusion/distill.py) a draw is one forward pass:
 # 8 samples cost ~0.005 s where 8 DDIM draws of 5 steps cost ~0.05 s, for about one more
 # median iteration; two Gauss-Newton steps of the tried sample onto the dynamics
@@ -218,11 +218,9 @@ def warm_start_score(problem: Problem, z: np.ndarray, t_f: float) -> float:
     """Cheap ranking score, physical units: the summed absolute dynamics defect of the K-1
     intervals (one RK4 propagation each) plus the summed node constraint violations.
     inf for samples that cannot be propagated (t_f <= 0, non-finite entries)."""
-    if not (math.isfinite(t_f) and t_f > 0 and np.all(np.isfinite(z))):
+    defect = float(np.abs(node_defects(z, t_f, problem)).sum())
+    if math.isnan(defect):  # not propagated (node_defects is NaN where it cannot be)
         return math.inf
-    x, u = z[:14], z[14:]
-    end = propagate_intervals(x, u, float(t_f), Vehicle.from_problem(problem))
-    defect = float(np.abs(x[:, 1:].T - end).sum())
     violation = sum(node_violations(problem, z).values())
     return defect + violation
 
@@ -253,7 +251,3 @@ def out_of_distribution(problem: Problem, dist: Distribution = PAPER_DISTRIBUTIO
     if problem.v_f != Problem.__dataclass_fields__["v_f"].default:
         out.append("v_f")
     return out
-
-
-def _num(x: float) -> float | None:
-    return None if x is None or not math.isfinite(x) else float(x)

@@ -46,6 +46,11 @@ def loads_user_json(text: str, where: str, error: type[UserError] = UserError) -
         raise error(f"{where}: JSON nested too deeply") from None
 
 
+def finite_or_none(x: float | None) -> float | None:
+    """A number for a JSON summary: a float, or None where it is missing, NaN or inf."""
+    return None if x is None or not math.isfinite(x) else float(x)
+
+
 def json_safe(obj: Any) -> Any:
     if isinstance(obj, dict):
         return {str(k): json_safe(v) for k, v in obj.items()}

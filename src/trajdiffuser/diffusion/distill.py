@@ -49,7 +49,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import time
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any, Callable
@@ -61,16 +60,17 @@ from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
 from .. import __version__
 from ..errors import UserError
+from ..layout import save_npz_atomic
 from ..models import DISTILLED_DIR, STUDENT_JSON, STUDENT_WEIGHTS
 from ..signals import stop_signals_as_interrupt
 from .checkpoint import MODEL_WEIGHTS, SHIPPED_MODEL, ModelError, read_weights, write_json_atomic
 from .networks import BACKBONES, NetConfig, cpu_kernels_for
 from .representation import N_CHANNELS, N_COND, TF_ROW, limits_of
 from .samplers import sample_ddim
-from .train import (LOSS_PLOT, RESUME_MAY_CHANGE, TRAIN_JSON, TRAIN_WEIGHTS, NonFiniteStep, TrainInterrupted,
-                    _device, check_batch_memory, check_finite_step, check_finite_weights, check_output_dir,
-                    check_resumed_config, check_run_settings, cosine_lr, diverged, plot_loss_curve,
-                    read_training_state, replace_outputs, restore_training_state, save_training_state)
+from .train import (LOSS_PLOT, RESUME_MAY_CHANGE, TRAIN_JSON, TRAIN_WEIGHTS, check_batch_memory, check_finite_step,
+                    check_finite_weights, check_output_dir, check_resumed_config, check_run_settings, cosine_lr,
+                    plot_loss_curve, read_training_state, replace_outputs, restore_training_state, run_steps,
+                    save_training_state, torch_device)
 
 FORMAT = "trajdiffuser.distilled"
 FORMAT_VERSION = 1
@@ -208,13 +208,6 @@ def teacher_pairs(teacher, problems: list, noises: int, steps: int, generator: t
     x0 = sample_ddim(teacher.eps_fn(cond), x_T, teacher.schedule, steps=steps, generator=generator,
                      inpaint=lambda x: torch.where(mask, values, x), clip_x0=scaler.clip_x0())
     return {"x_T": x_T.numpy(), "cond": cond.numpy(), "values": values.numpy(), "x0": x0.detach().numpy()}
-
-
-def _save_npz_atomic(path: Path, arrays: dict[str, np.ndarray]) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        np.savez(f, **arrays)
-    tmp.replace(path)
 
 
 @dataclass
@@ -355,7 +348,7 @@ class Distiller:
         for src in self.sources:
             src.index, src.problems = self._feasible_problems(src)
         self.index, self.problems = self.sources[0].index, self.sources[0].problems
-        self.device = _device(config.device)
+        self.device = torch_device(config.device)
         self.cfg = self.teacher.config
         torch.manual_seed(config.seed)
         self.net = build_student(self.cfg).to(self.device)
@@ -442,7 +435,7 @@ class Distiller:
                         g = torch.Generator().manual_seed(cfg.seed * 1_000_003 + c + k * 1_000_000_007)
                         arrays = teacher_pairs(self.teacher, src.problems[sl], cfg.noises, cfg.teacher_steps, g)
                         arrays["index"] = np.repeat(src.index[sl], cfg.noises)
-                        _save_npz_atomic(path, arrays)
+                        save_npz_atomic(path, **arrays)
                     done += 1
                     if progress:
                         progress(done, total)
@@ -560,33 +553,8 @@ class Distiller:
         """Train to config.steps (or `stop_after` more steps), checkpointing; needs the pairs."""
         if self.train is None:
             self.load_pairs()
-        cfg = self.config
-        t0, step0 = time.perf_counter(), self.step
-        stop = cfg.steps if stop_after is None else min(cfg.steps, self.step + stop_after)
-        window: list[float] = []
-        try:
-            try:
-                with stop_signals_as_interrupt():
-                    while self.step < stop:
-                        window.append(self.train_step())
-                        if self.step % cfg.eval_every == 0 or self.step == cfg.steps:
-                            self.history.append({"step": self.step, "train_loss": float(np.mean(window)),
-                                                 "val_loss": self.validation_loss(),
-                                                 "wall_s": time.perf_counter() - t0})
-                            window.clear()
-                        if self.step % cfg.checkpoint_every == 0 or self.step == stop:
-                            self.save()
-                        if progress:
-                            progress(self.step, cfg.steps, window[-1] if window else self.history[-1]["train_loss"],
-                                     self.history[-1]["val_loss"] if self.history else None)
-                    if self.step == step0:
-                        self.save()
-            except KeyboardInterrupt:
-                self.save()
-                raise TrainInterrupted(self.step) from None
-        except NonFiniteStep as exc:
-            raise diverged(self.out, exc, cfg, self.saved_step) from None
-        return {"step": self.step, "steps_per_s": (self.step - step0) / max(time.perf_counter() - t0, 1e-9),
+        rate = run_steps(self, progress, stop_after)
+        return {"step": self.step, "steps_per_s": rate,
                 "val_loss": self.history[-1]["val_loss"] if self.history else None, "pairs_train": len(self.train),
                 "pairs_val": len(self.val), "out": str(self.out)}
 

@@ -169,7 +169,7 @@ class Trainer:
         train, val, self.store_identity = load_split(config.data, config.val_every_index)
         self.fingerprint = self.store_identity["fingerprint"]
         K = train["z"].shape[2]
-        self.device = _device(config.device)
+        self.device = torch_device(config.device)
         state = self._read_state() if resume else None
         if state is not None and state["json"]["dataset_fingerprint"] != self.fingerprint:
             raise UserError(f"{self.out}: was trained on another dataset (fingerprint "
@@ -270,40 +270,9 @@ class Trainer:
     def run(self, progress: Callable[[int, int, float, float | None], None] | None = None,
             stop_after: int | None = None) -> dict[str, Any]:
         """Train to config.steps (or for `stop_after` more steps, then checkpoint and return)."""
-        cfg = self.config
-        window: list[float] = []
-        t0, step0 = time.perf_counter(), self.step
-        stop = cfg.steps if stop_after is None else min(cfg.steps, self.step + stop_after)
-        try:
-            try:
-                with stop_signals_as_interrupt():
-                    self._loop(stop, window, progress)
-                    if self.step == step0:  # nothing to train: still write the checkpoint with this code
-                        self.save()
-            except KeyboardInterrupt:
-                self.save()
-                raise TrainInterrupted(self.step) from None
-        except NonFiniteStep as exc:
-            raise diverged(self.out, exc, cfg, self.saved_step) from None
-        rate = (self.step - step0) / max(time.perf_counter() - t0, 1e-9)
+        rate = run_steps(self, progress, stop_after)
         return {"step": self.step, "steps_per_s": rate, "val_loss": self.history[-1]["val_loss"] if self.history else None,
                 "out": str(self.out)}
-
-    def _loop(self, stop: int, window: list[float], progress) -> None:
-        cfg = self.config
-        t0 = time.perf_counter()
-        while self.step < stop:
-            window.append(self.train_step())
-            if self.step % cfg.eval_every == 0 or self.step == cfg.steps:
-                val = self.validation_loss()
-                self.history.append({"step": self.step, "train_loss": float(np.mean(window)), "val_loss": val,
-                                     "wall_s": time.perf_counter() - t0})
-                window.clear()
-            if self.step % cfg.checkpoint_every == 0 or self.step == stop:
-                self.save()
-            if progress:
-                progress(self.step, cfg.steps, window[-1] if window else self.history[-1]["train_loss"],
-                         self.history[-1]["val_loss"] if self.history else None)
 
     # --- checkpoints --------------------------------------------------------------------
     def save(self) -> None:
@@ -589,7 +558,45 @@ def plot_loss_curve(history: list[dict[str, float]], path: Path, ylabel: str = "
     tmp.replace(path)
 
 
-def _device(name: str) -> torch.device:
+def run_steps(run, progress: Callable[[int, int, float, float | None], None] | None = None,
+              stop_after: int | None = None) -> float:
+    """The loop of training and of distillation: `run` (a Trainer or a Distiller) steps to
+    config.steps (or `stop_after` more steps), records the validation loss every eval_every
+    steps and checkpoints every checkpoint_every steps and where it stops (a run with nothing
+    left to train still writes its checkpoint with this code). Ctrl-C (or SIGTERM)
+    checkpoints and raises TrainInterrupted; a non-finite step raises the divergence error.
+    Returns the steps per second."""
+    cfg = run.config
+    window: list[float] = []
+    t0, step0 = time.perf_counter(), run.step
+    stop = cfg.steps if stop_after is None else min(cfg.steps, run.step + stop_after)
+    try:
+        try:
+            with stop_signals_as_interrupt():
+                while run.step < stop:
+                    window.append(run.train_step())
+                    if run.step % cfg.eval_every == 0 or run.step == cfg.steps:
+                        val = run.validation_loss()
+                        run.history.append({"step": run.step, "train_loss": float(np.mean(window)), "val_loss": val,
+                                            "wall_s": time.perf_counter() - t0})
+                        window.clear()
+                    if run.step % cfg.checkpoint_every == 0 or run.step == stop:
+                        run.save()
+                    if progress:
+                        progress(run.step, cfg.steps, window[-1] if window else run.history[-1]["train_loss"],
+                                 run.history[-1]["val_loss"] if run.history else None)
+                if run.step == step0:
+                    run.save()
+        except KeyboardInterrupt:
+            run.save()
+            raise TrainInterrupted(run.step) from None
+    except NonFiniteStep as exc:
+        raise diverged(run.out, exc, cfg, run.saved_step) from None
+    return (run.step - step0) / max(time.perf_counter() - t0, 1e-9)
+
+
+def torch_device(name: str) -> torch.device:
+    """The torch device of `--device` (cpu | cuda), refused with one line where it is not there."""
     if name == "cuda" and not torch.cuda.is_available():
         raise UserError("--device cuda: no CUDA device is available (allowed here: cpu)")
     if name not in ("cpu", "cuda"):

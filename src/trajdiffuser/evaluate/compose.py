@@ -106,20 +106,36 @@ def stc_experiment(model, n: int = 50, seed: int = 0, reverse=None, mcmc=None, s
             "_samples": samples}
 
 
-def plot_stc(samples: dict[str, tuple[np.ndarray, np.ndarray]], path: Path) -> Path:
-    """Altitude vs horizontal distance of every sample, violated nodes marked (paper Figs. 10-12)."""
+STC_SET_TITLES = {"alone": "TrajDiffuser alone", "product": "product with the STC", "negation": "negation of the STC",
+                  "product_mcmc": "product, annealed MCMC", "negation_mcmc": "negation, annealed MCMC"}
+
+
+def plot_stc(samples: dict[str, tuple[np.ndarray, np.ndarray]], path: Path, stc: StcAoa | None = None) -> Path:
+    """Altitude vs horizontal distance of every sample, violated nodes marked (paper Figs. 11-13);
+    with `stc`, also the nodes where it is triggered (|v| > V_alpha) and satisfied. One legend per panel."""
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(4 * len(samples), 4), dpi=100, layout="constrained")
+    fig = Figure(figsize=(4 * len(samples), 4.4), dpi=100, layout="constrained")
     axes = fig.subplots(1, len(samples), sharey=True, squeeze=False)[0]
     for ax, (name, (z, violated)) in zip(axes, samples.items()):
         lateral = np.linalg.norm(z[:, 1:3, :], axis=1)
         for i in range(len(z)):
-            ax.plot(lateral[i], z[i, 0], color="0.7", lw=0.6)
-        ax.scatter(lateral[violated], z[:, 0, :][violated], s=8, color="tab:red", zorder=3)
-        ax.set_title(f"{name}: {100 * violated.mean():.1f} % of nodes violate")
+            ax.plot(lateral[i], z[i, 0], color="0.7", lw=0.6, label=f"sample ({len(z)} in all)" if i == 0 else None)
+        if stc is not None:
+            ok = (np.linalg.norm(z[:, 3:6, :], axis=1) > stc.V_alpha) & ~violated
+            ax.scatter(lateral[ok], z[:, 0, :][ok], s=14, facecolors="none", edgecolors="tab:blue", lw=0.8, zorder=2,
+                       label=f"STC triggered (|v| > {stc.V_alpha:g}) and satisfied: {int(ok.sum())} nodes")
+        what = f"angle of attack > {stc.alpha_max_deg:g} deg" if stc is not None else "violated"
+        ax.scatter(lateral[violated], z[:, 0, :][violated], s=8, color="tab:red", zorder=3,
+                   label=f"STC violated ({what}): {int(violated.sum())} nodes")
+        ax.set_title(f"{STC_SET_TITLES.get(name, name)}: {100 * violated.mean():.1f} % of nodes violate", fontsize=10)
         ax.set_xlabel("horizontal distance |r_2,3|")
+        ax.grid(True, alpha=0.25)
+        ax.legend(fontsize=7, loc="upper left", framealpha=0.85)
     axes[0].set_ylabel("altitude r_up")
+    if stc is not None:
+        fig.suptitle(f"Velocity-triggered angle-of-attack STC, V_alpha = {stc.V_alpha:g}, "
+                     f"alpha_max = {stc.alpha_max_deg:g} deg", fontsize=11)
     fig.savefig(path)
     return path
 
@@ -228,7 +244,7 @@ def plot_bound(report: dict[str, Any], path: Path) -> Path:
     ax.set_yscale("log")
     ax.set_xlabel("diffusion step t")
     ax.set_ylabel("per-step bound on |eps_prod - eps~_prod|")
-    ax.set_title("Composition error bound (Eq. bound), N = 2")
+    ax.set_title("Composition error bound (paper Eq. 24), N = 2")
     ax.grid(True, alpha=0.3)
     ax.legend()
     fig.savefig(path)
@@ -277,7 +293,7 @@ def plot_drag(report: dict[str, Any], out_dir: Path) -> list[Path]:
     for ax, (name, r) in zip(axes, sets.items()):
         for z in r["_z"]:
             ax.plot(z[1], z[2], z[0], lw=0.7)
-        ax.set_title(name)
+        ax.set_title(f"{name}: {len(r['_z'])} samples, one colour each")
         ax.set_xlabel("r_2")
         ax.set_ylabel("r_3")
         ax.set_zlabel("r_up")
@@ -327,11 +343,11 @@ def evaluate_compose(model, out_dir: str | Path, budget: str = "full", data: str
     mcmc = mcmc or SamplerSettings("mala", steps=b["mcmc_levels"], mcmc_steps=b["mcmc_steps"])
     tick = progress or (lambda label: None)
     stc = stc_experiment(model, n=b["n"], seed=seed, reverse=reverse, mcmc=mcmc)
-    plot_stc(stc.pop("_samples"), out / "stc_violation.png")
+    plot_stc(stc.pop("_samples"), out / "stc_violation.png", StcAoa(stc["V_alpha"], stc["alpha_max_deg"]))
     # the paper's V_alpha = 2 is rarely triggered by this model's samples; a lower trigger speed
     # makes the base model violate about as often as the paper's did
     stress = stc_experiment(model, n=b["n"], seed=seed, reverse=reverse, mcmc=mcmc, stc=StcAoa(V_alpha=STRESS_V_ALPHA))
-    plot_stc(stress.pop("_samples"), out / "stc_violation_stress.png")
+    plot_stc(stress.pop("_samples"), out / "stc_violation_stress.png", StcAoa(stress["V_alpha"], stress["alpha_max_deg"]))
     tick("STC violation")
     warm = stc_warm_start(model, n_problems=b["warm_problems"], samples=b["warm_samples"])
     warm_stress = stc_warm_start(model, n_problems=b["warm_problems"], samples=b["warm_samples"],

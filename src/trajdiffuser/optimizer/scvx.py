@@ -46,7 +46,8 @@ import numpy as np
 
 from ..dynamics import Vehicle
 from ..errors import GuessError, UserError
-from ..layout import ROW_NAMES, Trajectory, join
+from ..jsonio import finite_or_none as _num
+from ..layout import CONTROL, M_ROW, N_CONTROL, N_STATE, Q, R, ROW_NAMES, V, Trajectory, join
 from ..problem import Problem
 from ..threads import limited
 from .check import CheckReport, check_solution
@@ -135,7 +136,7 @@ class SolveResult:
 
     @property
     def m_final(self) -> float:
-        return float(self.trajectory.z[13, -1]) if self.trajectory is not None else math.nan
+        return float(self.trajectory.z[M_ROW, -1]) if self.trajectory is not None else math.nan
 
     def summary(self) -> dict:
         """A JSON-friendly summary (no arrays)."""
@@ -148,10 +149,6 @@ class SolveResult:
             "check": self.check.to_dict() if self.check else None,
             "history": [asdict(h) for h in self.history],
         }
-
-
-def _num(x: float) -> float | None:
-    return None if x is None or not math.isfinite(x) else float(x)
 
 
 @functools.lru_cache(maxsize=8)
@@ -209,13 +206,13 @@ def cold_start(problem: Problem) -> Trajectory:
     rate; thrust balancing gravity (T = -m g along body e1); t_f = t_f_guess."""
     K = problem.K
     a = np.linspace(0.0, 1.0, K)  # 0 at start, 1 at end
-    X = np.zeros((14, K))
-    X[0:3] = np.outer(np.asarray(problem.r0), 1 - a)
-    X[3:6] = np.outer(np.asarray(problem.v0), 1 - a) + np.outer(np.asarray(problem.v_f), a)
-    X[6] = 1.0
-    X[13] = (1 - a) * problem.m_wet + a * problem.m_dry
-    U = np.zeros((3, K))
-    U[0] = X[13] * float(np.linalg.norm(problem.g))
+    X = np.zeros((N_STATE, K))
+    X[R] = np.outer(np.asarray(problem.r0), 1 - a)
+    X[V] = np.outer(np.asarray(problem.v0), 1 - a) + np.outer(np.asarray(problem.v_f), a)
+    X[Q.start] = 1.0  # the scalar part: the identity quaternion
+    X[M_ROW] = (1 - a) * problem.m_wet + a * problem.m_dry
+    U = np.zeros((N_CONTROL, K))
+    U[0] = X[M_ROW] * float(np.linalg.norm(problem.g))  # along body e1
     return Trajectory(join(X, U), problem.t_f_guess)
 
 
@@ -347,8 +344,8 @@ def _diagnose_virtual_control(nu: np.ndarray, X: np.ndarray) -> str:
     state, interval = np.unravel_index(int(np.abs(nu).argmax()), nu.shape)
     text = (f"the dynamics still need virtual control {abs(nu[state, interval]):.1e} on {ROW_NAMES[state]} "
             f"in interval {interval + 1}")
-    q_norm2 = float(np.max(np.sum(X[6:10] ** 2, axis=0)))
-    if 6 <= state <= 9 and q_norm2 > 1.0 + 1e-3:
+    q_norm2 = float(np.max(np.sum(X[Q] ** 2, axis=0)))
+    if Q.start <= state < Q.stop and q_norm2 > 1.0 + 1e-3:
         text += (f" (it inflates |q|^2 to {q_norm2:.3f}, i.e. {100 * (q_norm2 - 1):.0f} % more thrust than T_max: "
                  f"the problem is likely infeasible)")
     return text
@@ -426,7 +423,7 @@ def _fit_guess(problem: Problem, guess: Trajectory) -> Trajectory:
         raise GuessError(f"initial guess has K = {guess.K} nodes but the problem has K = {problem.K}")
     # (Trajectory itself guarantees finite z and t_f > 0)
     z = np.array(guess.z)
-    z[14:] = project_thrust(z[14:], problem)
+    z[CONTROL] = project_thrust(z[CONTROL], problem)
     return Trajectory(z, guess.t_f)
 
 
