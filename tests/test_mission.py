@@ -70,9 +70,15 @@ def test_they_bind_and_lengthen_the_flight(solved):
     binding = {"glideslope": 0, "omega_max": 0}
     for mission, plain, r, _ in solved:
         g = mission_values(r.trajectory.x, mission)
-        for name in binding:
-            binding[name] += bool(g[name].max() > -1e-6)
+        binding["omega_max"] += bool(g["omega_max"].max() > -1e-6)
         assert r.t_f >= plain.t_f - 1e-6  # a constraint can only delay the landing
+        # a 10 deg cone leaves these approaches free (their closest node keeps ~0.01-0.04 of
+        # altitude to spare); a 45 deg cone binds short of the pad
+        steep = mission.replace(glideslope_deg=45.0)
+        s = solve(steep)
+        assert s.converged and s.check.passed and s.t_f >= plain.t_f - 1e-6
+        apex_excluded = mission_values(s.trajectory.x, steep)["glideslope"][:-1]  # r = 0 is always on the apex
+        binding["glideslope"] += bool(apex_excluded.max() > -1e-6)
     assert binding["glideslope"] >= 2 and binding["omega_max"] >= 2, binding
     # the unconstrained optimum breaks them: the constraints are what changed the solution
     broken = 0

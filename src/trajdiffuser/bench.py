@@ -439,7 +439,8 @@ def bench_mission(n: int = 30, seed: int = 20261217, glideslope_deg: float | Non
                "warm": _run_row(warm.result, warm.wall_s, warm.summary()["iterations_total"], fallback=warm.fallback)}
         if cold.converged:
             g = mission_values(cold.trajectory.x, mission)
-            row["binding"] = [name for name, values in g.items() if values.max() > -1e-6]
+            g["glideslope"] = g.get("glideslope", np.zeros(1))[:-1]  # the last node, r = 0, is the apex: always on it
+            row["binding"] = [name for name, values in g.items() if values.size and values.max() > -1e-6]
             row["max_violation"] = max([cold.check.max_constraint_violation] +
                                        ([warm.result.check.max_constraint_violation] if warm.converged else []))
         rows.append(row)
