@@ -203,6 +203,7 @@ def test_no_command_is_a_usage_error():
 # demo, entry point
 # ---------------------------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_demo_lands_with_the_shipped_model(workdir):
     out = workdir / "demo"
     proc = run("demo", "--out", out)

@@ -17,6 +17,7 @@ from trajdiffuser.diffusion.networks import EnergyModel, NetConfig
 from trajdiffuser.diffusion.representation import N_CHANNELS, TrajectoryScaler
 from trajdiffuser.diffusion.samplers import sample_ddim
 from trajdiffuser.diffusion.schedule import cosine_schedule
+from trajdiffuser.sampling_plan import ddim_timesteps
 from trajdiffuser.optimizer.socp import stc_value
 
 K = 20
@@ -290,7 +291,8 @@ def test_metropolis_test_is_per_sample(kernel):
 TARGET_MEAN, TARGET_VAR = torch.tensor([-0.6, 0.4], dtype=torch.float64), 0.2
 
 
-@pytest.mark.parametrize("sampler", [sample_ula, sample_mala, sample_hmc])
+@pytest.mark.parametrize("sampler", [sample_ula, pytest.param(sample_mala, marks=pytest.mark.slow),
+                                     pytest.param(sample_hmc, marks=pytest.mark.slow)])
 def test_annealed_mcmc_samples_the_product_of_two_gaussians(sampler):
     """N(mu1, 0.5^2) x N(mu2, 1): precision 4 + 1 = 5, mean (4 mu1 + mu2) / 5. Reverse diffusion
     on the summed scores is biased (Du et al. 2023); annealed MCMC corrects it."""
@@ -298,11 +300,12 @@ def test_annealed_mcmc_samples_the_product_of_two_gaussians(sampler):
     prod = _Gaussian([-1.0, 0.5], 0.5, sched) + _Gaussian([1.0, 0.0], 1.0, sched)
     x = torch.randn(4000, 2, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
     stats = {}
-    out = sampler(prod, x, sched, generator=torch.Generator().manual_seed(1), mcmc_steps=10, step_size=2.0,
-                  stats=stats)
+    every = ddim_timesteps(sched.T, sched.T)
+    out = sampler(prod, x, sched, every, generator=torch.Generator().manual_seed(1), mcmc_steps=10, step_size=2.0,
+                  step_scale="beta", stats=stats)
     assert (out.mean(0) - TARGET_MEAN).abs().max() < 0.03
     assert ((out.var(0) - TARGET_VAR).abs() / TARGET_VAR).max() < 0.1
-    reverse = sample_reverse(prod, x, sched, generator=torch.Generator().manual_seed(1), method="ddpm")
+    reverse = sample_reverse(prod, x, sched, every, generator=torch.Generator().manual_seed(1), method="ddpm")
     assert (reverse.mean(0) - TARGET_MEAN).abs().max() > 2 * (out.mean(0) - TARGET_MEAN).abs().max()
     assert len(stats["levels"]) == 99 and stats["levels"][-1] == 0
     rates = torch.tensor(stats["accept_rate"])
@@ -323,11 +326,12 @@ def test_samplers_on_a_composed_model_respect_inpaint_and_are_deterministic(mode
     np.testing.assert_array_equal(free_entries(inpaint, values).numpy(), (~mask).expand(n, -1, -1).numpy())
     x = torch.randn(n, N_CHANNELS, K, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
     seen = []
+    four = ddim_timesteps(m1.schedule.T, 4)
     for sampler in (sample_ula, sample_mala, sample_hmc):
         runs = []
         for _ in range(2):
             stats = {}
-            out = sampler(energy, x, m1.schedule, steps=4, generator=torch.Generator().manual_seed(5),
+            out = sampler(energy, x, m1.schedule, four, generator=torch.Generator().manual_seed(5),
                           inpaint=inpaint, callback=lambda i, xi: seen.append(xi[:, mask].eq(0.25).all()),
                           mcmc_steps=2, stats=stats)
             runs.append(out)
@@ -336,19 +340,21 @@ def test_samplers_on_a_composed_model_respect_inpaint_and_are_deterministic(mode
         assert torch.equal(runs[0], runs[1])
     assert all(seen) and len(seen) == 3 * 2 * 4
     # reverse diffusion of the bare model energy is the model's own DDIM sampler
-    _close(sample_reverse(e1, x, m1.schedule, steps=5, inpaint=inpaint),
-           sample_ddim(m1.eps_fn(cond), x, m1.schedule, steps=5, inpaint=inpaint))
+    five = ddim_timesteps(m1.schedule.T, 5)
+    _close(sample_reverse(e1, x, m1.schedule, five, inpaint=inpaint),
+           sample_ddim(m1.eps_fn(cond), x, m1.schedule, five, inpaint=inpaint))
 
 
 def test_annealed_samplers_without_mcmc_are_ddim_and_ddpm():
     sched = cosine_schedule(30)
     energy = _Gaussian([1.0, -2.0], 0.3, sched) + _Gaussian([0.0, 0.0], 1.0, sched)
     x = torch.randn(8, 2, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
-    _close(sample_mala(energy, x, sched, steps=6, mcmc_steps=0, eta=0.0),
-           sample_ddim(energy.eps, x, sched, steps=6), rtol=1e-4, atol=1e-4)
-    x32 = x.float()  # (sample_ddpm draws float32 noise; so does the annealed loop for float32 x)
-    _close(sample_ula(energy, x32, sched, mcmc_steps=0, eta=1.0, generator=torch.Generator().manual_seed(1)),
-           sample_reverse(energy, x32, sched, method="ddpm", generator=torch.Generator().manual_seed(1)),
+    six, every = ddim_timesteps(sched.T, 6), ddim_timesteps(sched.T, sched.T)
+    _close(sample_mala(energy, x, sched, six, mcmc_steps=0, eta=0.0),
+           sample_ddim(energy.eps, x, sched, six), rtol=1e-4, atol=1e-4)
+    x32 = x.float()  # one update, one noise stream: the annealed loop's reverse step is samplers.ddim_step
+    _close(sample_ula(energy, x32, sched, every, mcmc_steps=0, eta=1.0, generator=torch.Generator().manual_seed(1)),
+           sample_reverse(energy, x32, sched, every, method="ddpm", generator=torch.Generator().manual_seed(1)),
            rtol=1e-4, atol=1e-4)
 
 

@@ -81,6 +81,7 @@ def test_drag_store_holds_the_rows_the_model_defines(drag_store):
     np.testing.assert_array_equal(z[3, GROUPS["T"]], T[0])
 
 
+@pytest.mark.slow
 def test_data_plot_draws_a_drag_store(drag_store, tmp_path):
     from trajdiffuser.cli import main
 

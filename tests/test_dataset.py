@@ -80,6 +80,7 @@ def test_stored_trajectories_start_at_the_problem(reference):
         assert abs(z[0, -1]) < 1e-6  # lands at the origin
 
 
+@pytest.mark.slow
 def test_resume_after_sigkill_equals_uninterrupted(reference, tmp_path):
     out = tmp_path / "data"
     code = (f"from trajdiffuser.dataset import GenerateConfig, generate\n"
@@ -108,6 +109,7 @@ def _ignore_sigint() -> None:
     (signal.SIGINT, False), (signal.SIGTERM, False),
     (signal.SIGINT, True),  # e.g. launched in the background from a script: `kill -INT` must still stop it
 ], ids=["sigint", "sigterm", "sigint-inherited-ignored"])
+@pytest.mark.slow
 def test_ctrl_c_or_sigterm_commits_then_resumes(reference, tmp_path, sig, started_with_sigint_ignored):
     out = tmp_path / "data"
     proc = subprocess.Popen([sys.executable, "-m", "trajdiffuser", "generate", "--n", str(N), "--seed", str(SEED),
@@ -120,6 +122,7 @@ def test_ctrl_c_or_sigterm_commits_then_resumes(reference, tmp_path, sig, starte
     assert TrajectoryStore.open(out).fingerprint() == reference.fingerprint()
 
 
+@pytest.mark.slow
 def test_ray_executor_writes_the_same_store(reference, warm_store, tmp_path):
     pytest.importorskip("ray")
     out = tmp_path / "data"
@@ -197,6 +200,7 @@ def _crash_or_hang(task):
     return solve_task(task)
 
 
+@pytest.mark.slow
 def test_crashed_and_hung_workers_become_failure_records(tmp_path):
     out = tmp_path / "data"
     summary = generate(_config(out, n=5, seed=0, hard_limit_s=8.0), task_fn=_crash_or_hang)
@@ -263,8 +267,9 @@ def warm_store(tmp_path_factory) -> TrajectoryStore:
     return TrajectoryStore.open(out)
 
 
+@pytest.mark.slow
 def test_warm_started_generation_converges_where_cold_does_in_fewer_iterations(reference, warm_store):
-    from trajdiffuser.diffusion.distill import weights_sha256
+    from trajdiffuser.diffusion.student import weights_sha256
     from trajdiffuser.diffusion.checkpoint import SHIPPED_MODEL
 
     info, cold = warm_store.info(), reference.info()
@@ -282,6 +287,7 @@ def test_warm_started_generation_converges_where_cold_does_in_fewer_iterations(r
     assert np.median(warm["iterations"]) <= 0.6 * np.median(ref["iterations"])
 
 
+@pytest.mark.slow
 def test_warm_started_generation_resumes_to_the_same_store(warm_store, tmp_path):
     out = tmp_path / "data"
     generate(_config(out, n=4, workers=1), guesses=WarmStarts(""))
@@ -290,6 +296,7 @@ def test_warm_started_generation_resumes_to_the_same_store(warm_store, tmp_path)
     assert TrajectoryStore.open(out).fingerprint() == warm_store.fingerprint()
 
 
+@pytest.mark.slow
 def test_cold_and_warm_started_stores_do_not_mix(reference, warm_store, tmp_path, capsys):
     with pytest.raises(StoreError, match="different warm_start"):
         generate(_config(reference.path), guesses=WarmStarts(""))
@@ -301,6 +308,7 @@ def test_cold_and_warm_started_stores_do_not_mix(reference, warm_store, tmp_path
     assert not (tmp_path / "d").exists()  # refused before the store is made
 
 
+@pytest.mark.slow
 def test_a_store_from_before_the_start_array_reads_as_cold(reference, tmp_path):
     import shutil
 

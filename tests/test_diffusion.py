@@ -13,7 +13,7 @@ from trajdiffuser.cli import main
 from trajdiffuser.diffusion import ModelError, TrajDiffuser
 from trajdiffuser.diffusion.networks import SMALL_BATCH, EnergyModel, NetConfig, cpu_kernels_for
 from trajdiffuser.diffusion.representation import N_CHANNELS, TrajectoryScaler, boundary_mask
-from trajdiffuser.diffusion.samplers import ddim_timesteps
+from trajdiffuser.sampling_plan import ddim_timesteps
 from trajdiffuser.diffusion.schedule import cosine_schedule
 from trajdiffuser.diffusion.train import TrainConfig, Trainer
 from trajdiffuser.problem import sample_problem
@@ -92,6 +92,7 @@ def test_training_loss_falls(trained):
     assert (trained[0] / "loss.png").read_bytes()[:4] == b"\x89PNG"
 
 
+@pytest.mark.slow
 def test_resume_is_exact(small_store, tmp_path):
     straight = Trainer(_config(small_store, tmp_path / "a", steps=20))
     straight.run()
@@ -147,7 +148,7 @@ def test_sampling_shapes_and_determinism(trained):
 def test_samplers_recover_a_gaussian(sampler, T, steps, mu, std_tol):
     """With the exact noise predictor of a Gaussian data distribution N(mu, s^2), both samplers
     must return samples with that mean and standard deviation."""
-    from trajdiffuser.diffusion.samplers import SAMPLERS
+    from trajdiffuser.diffusion.samplers import EPS_SAMPLERS
 
     s = 0.5
     schedule = cosine_schedule(T)
@@ -158,7 +159,7 @@ def test_samplers_recover_a_gaussian(sampler, T, steps, mu, std_tol):
 
     g = torch.Generator().manual_seed(0)
     x = torch.randn(4000, 1, 2, generator=g)
-    out = SAMPLERS[sampler](eps_fn, x, schedule, steps=steps, generator=g)
+    out = EPS_SAMPLERS[sampler](eps_fn, x, schedule, ddim_timesteps(T, steps or T), generator=g)
     assert out.mean().item() == pytest.approx(mu, abs=0.03)
     assert out.std().item() == pytest.approx(s, abs=std_tol)
 
@@ -196,7 +197,7 @@ def test_inpainting_is_exact(trained):
     from trajdiffuser.diffusion.samplers import sample_ddim
 
     x = torch.randn(2, N_CHANNELS, 20, generator=torch.Generator().manual_seed(0))
-    sample_ddim(model.eps_fn(model.condition(problem, 2)), x, model.schedule, steps=4,
+    sample_ddim(model.eps_fn(model.condition(problem, 2)), x, model.schedule, ddim_timesteps(model.schedule.T, 4),
                 inpaint=model.inpainter(problem, 2), callback=lambda i, xt: seen.append(xt.clone()))
     assert len(seen) == 4
     for xt in seen:
@@ -208,6 +209,58 @@ def test_ddim_timesteps():
     assert len(ddim_timesteps(1000, 20)) == 20 and ddim_timesteps(1000, 1000) == list(range(999, -1, -1))
     with pytest.raises(ValueError):
         ddim_timesteps(1000, 0)
+
+
+def test_one_rule_resolves_every_sampling_plan():
+    """sampling_plan.resolve_plan: the sampler and its steps for the model's own samplers, land's
+    defaults, compositions and MCMC, with every default from one place."""
+    from trajdiffuser.errors import UserError
+    from trajdiffuser.sampling_plan import (DDIM_STEPS, LAND_STEPS, MCMC_LEVELS, ModelFacts, SamplerSettings,
+                                            composed_request, resolve_plan, timesteps)
+
+    plain, student = ModelFacts(1000), ModelFacts(1000, has_student=True)
+    spec = {"op": "product", "terms": [{"energy": "model"}, {"energy": "stc_aoa"}]}
+    cases = [  # (model, kwargs) -> (sampler, steps, method, composed)
+        (plain, {}, ("ddim", DDIM_STEPS, "ddim", False)),
+        (plain, dict(for_land=True), ("ddim", LAND_STEPS, "ddim", False)),
+        (student, dict(for_land=True), ("distilled", 1, "ddim", False)),
+        (student, dict(steps=9), ("distilled", 1, "ddim", False)),  # auto's distilled pass has no steps
+        (student, dict(sampler="ddim", steps=9), ("ddim", 9, "ddim", False)),
+        (plain, dict(sampler="ddpm"), ("ddpm", 1000, "ddpm", False)),
+        (ModelFacts(200), dict(sampler="ddpm"), ("ddpm", 200, "ddpm", False)),  # DDPM's T is the schedule's
+        (student, dict(compose=spec, for_land=True), ("reverse", LAND_STEPS, "ddim", True)),
+        (plain, dict(sampler="ddpm", compose=spec), ("reverse", 1000, "ddpm", True)),
+        (plain, dict(sampler="mala"), ("mala", MCMC_LEVELS, "ddim", True)),  # the model's energy alone
+        (plain, dict(sampling=SamplerSettings("hmc"), steps=7), ("hmc", 7, "ddim", True)),
+        (plain, dict(sampling=SamplerSettings("reverse"), for_land=True), ("reverse", LAND_STEPS, "ddim", True)),
+    ]
+    for model, kwargs, expected in cases:
+        plan = resolve_plan(model, **{"sampler": "auto", **kwargs})
+        assert (plan.sampler, plan.steps, plan.method, plan.composed) == expected, kwargs
+    plan = resolve_plan(plain, sampling=SamplerSettings("mala"))
+    assert plan == resolve_plan(plain, "mala") and (plan.mcmc_steps, plan.step_size, plan.step_scale) == (4, 0.05, "sigma2")
+    assert timesteps(cosine_schedule(1000), resolve_plan(plain, "ddpm")) == list(range(999, -1, -1))
+    assert timesteps(cosine_schedule(1000), resolve_plan(plain, "ddim", 4)) == [750, 500, 250, 0]
+    assert composed_request("ddim") is None and composed_request("ula", 3).steps == 3
+    for model, kwargs, message in [(plain, dict(sampler="distilled"), "no distilled sampler"),
+                                   (student, dict(sampler="distilled", steps=5), "one step"),
+                                   (student, dict(sampler="distilled", compose=spec), "cannot sample a composition"),
+                                   (plain, dict(sampler="ddpm", steps=5), "DDPM runs all T = 1000"),
+                                   (plain, dict(sampler="ddim", steps=5000), r"\[1, 1000\]"),
+                                   (plain, dict(sampler="nope"), "not known")]:
+        with pytest.raises(UserError, match=message):
+            resolve_plan(model, **kwargs)
+
+
+def test_the_network_takes_the_models_schedule():
+    """eps = grad E / sigma_t with sigma_t of the schedule the model samples with (the checkpoint's)."""
+    net = EnergyModel(NetConfig("unet1d", **{**TINY_NET, "dims": tuple(TINY_NET["dims"])}))
+    torch.testing.assert_close(net.sigma, cosine_schedule(1000).sigma, rtol=0, atol=0)
+    short = cosine_schedule(100)
+    scaler = TrajectoryScaler(np.zeros((N_CHANNELS, 20)), np.ones((N_CHANNELS, 20)), np.zeros(4), np.ones(4),
+                              np.full((N_CHANNELS, 20), -50.0), np.full((N_CHANNELS, 20), 50.0))
+    model = TrajDiffuser(net, scaler, short)
+    assert model.net.sigma.shape == (100,) and torch.equal(model.net.sigma, short.sigma)
 
 
 def test_checkpoint_round_trip(trained):
@@ -287,6 +340,7 @@ def test_train_cli_and_resume(small_store, tmp_path, capsys):
     assert main(["train", "--data", str(tmp_path / "none"), "--out", str(out)]) == 2
 
 
+@pytest.mark.slow
 def test_evaluate_cli(small_store, trained, tmp_path, capsys):
     out = tmp_path / "eval"
     assert main(["evaluate", "samples", "--data", str(small_store.path), "--model", str(trained[0]),

@@ -45,6 +45,7 @@ def distilled(small_store, teacher, tmp_path_factory):
     return model_dir, distiller
 
 
+@pytest.mark.slow
 def test_distillation_loss_falls(distilled):
     _, distiller = distilled
     hist = distiller.history
@@ -54,6 +55,7 @@ def test_distillation_loss_falls(distilled):
     assert (distiller.out / "loss.png").read_bytes()[:4] == b"\x89PNG"
 
 
+@pytest.mark.slow
 def test_pairs_are_the_teachers_ddim_samples(distilled):
     model_dir, distiller = distilled
     teacher = TrajDiffuser.load(model_dir)
@@ -68,6 +70,7 @@ def test_pairs_are_the_teachers_ddim_samples(distilled):
     assert torch.equal(x0[:, mask], values[:, mask])  # the boundary values are inpainted
 
 
+@pytest.mark.slow
 def test_interrupted_pairs_resume_by_chunk(distilled):
     _, distiller = distilled
     path = distiller.out / "pairs" / "chunk_00001.npz"
@@ -77,6 +80,7 @@ def test_interrupted_pairs_resume_by_chunk(distilled):
     assert path.read_bytes() == before
 
 
+@pytest.mark.slow
 def test_resume_is_exact(small_store, teacher, tmp_path):
     straight = Distiller(_distill_config(small_store, teacher, tmp_path / "a", steps=20))
     straight.make_pairs()
@@ -95,6 +99,7 @@ def test_resume_is_exact(small_store, teacher, tmp_path):
         Distiller(_distill_config(small_store, teacher, tmp_path / "b", steps=20, teacher_steps=4), resume=True)
 
 
+@pytest.mark.slow
 def test_distilled_samples_shapes_determinism_and_boundary(distilled):
     model = TrajDiffuser.load(distilled[0])
     assert model.student is not None and model.student.teacher_steps == 3
@@ -113,6 +118,7 @@ def test_distilled_samples_shapes_determinism_and_boundary(distilled):
         model.sample(problem, n=2, sampler="distilled", steps=5)
 
 
+@pytest.mark.slow
 def test_a_model_without_a_student_says_how_to_make_one(teacher):
     model = TrajDiffuser.load(teacher)
     assert model.student is None
@@ -120,6 +126,7 @@ def test_a_model_without_a_student_says_how_to_make_one(teacher):
         model.sample(sample_problem(3, 1), n=2, sampler="distilled")
 
 
+@pytest.mark.slow
 def test_a_stale_or_corrupt_student_is_refused(distilled, tmp_path):
     stale = tmp_path / "stale"
     shutil.copytree(distilled[0], stale)
@@ -136,6 +143,7 @@ def test_a_stale_or_corrupt_student_is_refused(distilled, tmp_path):
         TrajDiffuser.load(corrupt)
 
 
+@pytest.mark.slow
 def test_land_uses_the_distilled_sampler_when_the_model_has_one(distilled, teacher):
     problem = sample_problem(3, 1)
     outcome = land(problem, TrajDiffuser.load(distilled[0]))
@@ -151,6 +159,7 @@ def test_land_uses_the_distilled_sampler_when_the_model_has_one(distilled, teach
         LandSettings(sampler="distilled", compose={"energy": "model"}).resolved(TrajDiffuser.load(distilled[0]))
 
 
+@pytest.mark.slow
 def test_distill_cli_and_resume(small_store, teacher, tmp_path, capsys):
     out = tmp_path / "cli_student"
     args = ["distill", "--data", str(small_store.path), "--model", str(teacher), "--out", str(out),
@@ -166,6 +175,7 @@ def test_distill_cli_and_resume(small_store, teacher, tmp_path, capsys):
                  "--n", "2", "--out", str(tmp_path / "s.npz")]) == 2
 
 
+@pytest.mark.slow
 def test_defect_loss_is_zero_on_solutions_and_order_one_on_straight_lines(small_store, teacher):
     """DefectLoss measures each state group in units of the straight-line guess's mean defect."""
     from trajdiffuser.diffusion.distill import DefectLoss
@@ -183,6 +193,7 @@ def test_defect_loss_is_zero_on_solutions_and_order_one_on_straight_lines(small_
     assert 0.2 < float(loss(lines)) < 20.0
 
 
+@pytest.mark.slow
 def test_physics_distillation_lowers_the_students_defects(small_store, distilled, tmp_path):
     """Fine-tuned from the plain student with the defect loss (init_from: its weights and its
     pairs), the student's samples meet the dynamics better than the plain student's."""
@@ -216,6 +227,7 @@ def test_physics_distillation_lowers_the_students_defects(small_store, distilled
     assert again.pairs_dir == plain.out / "pairs"
 
 
+@pytest.mark.slow
 def test_t_f_weight_scales_the_t_f_rows_error(small_store, distilled, tmp_path):
     from trajdiffuser.diffusion.representation import TF_ROW
 
@@ -233,6 +245,7 @@ def test_t_f_weight_scales_the_t_f_rows_error(small_store, distilled, tmp_path):
         assert not torch.isclose(plain.loss_on(net, pairs), expected)
 
 
+@pytest.mark.slow
 def test_the_pair_problems_are_fixed_when_the_first_chunk_is_written(small_store, distilled):
     """A later change of what counts as feasible must not remap chunks to other problems: the
     list saved with the pairs' identity is the one a later run uses."""
@@ -249,6 +262,7 @@ def test_the_pair_problems_are_fixed_when_the_first_chunk_is_written(small_store
         path.write_text(json.dumps(saved))
 
 
+@pytest.mark.slow
 def test_optimum_weight_pulls_the_student_to_the_optimizers_solutions(small_store, distilled, tmp_path):
     """optimum_weight > 0: each pair whose problem converged in the store also pays its MSE to
     that solution (scaled like the model's images); a fine-tune with it moves toward them."""
@@ -264,7 +278,7 @@ def test_optimum_weight_pulls_the_student_to_the_optimizers_solutions(small_stor
     have = pairs.has_optimum
     torch.testing.assert_close(pairs.optimum[have][mask[have]], pairs.values[have][mask[have]], atol=1e-4, rtol=0)
     every = small_store.read(None, fields=["index"])["index"]
-    _, has = tuned._optima_of(small_store, every)  # only the problems that converged have one
+    _, has = tuned.cache.optima_of(small_store, every, tuned.device)  # only the problems that converged have one
     assert has.tolist() == np.isin(every, converged["index"]).tolist() and not has.all()
 
     def optimum_mse(net):
@@ -309,6 +323,7 @@ def test_the_shipped_student_draws_near_the_dynamics_and_the_optimal_t_f():
     assert len(t_f_errors) >= 3 and np.median(t_f_errors) < 0.15, t_f_errors
 
 
+@pytest.mark.slow
 def test_extra_stores_join_the_pairs_with_their_own_optima(small_store, distilled, tmp_path):
     from trajdiffuser.dataset import GenerateConfig, TrajectoryStore, generate
     from trajdiffuser.problem import Distribution
@@ -322,7 +337,7 @@ def test_extra_stores_join_the_pairs_with_their_own_optima(small_store, distille
                              init_from=str(plain.out), extra_data=(str(corner),))
     mixed = Distiller(config)
     mixed.make_pairs()
-    assert len(list((tmp_path / "mixed" / "pairs-extra").glob("*/chunk_*.npz"))) == mixed.n_chunks(mixed.sources[1])
+    assert len(list((tmp_path / "mixed" / "pairs-extra").glob("*/chunk_*.npz"))) == mixed.cache.n_chunks(mixed.sources[1])
     mixed.load_pairs()
     n_pairs = (len(plain.problems) + len(mixed.sources[1].problems)) * config.noises
     assert len(mixed.train) + len(mixed.val) == n_pairs

@@ -189,6 +189,7 @@ def _sigkill_on_one_index(task):
     return solve_task(task)
 
 
+@pytest.mark.slow
 def test_a_crashed_record_is_retried_on_resume_in_place(small_store, tmp_path, capsys):
     out = tmp_path / "data"
     first = generate(_config(out), task_fn=_sigkill_on_one_index)

@@ -13,7 +13,7 @@ import torch
 
 from test_diffusion import _config
 from trajdiffuser.cli import main
-from trajdiffuser.diffusion import train as train_module
+from trajdiffuser.diffusion import loop as loop_module
 from trajdiffuser.diffusion.distill import DistillConfig, Distiller
 from trajdiffuser.diffusion.train import TrainConfig, Trainer
 from trajdiffuser.errors import UserError
@@ -146,7 +146,7 @@ def test_a_batch_beyond_memory_is_refused_before_training(small_store, teacher, 
 
 
 def test_the_memory_limit_is_measured_per_example(small_store, tmp_path, monkeypatch):
-    monkeypatch.setattr(train_module, "memory_limit_bytes", lambda device: 64 * 2**20)
+    monkeypatch.setattr(loop_module, "memory_limit_bytes", lambda device: 64 * 2**20)
     Trainer(_config(small_store, tmp_path / "ok", batch=8))
     with pytest.raises(UserError, match=r"over the limit of 64\.0 MiB") as info:
         Trainer(_config(small_store, tmp_path / "no", batch=100_000))

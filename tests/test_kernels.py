@@ -149,6 +149,7 @@ def test_any_input_layout_gives_the_same_result_and_one_specialization():
         assert discretize_module.kernels.__name__.endswith("_kernels_aot")
 
 
+@pytest.mark.slow
 def test_ahead_of_time_kernels_equal_the_jit_ones(tmp_path):
     """The ahead-of-time build (make install) computes exactly what the JIT kernels do, and
     a build of another kernels.py is not loaded."""

@@ -10,11 +10,14 @@ import sys
 import pytest
 
 
-def _loaded_after_import(module: str, watched: list[str]) -> list[str]:
-    code = (f"import json, sys\nimport {module}\n"
-            f"print(json.dumps([m for m in {watched!r} if m in sys.modules]))\n")
+def _loaded_after(code: str, watched: list[str]) -> list[str]:
+    code = f"import json, sys\n{code}\nprint(json.dumps([m for m in {watched!r} if m in sys.modules]))\n"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def _loaded_after_import(module: str, watched: list[str]) -> list[str]:
+    return _loaded_after(f"import {module}", watched)
 
 
 @pytest.mark.parametrize("module,forbidden", [
@@ -26,3 +29,13 @@ def _loaded_after_import(module: str, watched: list[str]) -> list[str]:
 ])
 def test_importing_a_layer_loads_none_of_the_later_stages(module, forbidden):
     assert _loaded_after_import(module, forbidden) == []
+
+
+def test_loading_a_model_for_inference_loads_no_training_code():
+    """The model and its one-step student (diffusion/student.py) load without the training loop,
+    the trainers or the teacher pairs."""
+    code = ("from trajdiffuser.diffusion import TrajDiffuser\n"
+            "assert TrajDiffuser.load().student is not None  # the shipped model has its student")
+    training = ["trajdiffuser.diffusion.train", "trajdiffuser.diffusion.distill", "trajdiffuser.diffusion.loop",
+                "trajdiffuser.diffusion.pairs"]
+    assert _loaded_after(code, training) == []

@@ -7,7 +7,6 @@ demo.run_demo, bench.bench_solve ...). This is the only module that prints or ex
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import math
 import sys
 import time
@@ -19,6 +18,8 @@ import numpy as np
 from . import __version__
 from .errors import UserError
 from .jsonio import dumps as _dumps
+from .sampling_plan import (DDIM_STEPS, LAND_STEPS, LEAPFROG, MCMC_LEVELS, MCMC_STEPS, MODEL_SAMPLER_NAMES, SAMPLER_NAMES,
+                            STEP_SCALE, STEP_SCALES, STEP_SIZE)
 
 PROG = "trajdiffuser"
 EXIT_OK, EXIT_NOT_CONVERGED, EXIT_USER_ERROR = 0, 1, 2
@@ -253,7 +254,7 @@ def _add_land(sub, fmt) -> None:
     p.add_argument("--compare", action="store_true", help="also solve from a cold start and report both")
     p.add_argument("--plot", action="store_true", help="also draw DIR/trajectory.png (~1 s: matplotlib)")
     _add_project_arg(p, "each tried sample before its solve (default: land's, guidance.DEFAULT_PROJECT)", None)
-    _add_compose_args(p, steps_default="5 DDIM steps", land=True)  # guidance.DEFAULT_LAND_STEPS (not imported: the parser stays light)
+    _add_compose_args(p, steps_default=f"{LAND_STEPS} DDIM steps", land=True)
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_land)
 
@@ -263,10 +264,11 @@ def _add_project_arg(p: argparse.ArgumentParser, what: str, default: int | None 
                    help=f"Gauss-Newton steps onto the nonlinear dynamics for {what}")
 
 
-SAMPLER_CHOICES = ("ddim", "ddpm", "distilled", "reverse", "ula", "mala", "hmc")
+SAMPLER_CHOICES = SAMPLER_NAMES
 
 
-def _add_compose_args(p: argparse.ArgumentParser, steps_default: str = "ddim 20, ddpm 1000, MCMC 50 levels",
+def _add_compose_args(p: argparse.ArgumentParser,
+                      steps_default: str = f"ddim {DDIM_STEPS}, ddpm all T (1000), MCMC {MCMC_LEVELS} levels",
                       land: bool = False) -> None:
     p.add_argument("--compose", metavar="SPEC",
                    help="sample a composed energy (C-TrajDiffuser): product:stc_aoa, negation:stc_aoa, product:drag, product:dynamics, "
@@ -279,27 +281,22 @@ def _add_compose_args(p: argparse.ArgumentParser, steps_default: str = "ddim 20,
                           "conditioned only); reverse = ddim on the composed energy; "
                           "ula / mala / hmc = annealed MCMC (Du et al. 2023)")
     p.add_argument("--steps", type=_positive_int, help=f"reverse steps or MCMC levels (default: {steps_default})")
-    p.add_argument("--mcmc-steps", type=_nonneg_int, default=4, help="MCMC steps per level (default 4)")
-    p.add_argument("--step-size", type=float, default=0.05, help="MCMC step size factor (default 0.05)")
-    p.add_argument("--step-scale", choices=("sigma2", "beta", "constant"), default="sigma2",
-                   help="MCMC step h_t = step-size x (1 - alpha_bar_t) | beta_t | 1 (default sigma2)")
-    p.add_argument("--leapfrog", type=_positive_int, default=3, help="HMC leapfrog steps (default 3)")
+    p.add_argument("--mcmc-steps", type=_nonneg_int, default=MCMC_STEPS, help=f"MCMC steps per level (default {MCMC_STEPS})")
+    p.add_argument("--step-size", type=float, default=STEP_SIZE, help=f"MCMC step size factor (default {STEP_SIZE})")
+    p.add_argument("--step-scale", choices=STEP_SCALES, default=STEP_SCALE,
+                   help=f"MCMC step h_t = step-size x (1 - alpha_bar_t) | beta_t | 1 (default {STEP_SCALE})")
+    p.add_argument("--leapfrog", type=_positive_int, default=LEAPFROG, help=f"HMC leapfrog steps (default {LEAPFROG})")
 
 
 def _compose_from_args(args: argparse.Namespace):
-    """(spec or None, SamplerSettings or None): None, None means the model's own sampler."""
-    from .compose import SamplerSettings, parse_spec
+    """(spec or None, SamplerSettings or None): None, None means the model's own sampler
+    (sampling_plan.composed_request decides)."""
+    from .compose import parse_spec
+    from .sampling_plan import composed_request
 
     compose = parse_spec(args.compose) if args.compose else None
-    if compose is None and args.sampler in ("auto", "ddim", "ddpm", "distilled"):
-        return None, None
-    if args.sampler == "distilled":
-        raise UserError("--sampler distilled: the distilled sampler is not an energy and cannot sample a "
-                        "composition (--compose); use reverse, ula, mala or hmc")
-    method = "ddpm" if args.sampler == "ddpm" else "ddim"
-    sampler = "reverse" if args.sampler in ("auto", "ddim", "ddpm", "reverse") else args.sampler
-    return compose, SamplerSettings(sampler=sampler, steps=args.steps, method=method, mcmc_steps=args.mcmc_steps,
-                                    step_size=args.step_size, step_scale=args.step_scale, leapfrog=args.leapfrog)
+    return compose, composed_request(args.sampler, args.steps, compose, mcmc_steps=args.mcmc_steps,
+                                     step_size=args.step_size, step_scale=args.step_scale, leapfrog=args.leapfrog)
 
 
 def cmd_land(args: argparse.Namespace) -> int:
@@ -311,12 +308,9 @@ def cmd_land(args: argparse.Namespace) -> int:
     model = TrajDiffuser.load(args.model)
     Path(args.out).mkdir(parents=True, exist_ok=True)
     compose, sampling = _compose_from_args(args)
-    if sampling is not None and args.steps is None and sampling.sampler == "reverse":
-        sampling = dataclasses.replace(sampling, steps=LandSettings.steps)  # land's few-step default
     settings = LandSettings(samples=args.samples, tries=args.tries, seed=args.seed, solver=Settings(solver=args.solver),
                             project=LandSettings.project if args.project is None else args.project,
-                            steps=args.steps or LandSettings.steps, sampler=args.sampler if sampling is None else "ddim",
-                            compose=compose, sampling=sampling)
+                            steps=args.steps, sampler=args.sampler, compose=compose, sampling=sampling)
     outcome = land(problem, model, settings, compare=args.compare)
     from .artifacts import write_land_outputs
 
@@ -547,7 +541,8 @@ def _dims(text: str) -> tuple[int, ...]:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from .diffusion.train import RESUME_TAKES, TrainConfig, Trainer, TrainInterrupted, saved_settings
+    from .diffusion.loop import TrainInterrupted, saved_settings
+    from .diffusion.train import RESUME_TAKES, TrainConfig, Trainer
     from .progress import LossProgress
 
     given = {"arch": args.arch, "steps": args.steps, "batch": args.batch, "lr": args.lr, "seed": args.seed,
@@ -579,7 +574,8 @@ def _add_distill(sub, fmt) -> None:
     p.add_argument("--data", metavar="DATA", required=True, help="the teacher's training store (its problems)")
     p.add_argument("--model", metavar="MODEL_DIR", help="the teacher (default: the shipped model)")
     p.add_argument("--out", metavar="DIR", help="output directory (default: MODEL_DIR/distilled)")
-    p.add_argument("--teacher-steps", type=_positive_int, default=5, help="DDIM steps of the teacher (default 5, land's)")
+    p.add_argument("--teacher-steps", type=_positive_int, default=LAND_STEPS,
+                   help=f"DDIM steps of the teacher (default {LAND_STEPS}, land's)")
     p.add_argument("--noises", type=_positive_int, default=8, help="start noises per problem (default 8)")
     p.add_argument("--problems", type=_positive_int, help="use the store's first N feasible problems (default: all)")
     p.add_argument("--physics", type=_nonneg_float, default=0.0, metavar="W",
@@ -619,7 +615,7 @@ def _add_training_args(p: argparse.ArgumentParser, batch: int, seed_help: str, o
 
 def cmd_distill(args: argparse.Namespace) -> int:
     from .diffusion.distill import DistillConfig, Distiller
-    from .diffusion.train import TrainInterrupted, saved_settings
+    from .diffusion.loop import TrainInterrupted, saved_settings
     from .progress import LossProgress, StepsProgress
 
     given = {"steps": args.steps, "batch": args.batch, "lr": args.lr, "seed": args.seed}
@@ -670,8 +666,6 @@ def cmd_sample(args: argparse.Namespace) -> int:
     _check_writable(npz=(args.out,))
     problem = _load_problem(args.problem) if args.problem else None
     model = TrajDiffuser.load(args.model)
-    if args.sampler == "ddpm" and args.steps not in (None, model.schedule.T):
-        raise UserError(f"--sampler ddpm runs all {model.schedule.T} steps; use --sampler ddim for --steps {args.steps}")
     from .compose import describe, draw
 
     compose, sampling = _compose_from_args(args)
@@ -679,7 +673,7 @@ def cmd_sample(args: argparse.Namespace) -> int:
                   compose=compose, sampling=sampling, project=args.project)
     extra = {}
     if sampling is not None:  # composed or MCMC sampling (a composition always comes with its settings)
-        extra = {"compose": describe(compose) if compose else None, "sampling": sampling.to_dict(),
+        extra = {"compose": describe(compose) if compose else None, "sampling": sampling.to_dict(model),
                  "mcmc": result.stats or None}
     from .layout import save_npz_atomic
 
@@ -718,7 +712,7 @@ def _add_evaluate(sub, fmt) -> None:
                          description="The paper's composition experiments: STC violation % of 50 unconditional "
                                      "samples (alone, product, negation, with annealed MALA), their dynamics "
                                      "violation, STC-enabled SCvx warm-started from composed vs uncomposed samples "
-                                     "vs cold, the error bound of Eq. bound for T = 200..800, and the product with "
+                                     "vs cold, the error bound of the paper's Eq. (24) for T = 200..800, and the product with "
                                      "the 3-DoF drag model. Writes DIR/compose.json and figures.")
     c.add_argument("--model", metavar="MODEL_DIR", help="model directory (default: the shipped model)")
     c.add_argument("--drag-model", metavar="MODEL_DIR", help="drag model (default: the shipped one)")
@@ -730,7 +724,7 @@ def _add_evaluate(sub, fmt) -> None:
     c.add_argument("--json", action="store_true", help="print the report as one JSON object")
     c.set_defaults(func=cmd_evaluate_compose)
     o = kinds.add_parser("optimality", formatter_class=fmt, epilog=EXIT_CODES_EPILOG,
-                         help="degree of optimality: paper Table MSE, with the paper's numbers",
+                         help="degree of optimality: the paper's Table 4, with its numbers",
                          description="MSE per variable between each of N samples and the local optimum SCvx reaches "
                                      "warm-started from it (physical units, over the nodes). Protocols: paper (N "
                                      "unconditional samples, each posing its own problem with the widest bounds), "
@@ -743,7 +737,7 @@ def _add_evaluate(sub, fmt) -> None:
     o.add_argument("--seed", type=int, default=0, help="sampling seed (default 0)")
     o.add_argument("--heldout-seed", type=int, default=2, help="conditional: problems' root seed (default 2)")
     o.add_argument("--steps", type=_positive_int, help="DDIM steps (default: the sampler's)")
-    o.add_argument("--sampler", choices=("ddim", "ddpm", "distilled"), default="ddim",
+    o.add_argument("--sampler", choices=MODEL_SAMPLER_NAMES, default="ddim",
                    help="sampler of the conditioned samples (default ddim); in the paper protocols another "
                         "sampler redraws each trajectory for the problem its DDIM sample poses")
     _add_project_arg(o, "each conditional sample before the warm start (default 0)")
@@ -836,7 +830,7 @@ def _add_report(sub, fmt) -> None:
     p = sub.add_parser("report", formatter_class=fmt, epilog=EXIT_CODES_EPILOG,
                        help="regenerate every figure and table into one HTML page",
                        description="Held-out problems, cold vs warm-started solves, sample quality, degree of "
-                                   "optimality (paper Table MSE) and runtime (paper Figure samplingruntime), with "
+                                   "optimality (the paper's Table 4) and runtime (its Figure 10), with "
                                    "the paper's numbers alongside: DIR/report.html, DIR/report.json and PNGs.")
     p.add_argument("--out", metavar="DIR", required=True, help="output folder")
     p.add_argument("--budget", choices=("small", "full"), default="small",

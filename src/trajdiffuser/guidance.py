@@ -27,6 +27,7 @@ from .optimizer import Settings, SolveResult, cold_start, prepare, solve
 from .optimizer.check import node_violations
 from .optimizer.discretize import node_defects
 from .problem import PAPER_DISTRIBUTION, Distribution, Problem
+from .sampling_plan import LAND_STEPS, SamplingPlan, resolve_plan
 from .threads import limited
 
 # Defaults, measured on held-out problems (docs/benchmarks.md, docs/recipes/warmstart_variants.md).
@@ -37,8 +38,10 @@ from .threads import limited
 # no better than 8 once projected (seed 3: 10 against 9 median iterations).
 # Without a distilled sampler: 8 samples x 5 DDIM steps need the iterations of 8 x 10 at half
 # the sampling time; 3 steps cost an iteration, 4 samples three. Trying a second candidate
-# before the cold fallback rescues most bad first picks.
-DEFAULT_SAMPLES, DEFAULT_TRIES, DEFAULT_LAND_STEPS, DEFAULT_PROJECT = 8, 2, 5, 2
+# before the cold fallback rescues most bad first picks. (The steps live with every other
+# sampling default in sampling_plan.py.)
+DEFAULT_SAMPLES, DEFAULT_TRIES, DEFAULT_PROJECT = 8, 2, 2
+DEFAULT_LAND_STEPS = LAND_STEPS
 # Each warm start is scored (a propagation, ~1 ms); past a few dozen the ranking gains nothing
 # (16 rank no better than 8), so one sampling batch is the most a landing draws.
 MAX_LAND_SAMPLES = 1024
@@ -48,15 +51,17 @@ MAX_LAND_SAMPLES = 1024
 class LandSettings:
     samples: int = DEFAULT_SAMPLES  # warm starts drawn from the model
     tries: int = DEFAULT_TRIES  # best-ranked samples tried before the cold fallback
-    steps: int | None = DEFAULT_LAND_STEPS  # reverse (DDIM) steps; the distilled sampler has one
-    # auto: the model's distilled sampler if it has one, else ddim; or ddim | ddpm | distilled.
-    # Composed sampling: see `sampling`
+    # reverse steps or MCMC levels; None: land's default for the sampler (DDIM: DEFAULT_LAND_STEPS;
+    # the distilled sampler has one, which `auto` takes whatever `steps` says)
+    steps: int | None = None
+    # auto: the model's distilled sampler if it has one (and nothing is composed), else ddim; or
+    # ddim | ddpm | distilled, or reverse | ula | mala | hmc on the composed energy. See `sampling`
     sampler: str = "auto"
     seed: int = 0
     project: int = DEFAULT_PROJECT  # Gauss-Newton steps onto the dynamics for each tried sample
     solver: Settings = field(default_factory=Settings)
     compose: dict | None = None  # a composition spec (compose/spec.py): sample that energy instead
-    sampling: Any = None  # compose.SamplerSettings for composed or MCMC sampling (None: reverse DDIM, `steps`)
+    sampling: Any = None  # sampling_plan.SamplerSettings for composed or MCMC sampling (it decides the sampler)
 
     def __post_init__(self) -> None:
         for name, value, high in (("samples", self.samples, MAX_LAND_SAMPLES), ("tries", self.tries, MAX_LAND_SAMPLES),
@@ -65,17 +70,16 @@ class LandSettings:
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not low <= value <= high:
                 raise UserError(f"land {name} must be an integer in [{low}, {high}], got {str(value)[:40]}")
 
+    def plan(self, model) -> SamplingPlan:
+        """How `model` draws these warm starts (sampling_plan.resolve_plan, land's defaults)."""
+        return resolve_plan(model, self.sampler, self.steps, compose=self.compose, sampling=self.sampling,
+                            for_land=True)
+
     def resolved(self, model) -> "LandSettings":
-        """These settings with `sampler` and `steps` made concrete for `model`."""
-        composed = self.compose is not None or self.sampling is not None
-        sampler = self.sampler
-        if sampler == "auto":
-            has_student = getattr(model, "student", None) is not None
-            sampler = "distilled" if has_student and not composed else "ddim"
-        if sampler == "distilled" and composed:
-            raise ValueError("the distilled sampler is not an energy and cannot sample a composition; "
-                             "use the reverse or an MCMC sampler")
-        return replace(self, sampler=sampler, steps=None if sampler == "distilled" else self.steps)
+        """These settings with `sampler` and `steps` those of the plan (steps None: the distilled
+        sampler's one pass)."""
+        plan = self.plan(model)
+        return replace(self, sampler=plan.sampler, steps=plan.schedule_steps)
 
 
 @dataclass
@@ -124,8 +128,8 @@ def land(problem: Problem, model=None, settings: LandSettings = LandSettings(), 
         r = solve(problem, settings=settings.solver)
         return LandResult(r, False, 0.0, r.wall_s, time.perf_counter() - t0, [], [], not ood, ood)
     model = model if model is not None else _load_shipped_model()
-    settings = settings.resolved(model)
-    if settings.compose is not None or settings.sampling is not None:
+    plan = settings.plan(model)
+    if plan.composed:
         # a composition asked for is drawn or refused, not replaced by the cold start
         from .diffusion.model import check_problem_shape
 
@@ -138,7 +142,7 @@ def land(problem: Problem, model=None, settings: LandSettings = LandSettings(), 
         cold = solve(problem, settings=settings.solver) if compare else None
         return LandResult(r, True, 0.0, r.wall_s, time.perf_counter() - t0 - (cold.wall_s if cold else 0.0),
                           [], [], False, ood + ["K"], cold, startup_s=startup_s)
-    sample = draw_warm_starts(problem, model, settings)
+    sample = draw_warm_starts(problem, model, settings, plan)
     scores = np.array([warm_start_score(problem, z, t_f) for z, t_f in zip(sample.z, sample.t_f)])
     order = np.argsort(scores, kind="stable")
     tried, solve_s, project_total, result = [], 0.0, 0.0, None
@@ -192,13 +196,13 @@ def _start_up(problem: Problem, model, settings: LandSettings) -> None:
         importlib.import_module(f"{__package__}.{name}")
 
 
-def draw_warm_starts(problem: Problem, model, settings: LandSettings):
-    """settings.samples samples for `problem`: the model's own sampler, or, with a composition
-    or an MCMC sampler, the composed energy (C-TrajDiffuser)."""
+def draw_warm_starts(problem: Problem, model, settings: LandSettings, plan: SamplingPlan | None = None):
+    """settings.samples samples for `problem` by `plan` (None: settings.plan(model)): the model's
+    own sampler, or, with a composition or an MCMC sampler, the composed energy (C-TrajDiffuser)."""
     from .compose import draw
 
-    return draw(model, problem, settings.samples, seed=settings.seed, steps=settings.steps,
-                sampler=settings.sampler, compose=settings.compose, sampling=settings.sampling)
+    return draw(model, problem, settings.samples, seed=settings.seed, compose=settings.compose,
+                plan=plan or settings.plan(model))
 
 
 def sampling_summary(settings: LandSettings, sample) -> dict[str, Any]:

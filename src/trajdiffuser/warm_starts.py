@@ -28,8 +28,8 @@ import numpy as np
 from .dataset.guesses import GuessedTasks
 from .dataset.records import Task, task_problem
 from .errors import UserError
-from .guidance import DEFAULT_LAND_STEPS
 from .models import DISTILLED_DIR, MODEL_JSON, MODEL_WEIGHTS, SHIPPED_MODEL, STUDENT_JSON, STUDENT_WEIGHTS
+from .sampling_plan import ModelFacts, resolve_plan
 
 
 class WarmStarts:
@@ -46,13 +46,16 @@ class WarmStarts:
         if not (doc.is_file() and weights.is_file()):
             raise UserError(f"--warm-start {self.model_dir}: not a trajdiffuser model directory (no {MODEL_JSON} "
                             f"and {MODEL_WEIGHTS})")
-        self.K = int(_read_json(doc).get("net", {}).get("K", 0))
+        description = _read_json(doc)
+        self.K = int(description.get("net", {}).get("K", 0))
         model_sha = _sha256(weights)
         student = _student_sha256(self.model_dir, model_sha)
-        # the sampler `land` uses: the distilled one where the model has it (guidance.LandSettings)
-        self.sampler, self.steps = ("distilled", None) if student else ("ddim", DEFAULT_LAND_STEPS)
+        # the plan `land` uses (the distilled sampler where the model has it), from the model's files
+        T = (description.get("schedule") or {}).get("T")
+        self.plan = resolve_plan(ModelFacts(None if T is None else int(T), student is not None), for_land=True)
         self.identity: dict[str, Any] = {"model_sha256": model_sha, "student_sha256": student,
-                                         "sampler": self.sampler, "steps": self.steps, "samples": 1}
+                                         "sampler": self.plan.sampler, "steps": self.plan.schedule_steps,
+                                         "samples": 1}
         self._model, self._error = None, None
         self._loading = threading.Thread(target=self._load, name="trajdiffuser-warm-start-model", daemon=True)
         self._loading.start()
@@ -88,7 +91,7 @@ class WarmStarts:
         threads = torch.get_num_threads()
         torch.set_num_threads(1)  # the same bits on every run (and no contention with the workers)
         try:
-            draw = model.sample(problem, n=1, steps=self.steps, sampler=self.sampler,
+            draw = model.sample(problem, n=1, steps=self.plan.steps, sampler=self.plan.sampler,
                                 seed=draw_seed(task.root_seed, task.index))
         finally:
             torch.set_num_threads(threads)

@@ -43,7 +43,7 @@ ConstraintFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
 def level_sigma(schedule: NoiseSchedule, t: torch.Tensor) -> torch.Tensor:
     """sigma_t = sqrt(1 - alpha_bar_t) for 0-based steps t (N,): the level's temperature."""
-    return (1 - schedule.alpha_bar[t]).sqrt()
+    return schedule.sigma[t]
 
 
 class Energy:

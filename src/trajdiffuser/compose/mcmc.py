@@ -1,13 +1,17 @@
 """Samplers for composed energies: reverse diffusion, and annealed MCMC (Du et al. 2023,
-"Reduce, Reuse, Recycle"). Every sampler is one function with the same signature as
+"Reduce, Reuse, Recycle"). Every sampler is one function with the signature of
 diffusion/samplers.py, with an Energy in place of eps_fn:
 
-    sampler(energy, x, schedule, steps, generator, inpaint=None, callback=None, clip_x0=None, **options) -> x_0
+    sample_x(energy, x, schedule, timesteps, *, generator=None, inpaint=None, clip_x0=None,
+             callback=None, **options) -> x_0
 
-x may have any shape (N, ...). `inpaint(x)` resets the known entries and is applied to the
-start, after every reverse step and after every MCMC step; it must be a mask-style reset such
-as TrajDiffuser.inpainter (the MCMC kernels find the entries it fixes by probing it once and
-move only the others). All randomness is drawn from `generator`.
+`timesteps` (the 0-based levels to visit, high to low) is chosen outside:
+sampling_plan.timesteps(schedule, plan), or sampling_plan.ddim_timesteps(T, n). x may have any
+shape (N, ...). `inpaint(x)` resets the known entries and is applied to the start, after every
+reverse step and after every MCMC step; it must be a mask-style reset such as
+TrajDiffuser.inpainter (the MCMC kernels find the entries it fixes by probing it once and move
+only the others). All randomness is drawn from `generator`. The options' defaults are the
+sampling plan's (sampling_plan.py: MCMC_STEPS, STEP_SIZE, STEP_SCALE, LEAPFROG, MCMC_ETA).
 
 Scaling of the MCMC targets. With eps = grad_x E (compose/energy.py), level t has
 
@@ -17,13 +21,13 @@ Scaling of the MCMC targets. With eps = grad_x E (compose/energy.py), level t ha
 and U_t is the negative log density in MALA's and HMC's Metropolis tests. For a trained model
 E is only known up to a constant per level, which cancels in the tests (same t on both sides).
 
-Annealed MCMC (sample_ula / sample_mala / sample_hmc): a reverse step (DDIM with `eta`; with
-steps = T and eta = 1 it is DDPM ancestral sampling) from level i to the next level i', then
-`mcmc_steps` MCMC steps targeting p_{i'}; the last reverse step, to the data, has no MCMC.
-Step size at level t, h_t (mcmc_step_sizes):
-    "beta"     h_t = step_size * beta_t        (default: the DDPM drift is a Langevin drift of
-                                                step beta_t on p_t; Du et al. scale with beta_t too)
-    "sigma2"   h_t = step_size * (1 - alpha_bar_t)
+Annealed MCMC (sample_ula / sample_mala / sample_hmc): a reverse step (diffusion/samplers.py's
+ddim_step with `eta`; over all T levels with eta = 1 it is DDPM ancestral sampling) from level i
+to the next level i', then `mcmc_steps` MCMC steps targeting p_{i'}; the last reverse step, to
+the data, has no MCMC. Step size at level t, h_t (mcmc_step_sizes):
+    "sigma2"   h_t = step_size * (1 - alpha_bar_t)   (the default)
+    "beta"     h_t = step_size * beta_t   (the DDPM drift is a Langevin drift of step beta_t on
+                                           p_t; Du et al. scale with beta_t too)
     "constant" h_t = step_size
     or a (T,) tensor of step sizes used as is.
 ULA:  x' = x - h grad U + sqrt(2h) xi (no correction).
@@ -41,8 +45,9 @@ from collections.abc import Callable
 
 import torch
 
-from ..diffusion.samplers import ddim_timesteps, sample_ddim, sample_ddpm
+from ..diffusion.samplers import EPS_SAMPLERS, ddim_step, randn_like, steps_of
 from ..diffusion.schedule import NoiseSchedule
+from ..sampling_plan import DDIM_ETA, LEAPFROG, MCMC_ETA, MCMC_STEPS, REVERSE_METHODS, STEP_SCALE, STEP_SIZE
 from .energy import Energy
 
 Inpaint = Callable[[torch.Tensor], torch.Tensor]
@@ -63,10 +68,6 @@ def _sq(x: torch.Tensor) -> torch.Tensor:
     return x.pow(2).flatten(1).sum(dim=1)
 
 
-def _steps_of(x: torch.Tensor, i: int) -> torch.Tensor:
-    return torch.full((x.shape[0],), i, dtype=torch.long, device=x.device)
-
-
 def free_entries(inpaint: Inpaint | None, x: torch.Tensor) -> torch.Tensor:
     """1 where inpaint leaves x alone, 0 where it resets it (found by probing it at x and x + 1)."""
     if inpaint is None:
@@ -74,8 +75,8 @@ def free_entries(inpaint: Inpaint | None, x: torch.Tensor) -> torch.Tensor:
     return (inpaint(x) != inpaint(x + 1.0)).to(x.dtype)
 
 
-def mcmc_step_sizes(schedule: NoiseSchedule, step_size: float | torch.Tensor = 1.0,
-                    scale: str = "beta") -> torch.Tensor:
+def mcmc_step_sizes(schedule: NoiseSchedule, step_size: float | torch.Tensor = STEP_SIZE,
+                    scale: str = STEP_SCALE) -> torch.Tensor:
     """h_t for every level t (T,) (see the module docstring)."""
     if isinstance(step_size, torch.Tensor) and step_size.dim() == 1:
         if step_size.shape[0] != schedule.T:
@@ -91,34 +92,16 @@ def mcmc_step_sizes(schedule: NoiseSchedule, step_size: float | torch.Tensor = 1
 # reverse diffusion on the composed eps (the paper's method)
 # ---------------------------------------------------------------------------------------
 
-def sample_reverse(energy: Energy, x: torch.Tensor, schedule: NoiseSchedule, steps: int | None = None,
+def sample_reverse(energy: Energy, x: torch.Tensor, schedule: NoiseSchedule, timesteps: list[int], *,
                    generator: torch.Generator | None = None, inpaint: Inpaint | None = None,
-                   callback=None, method: str = "ddim", eta: float = 0.0, clip_x0: Clip | None = None) -> torch.Tensor:
-    """DDIM (default, 20 steps) or DDPM reverse diffusion with eps = grad_x E of the composite."""
-    if method == "ddim":
-        return sample_ddim(energy.eps, x, schedule, steps=steps or 20, generator=generator,
-                           inpaint=inpaint, callback=callback, eta=eta, clip_x0=clip_x0)
-    if method == "ddpm":
-        return sample_ddpm(energy.eps, x, schedule, steps=steps, generator=generator, inpaint=inpaint,
-                           callback=callback, clip_x0=clip_x0)
-    raise ValueError(f"method must be 'ddim' or 'ddpm', got {method!r}")
-
-
-def reverse_step(x: torch.Tensor, eps: torch.Tensor, schedule: NoiseSchedule, i: int, i_next: int | None,
-                 eta: float, generator: torch.Generator | None, clip_x0: Clip | None = None) -> torch.Tensor:
-    """One DDIM step from level i to level i_next (None: to the data, alpha_bar = 1)."""
-    ab = schedule.alpha_bar[i].to(x)
-    ab_next = schedule.alpha_bar[i_next].to(x) if i_next is not None else torch.ones((), dtype=x.dtype, device=x.device)
-    x0 = (x - (1 - ab).sqrt() * eps) / ab.sqrt()
-    if clip_x0 is not None:  # as diffusion/samplers.py: clamp x0, keep eps consistent with it
-        x0 = clip_x0(x0)
-        eps = (x - ab.sqrt() * x0) / (1 - ab).sqrt()
-    sigma = eta * ((1 - ab_next) / (1 - ab) * (1 - ab / ab_next)).clamp(min=0).sqrt()
-    direction = (1 - ab_next - sigma**2).clamp(min=0).sqrt() * eps
-    out = ab_next.sqrt() * x0 + direction
-    if eta > 0 and i_next is not None:
-        out = out + sigma * torch.randn(x.shape, generator=generator, dtype=x.dtype, device=x.device)
-    return out
+                   clip_x0: Clip | None = None, callback=None, method: str = "ddim",
+                   eta: float = DDIM_ETA) -> torch.Tensor:
+    """Reverse diffusion (DDIM, or DDPM over all T steps) with eps = grad_x E of the composite."""
+    if method not in REVERSE_METHODS:
+        raise ValueError(f"method must be 'ddim' or 'ddpm', got {method!r}")
+    extra = {"eta": eta} if method == "ddim" else {}
+    return EPS_SAMPLERS[method](energy.eps, x, schedule, timesteps, generator=generator, inpaint=inpaint,
+                                clip_x0=clip_x0, callback=callback, **extra)
 
 
 # ---------------------------------------------------------------------------------------
@@ -130,10 +113,6 @@ def _u_and_grad(energy: Energy, x: torch.Tensor, t: torch.Tensor, sigma: torch.T
     """U = E / sigma (N,), grad U = eps / sigma, and the (E, eps) cache at x."""
     e, eps = cache if cache is not None else energy.energy_and_eps(x, t)
     return e / sigma, eps / _per_sample(sigma, eps), (e, eps)
-
-
-def _randn(x: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
-    return torch.randn(x.shape, generator=generator, dtype=x.dtype, device=x.device)
 
 
 def _metropolis(log_alpha: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
@@ -154,7 +133,7 @@ def ula_step(energy: Energy, x: torch.Tensor, t: torch.Tensor, h: float, sigma: 
              generator: torch.Generator | None, free: torch.Tensor, cache: Cache = None):
     """Unadjusted Langevin: x - h grad U + sqrt(2h) xi on the free entries; always 'accepted'."""
     _, grad, _ = _u_and_grad(energy, x, t, sigma, cache)
-    x_new = x + free * (-h * grad + math.sqrt(2 * h) * _randn(x, generator))
+    x_new = x + free * (-h * grad + math.sqrt(2 * h) * randn_like(x, generator))
     return x_new, torch.ones(x.shape[0], dtype=torch.bool, device=x.device), None
 
 
@@ -165,7 +144,7 @@ def mala_step(energy: Energy, x: torch.Tensor, t: torch.Tensor, h: float, sigma:
     Proposal q(y | x) = N(x - h grad U(x), 2h I) on the free entries; the test uses U = E / sigma.
     """
     u, grad, cache = _u_and_grad(energy, x, t, sigma, cache)
-    y = x + free * (-h * grad + math.sqrt(2 * h) * _randn(x, generator))
+    y = x + free * (-h * grad + math.sqrt(2 * h) * randn_like(x, generator))
     u_y, grad_y, cache_y = _u_and_grad(energy, y, t, sigma, None)
     log_q_fwd = -_sq(free * (y - x + h * grad)) / (4 * h)  # log q(y | x) + const
     log_q_bwd = -_sq(free * (x - y + h * grad_y)) / (4 * h)  # log q(x | y) + const
@@ -174,14 +153,14 @@ def mala_step(energy: Energy, x: torch.Tensor, t: torch.Tensor, h: float, sigma:
 
 
 def hmc_step(energy: Energy, x: torch.Tensor, t: torch.Tensor, h: float, sigma: torch.Tensor,
-             generator: torch.Generator | None, free: torch.Tensor, cache: Cache = None, leapfrog: int = 3):
+             generator: torch.Generator | None, free: torch.Tensor, cache: Cache = None, leapfrog: int = LEAPFROG):
     """Hamiltonian Monte Carlo (Duane et al. 1987; Neal 2011): unit mass, `leapfrog` steps of
     size sqrt(2h), accepted or rejected per sample on H = U + |p|^2 / 2."""
     if leapfrog < 1:
         raise ValueError(f"leapfrog must be >= 1, got {leapfrog}")
     step = math.sqrt(2 * h)
     u, grad, cache = _u_and_grad(energy, x, t, sigma, cache)
-    p = free * _randn(x, generator)
+    p = free * randn_like(x, generator)
     h_start = u + 0.5 * _sq(p)
     y = x
     p = p - 0.5 * step * free * grad
@@ -200,25 +179,25 @@ KERNELS = {"ula": ula_step, "mala": mala_step, "hmc": hmc_step}
 # annealed MCMC: reverse steps with MCMC at every intermediate level
 # ---------------------------------------------------------------------------------------
 
-def _annealed(kernel, energy: Energy, x: torch.Tensor, schedule: NoiseSchedule, steps: int | None,
-              generator: torch.Generator | None, inpaint: Inpaint | None, callback, mcmc_steps: int,
-              step_size: float | torch.Tensor, step_scale: str, eta: float, stats: dict | None,
-              clip_x0: Clip | None = None, **kernel_options) -> torch.Tensor:
+def _annealed(kernel, energy: Energy, x: torch.Tensor, schedule: NoiseSchedule, timesteps: list[int], *,
+              generator: torch.Generator | None, inpaint: Inpaint | None, clip_x0: Clip | None, callback,
+              mcmc_steps: int, step_size: float | torch.Tensor, step_scale: str, eta: float, stats: dict | None,
+              **kernel_options) -> torch.Tensor:
     if mcmc_steps < 0:
         raise ValueError(f"mcmc_steps must be >= 0, got {mcmc_steps}")
     free = free_entries(inpaint, x)
     inpaint = inpaint or _identity
     x = inpaint(x)
     hs = mcmc_step_sizes(schedule, step_size, step_scale)
-    ts = ddim_timesteps(schedule.T, steps or schedule.T)
     levels, sizes, rates = [], [], []
     accepted_total = torch.zeros(x.shape[0], dtype=torch.float64, device=x.device)
-    for j, i in enumerate(ts):
-        i_next = ts[j + 1] if j + 1 < len(ts) else None
-        x = inpaint(reverse_step(x, energy.eps(x, _steps_of(x, i)), schedule, i, i_next, eta, generator, clip_x0))
+    for j, i in enumerate(timesteps):
+        i_next = timesteps[j + 1] if j + 1 < len(timesteps) else None
+        eps = energy.eps(x, steps_of(x, i))
+        x = inpaint(ddim_step(x, eps, schedule, i, i_next, eta=eta, generator=generator, clip_x0=clip_x0))
         if i_next is not None and mcmc_steps > 0:
-            t = _steps_of(x, i_next)
-            sigma = (1 - schedule.alpha_bar[i_next]).sqrt().to(x).expand(x.shape[0])
+            t = steps_of(x, i_next)
+            sigma = schedule.sigma[i_next].to(x).expand(x.shape[0])
             h = float(hs[i_next])
             accepted, cache = torch.zeros_like(accepted_total), None
             for _ in range(mcmc_steps):
@@ -241,34 +220,38 @@ def _annealed(kernel, energy: Energy, x: torch.Tensor, schedule: NoiseSchedule, 
     return x
 
 
-def sample_ula(energy: Energy, x: torch.Tensor, schedule: NoiseSchedule, steps: int | None = None,
-               generator: torch.Generator | None = None, inpaint: Inpaint | None = None, callback=None,
-               mcmc_steps: int = 10, step_size: float | torch.Tensor = 1.0, step_scale: str = "beta",
-               eta: float = 1.0, stats: dict | None = None, clip_x0: Clip | None = None) -> torch.Tensor:
-    """Annealed ULA (Du et al. 2023): `steps` reverse levels (default all T), `mcmc_steps` ULA
-    steps at each intermediate level."""
-    return _annealed(ula_step, energy, x, schedule, steps, generator, inpaint, callback, mcmc_steps,
-                     step_size, step_scale, eta, stats, clip_x0)
+def sample_ula(energy: Energy, x: torch.Tensor, schedule: NoiseSchedule, timesteps: list[int], *,
+               generator: torch.Generator | None = None, inpaint: Inpaint | None = None,
+               clip_x0: Clip | None = None, callback=None, mcmc_steps: int = MCMC_STEPS,
+               step_size: float | torch.Tensor = STEP_SIZE, step_scale: str = STEP_SCALE, eta: float = MCMC_ETA,
+               stats: dict | None = None) -> torch.Tensor:
+    """Annealed ULA (Du et al. 2023): `mcmc_steps` unadjusted Langevin steps at each intermediate level."""
+    return _annealed(ula_step, energy, x, schedule, timesteps, generator=generator, inpaint=inpaint, clip_x0=clip_x0,
+                     callback=callback, mcmc_steps=mcmc_steps, step_size=step_size, step_scale=step_scale, eta=eta,
+                     stats=stats)
 
 
-def sample_mala(energy: Energy, x: torch.Tensor, schedule: NoiseSchedule, steps: int | None = None,
-                generator: torch.Generator | None = None, inpaint: Inpaint | None = None, callback=None,
-                mcmc_steps: int = 10, step_size: float | torch.Tensor = 1.0, step_scale: str = "beta",
-                eta: float = 1.0, stats: dict | None = None, clip_x0: Clip | None = None) -> torch.Tensor:
-    """Annealed MALA (Du et al. 2023), per-sample Metropolis test on U_t = E / sigma_t."""
-    return _annealed(mala_step, energy, x, schedule, steps, generator, inpaint, callback, mcmc_steps,
-                     step_size, step_scale, eta, stats, clip_x0)
+def sample_mala(energy: Energy, x: torch.Tensor, schedule: NoiseSchedule, timesteps: list[int], *,
+                generator: torch.Generator | None = None, inpaint: Inpaint | None = None,
+                clip_x0: Clip | None = None, callback=None, mcmc_steps: int = MCMC_STEPS,
+                step_size: float | torch.Tensor = STEP_SIZE, step_scale: str = STEP_SCALE, eta: float = MCMC_ETA,
+                stats: dict | None = None) -> torch.Tensor:
+    """Annealed MALA (Du et al. 2023): per-sample Metropolis test on U_t = E / sigma_t."""
+    return _annealed(mala_step, energy, x, schedule, timesteps, generator=generator, inpaint=inpaint, clip_x0=clip_x0,
+                     callback=callback, mcmc_steps=mcmc_steps, step_size=step_size, step_scale=step_scale, eta=eta,
+                     stats=stats)
 
 
-def sample_hmc(energy: Energy, x: torch.Tensor, schedule: NoiseSchedule, steps: int | None = None,
-               generator: torch.Generator | None = None, inpaint: Inpaint | None = None, callback=None,
-               mcmc_steps: int = 10, step_size: float | torch.Tensor = 1.0, step_scale: str = "beta",
-               eta: float = 1.0, stats: dict | None = None, leapfrog: int = 3, clip_x0: Clip | None = None
-               ) -> torch.Tensor:
+def sample_hmc(energy: Energy, x: torch.Tensor, schedule: NoiseSchedule, timesteps: list[int], *,
+               generator: torch.Generator | None = None, inpaint: Inpaint | None = None,
+               clip_x0: Clip | None = None, callback=None, mcmc_steps: int = MCMC_STEPS,
+               step_size: float | torch.Tensor = STEP_SIZE, step_scale: str = STEP_SCALE, eta: float = MCMC_ETA,
+               stats: dict | None = None, leapfrog: int = LEAPFROG) -> torch.Tensor:
     """Annealed HMC (Du et al. 2023): `leapfrog` leapfrog steps of size sqrt(2 h_t) per move,
     per-sample Metropolis test on H = E / sigma_t + |p|^2 / 2."""
-    return _annealed(hmc_step, energy, x, schedule, steps, generator, inpaint, callback, mcmc_steps,
-                     step_size, step_scale, eta, stats, clip_x0, leapfrog=leapfrog)
+    return _annealed(hmc_step, energy, x, schedule, timesteps, generator=generator, inpaint=inpaint, clip_x0=clip_x0,
+                     callback=callback, mcmc_steps=mcmc_steps, step_size=step_size, step_scale=step_scale, eta=eta,
+                     stats=stats, leapfrog=leapfrog)
 
 
-SAMPLERS = {"reverse": sample_reverse, "ula": sample_ula, "mala": sample_mala, "hmc": sample_hmc}
+ENERGY_SAMPLERS = {"reverse": sample_reverse, "ula": sample_ula, "mala": sample_mala, "hmc": sample_hmc}

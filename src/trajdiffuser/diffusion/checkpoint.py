@@ -5,7 +5,7 @@ MODEL_DIR/
                         training summary
     model.safetensors   EMA network weights ("net.*") and the scaler's arrays ("scaler.*")
     train_state.*       (training only) raw weights, EMA, Adam moments and the step, for resume
-    distilled/          (optional) the one-step student of the few-step sampler (distill.py)
+    distilled/          (optional) the one-step student of the few-step sampler (student.py)
 
 The shipped model lives in the package (trajdiffuser/models/default) and is what
 `load_model(None)` returns.
@@ -70,7 +70,7 @@ def load_model(model_dir: str | Path | None = None) -> TrajDiffuser:
         raise ModelError(f"{model_dir}: the weights do not match the model description ({first})") from None
     if scaler.K != cfg.K:
         raise ModelError(f"{model_dir}: scaler is for K = {scaler.K} nodes but the network for K = {cfg.K}")
-    from .distill import load_student
+    from .student import load_student
 
     return TrajDiffuser(net, scaler, schedule, doc, student=load_student(model_dir))
 

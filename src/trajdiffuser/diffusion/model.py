@@ -22,10 +22,10 @@ from ..threads import limited
 from .networks import EnergyModel, NetConfig
 from ..layout import N_ROWS, N_STATE
 from .representation import N_CHANNELS, TrajectoryScaler, boundary_mask, final_values, limits_of
-from .samplers import SAMPLERS
+from ..sampling_plan import SamplingPlan, resolve_plan, timesteps
+from .samplers import EPS_SAMPLERS
 from .schedule import NoiseSchedule, cosine_schedule
 
-SAMPLER_STEPS = {"ddim": 20, "ddpm": 1000, "distilled": 1}  # each sampler's default number of steps
 PROJECT_T_F_WEIGHT = 0.1  # measured: t_f moves 10x less in the weighted norm, so samples keep their t_f (docs/benchmarks.md)
 
 
@@ -43,7 +43,7 @@ class SampleResult:
 class TrajDiffuser:
     def __init__(self, net: EnergyModel, scaler: TrajectoryScaler, schedule: NoiseSchedule,
                  meta: dict | None = None, student=None) -> None:
-        self.net = net.eval()
+        self.net = net.eval().use_schedule(schedule)  # the network's sigma_t is this schedule's
         self.scaler = scaler
         self.schedule = schedule
         self.meta = meta or {}
@@ -104,21 +104,21 @@ class TrajDiffuser:
         that many Gauss-Newton steps of each sample onto the nonlinear dynamics afterwards
         (projection.py; needs a problem), weighted by this model's scales. `boundary` False:
         the problem's vehicle limits condition the samples, but their initial and final states
-        are drawn too (trajectories of that vehicle from anywhere)."""
+        are drawn too (trajectories of that vehicle from anywhere). `sampler` and `steps` are
+        resolved by sampling_plan.resolve_plan (steps None: the sampler's default)."""
         if not boundary and (problem is None or project or sampler == "distilled"):
             raise UserError("boundary=False conditions on a problem's vehicle limits: it needs a problem, and "
                             "neither projection nor the distilled sampler (both need the boundary values)")
         check_projectable(problem, project)
-        self._check_sampler(sampler, problem, steps)
+        plan = self._plan(sampler, problem, steps)
         check_sample_count(n)
         check_problem_shape(self, problem)
-        steps = steps or SAMPLER_STEPS[sampler]
+        steps = plan.steps
         t0 = time.perf_counter()
         generator = torch.Generator().manual_seed(int(seed))
         x = torch.randn((n, N_CHANNELS, self.K), generator=generator)
         # in chunks: memory stays bounded, and a call of <= SAMPLE_CHUNK samples is one batch
-        x = torch.cat([self._reverse(chunk, problem, boundary, sampler, steps, generator)
-                       for chunk in x.split(SAMPLE_CHUNK)])
+        x = torch.cat([self._reverse(chunk, problem, boundary, plan, generator) for chunk in x.split(SAMPLE_CHUNK)])
         z, t_f = self.scaler.decode(x)
         stats = {}
         if problem is not None and boundary:
@@ -127,15 +127,15 @@ class TrajDiffuser:
             stats["projection_defects"] = self.project(problem, z, t_f, project)
         return SampleResult(z, t_f, time.perf_counter() - t0, sampler, steps, problem is not None, stats)
 
-    def _reverse(self, x: torch.Tensor, problem: Problem | None, boundary: bool, sampler: str, steps: int,
+    def _reverse(self, x: torch.Tensor, problem: Problem | None, boundary: bool, plan: SamplingPlan,
                  generator: torch.Generator) -> torch.Tensor:
         """One batch of start noise -> scaled samples."""
         n = len(x)
         cond, inpaint = self.condition(problem, n), self.inpainter(problem if boundary else None, n)
-        if sampler == "distilled":
+        if plan.sampler == "distilled":
             return self.student.draw(x, cond, inpaint or (lambda v: v), self.scaler.clip_x0())
-        return SAMPLERS[sampler](self.eps_fn(cond), x, self.schedule, steps=steps, generator=generator,
-                                 inpaint=inpaint, clip_x0=self.scaler.clip_x0())
+        return EPS_SAMPLERS[plan.sampler](self.eps_fn(cond), x, self.schedule, timesteps(self.schedule, plan),
+                                          generator=generator, inpaint=inpaint, clip_x0=self.scaler.clip_x0())
 
     def project(self, problem: Problem, z: np.ndarray, t_f: np.ndarray, iterations: int) -> list[list[float]]:
         """Project physical samples (N, 17, K), (N,) onto the dynamics in place (projection.py),
@@ -157,20 +157,16 @@ class TrajDiffuser:
         self.project(problem, zs, t_fs, iterations)
         return zs[0], float(t_fs[0])
 
-    def _check_sampler(self, sampler: str, problem: Problem | None, steps: int | None) -> None:
-        allowed = [*SAMPLERS, "distilled"]
-        if sampler not in allowed:
-            raise ValueError(f"sampler '{sampler}' is not known (allowed: {', '.join(allowed)})")
-        if sampler != "distilled":
-            return
-        if self.student is None:
-            raise UserError("sampler 'distilled': this model has no distilled sampler (MODEL_DIR/distilled; "
-                             "make one with `trajdiffuser distill`)")
-        if problem is None:
+    def _plan(self, sampler: str, problem: Problem | None, steps: int | None) -> SamplingPlan:
+        """The plan of this model's own sampler `sampler` (ddim | ddpm | distilled)."""
+        if sampler not in EPS_SAMPLERS and sampler != "distilled":
+            raise UserError(f"sampler '{sampler}' is not known (allowed: {', '.join([*EPS_SAMPLERS, 'distilled'])}; "
+                            "reverse / ula / mala / hmc sample an energy: compose.draw)")
+        plan = resolve_plan(self, sampler, steps)
+        if plan.sampler == "distilled" and problem is None:
             raise UserError("sampler 'distilled' draws conditioned samples only (it was distilled for warm "
                              "starts); give a problem, or use ddim / ddpm")
-        if steps not in (None, 1):
-            raise UserError(f"sampler 'distilled' takes one step, got steps={steps}")
+        return plan
 
 
 # Samples per batch: the energy's gradient keeps ~0.2 MB of activations per sample, so a batch of
@@ -209,4 +205,5 @@ def impose_boundary(z: np.ndarray, problem: Problem) -> None:
 
 
 def build(cfg: NetConfig, scaler: TrajectoryScaler, T: int = 1000) -> TrajDiffuser:
-    return TrajDiffuser(EnergyModel(cfg), scaler, cosine_schedule(T))
+    schedule = cosine_schedule(T)
+    return TrajDiffuser(EnergyModel(cfg, schedule), scaler, schedule)

@@ -36,7 +36,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from .representation import N_CHANNELS, N_COND
-from .schedule import cosine_schedule
+from .schedule import NoiseSchedule, cosine_schedule
 
 
 @dataclass(frozen=True)
@@ -234,17 +234,27 @@ def cpu_kernels_for(x: torch.Tensor):
 
 
 class EnergyModel(nn.Module):
-    """E_theta(x, t, c) = 1/2 |h_theta(x, t, c)|^2 and eps_theta = grad E / sigma_t."""
+    """E_theta(x, t, c) = 1/2 |h_theta(x, t, c)|^2 and eps_theta = grad E / sigma_t.
 
-    def __init__(self, cfg: NetConfig, T: int = 1000) -> None:
+    sigma_t = sqrt(1 - alpha_bar_t) is the noise schedule's (NoiseSchedule.sigma), the one the
+    model is trained and sampled with: `schedule`, or, where none is given yet, the default
+    cosine one; a TrajDiffuser binds its own (the checkpoint's, model.json) with use_schedule,
+    so that the sampler's alpha_bar and the network's sigma are one schedule."""
+
+    def __init__(self, cfg: NetConfig, schedule: NoiseSchedule | None = None) -> None:
         super().__init__()
         if cfg.arch not in BACKBONES:
             raise ValueError(f"arch '{cfg.arch}' is not known (allowed: {', '.join(BACKBONES)})")
         self.cfg = cfg
         self.backbone = BACKBONES[cfg.arch](cfg)
-        # sigma_t = sqrt(1 - alpha_bar_t) of the cosine schedule (a constant: not in the state dict)
-        self.register_buffer("sigma", (1 - cosine_schedule(T).alpha_bar).sqrt(), persistent=False)
+        # a constant of the schedule: not in the state dict
+        self.register_buffer("sigma", (schedule or cosine_schedule()).sigma, persistent=False)
         self.rows = None if cfg.rows is None else list(cfg.rows)
+
+    def use_schedule(self, schedule: NoiseSchedule) -> "EnergyModel":
+        """Take sigma_t from `schedule` (keeping the buffer's dtype and device); returns self."""
+        self.sigma = schedule.sigma.to(self.sigma)
+        return self
 
     def energy(self, x: torch.Tensor, t: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
         """(N,) energies, 1/2 |x - f|^2 with f = x - h: 1/2 |h(x, t, c)|^2 (on cfg.rows of x)."""

@@ -1,13 +1,20 @@
-"""Reverse-diffusion samplers. Each is one function with the same signature:
+"""Reverse-diffusion samplers of a noise prediction. Each is one function with the same signature
+(after k-diffusion's k_diffusion/sampling.py, whose samplers take their sigmas from outside):
 
-    sampler(eps_fn, x, schedule, steps, generator, inpaint=None, callback=None, clip_x0=None) -> x_0
+    sample_x(eps_fn, x, schedule, timesteps, *, generator=None, inpaint=None, clip_x0=None,
+             callback=None, ...) -> x_0
 
 eps_fn(x, t) returns the predicted noise for a batch at 0-based step indices t (a tensor of
-shape (N,)); `x` is the starting noise x_T; `inpaint(x)` resets the known entries (boundary
-conditions) and is applied to the start and after every step; `generator` (torch.Generator)
-makes the run deterministic; `clip_x0` clamps each step's prediction of x_0 (the scaler's
-data bounds): both samplers are written in terms of that prediction, so the clamp acts on
-every step. Everything runs in the scaled image space.
+shape (N,)); `x` is the starting noise x_T; `timesteps` the 0-based steps to visit, high to low,
+chosen outside (sampling_plan.timesteps for a plan, sampling_plan.ddim_timesteps for a number);
+`inpaint(x)` resets the known entries (boundary conditions) and is applied to the start and
+after every step; `generator` (torch.Generator) makes the run deterministic; `clip_x0` clamps
+each step's prediction of x_0 (the scaler's data bounds): both updates are written in terms of
+that prediction, so the clamp acts on every step; `callback(i, x)` sees x after the step from
+level i. Everything runs in the scaled image space.
+
+Each algorithm's update is one step function (ddim_step, ddpm_step); compose/mcmc.py's reverse
+and annealed MCMC samplers use the same ones.
 """
 
 from __future__ import annotations
@@ -17,7 +24,7 @@ from typing import Callable
 import torch
 
 from ..errors import UserError
-
+from ..sampling_plan import DDIM_ETA
 from .schedule import NoiseSchedule
 
 EpsFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
@@ -29,66 +36,80 @@ def _identity(x: torch.Tensor) -> torch.Tensor:
     return x
 
 
+def steps_of(x: torch.Tensor, i: int) -> torch.Tensor:
+    """The step index i for every sample of x, (N,) long."""
+    return torch.full((x.shape[0],), i, dtype=torch.long, device=x.device)
+
+
+def randn_like(x: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
+    return torch.randn(x.shape, generator=generator, dtype=x.dtype, device=x.device)
+
+
 def predict_x0(x: torch.Tensor, eps: torch.Tensor, alpha_bar: torch.Tensor, clip_x0: Clip | None) -> torch.Tensor:
     """x_0 = (x_t - sqrt(1 - alpha_bar) eps) / sqrt(alpha_bar), clamped by clip_x0."""
     x0 = (x - (1 - alpha_bar).sqrt() * eps) / alpha_bar.sqrt()
     return clip_x0(x0) if clip_x0 is not None else x0
 
 
-def sample_ddpm(eps_fn: EpsFn, x: torch.Tensor, schedule: NoiseSchedule, steps: int | None = None,
+def ddim_step(x: torch.Tensor, eps: torch.Tensor, schedule: NoiseSchedule, i: int, i_next: int | None, *,
+              eta: float = DDIM_ETA, generator: torch.Generator | None = None,
+              clip_x0: Clip | None = None) -> torch.Tensor:
+    """One DDIM step (Song et al. 2021) from level i to level i_next (None: to the data,
+    alpha_bar = 1), given the noise prediction eps at x; eta = 0 is deterministic, eta = 1
+    DDPM-like. A clamped x_0 is followed by the eps consistent with it."""
+    ab = schedule.alpha_bar[i].to(x)
+    ab_next = schedule.alpha_bar[i_next].to(x) if i_next is not None else torch.ones((), dtype=x.dtype, device=x.device)
+    x0 = predict_x0(x, eps, ab, clip_x0)
+    if clip_x0 is not None:
+        eps = (x - ab.sqrt() * x0) / (1 - ab).sqrt()
+    sigma = eta * ((1 - ab_next) / (1 - ab) * (1 - ab / ab_next)).clamp(min=0).sqrt()
+    out = ab_next.sqrt() * x0 + (1 - ab_next - sigma**2).clamp(min=0).sqrt() * eps
+    if eta > 0 and i_next is not None:
+        out = out + sigma * randn_like(x, generator)
+    return out
+
+
+def ddpm_step(x: torch.Tensor, eps: torch.Tensor, schedule: NoiseSchedule, i: int, *,
+              generator: torch.Generator | None = None, clip_x0: Clip | None = None) -> torch.Tensor:
+    """One DDPM ancestral step (Ho et al. 2020) from level i to level i - 1 (i = 0: to the data,
+    no noise). The posterior mean is taken in its x_0 form, mu = c0 x_0 + c1 x_t (equal to the
+    eps form without clipping)."""
+    ab, ab_prev = schedule.alpha_bar[i], schedule.alpha_bar_prev[i]
+    x0 = predict_x0(x, eps, ab, clip_x0)
+    mean = (ab_prev.sqrt() * schedule.betas[i] * x0 + schedule.alphas[i].sqrt() * (1 - ab_prev) * x) / (1 - ab)
+    if i == 0:
+        return mean
+    return mean + schedule.posterior_variance()[i].sqrt() * randn_like(x, generator)
+
+
+def sample_ddpm(eps_fn: EpsFn, x: torch.Tensor, schedule: NoiseSchedule, timesteps: list[int], *,
                 generator: torch.Generator | None = None, inpaint: Inpaint | None = None,
-                callback=None, clip_x0: Clip | None = None) -> torch.Tensor:
-    """DDPM ancestral sampling (Ho et al. 2020) over all T steps; `steps` must be None or T.
-    The posterior mean is taken in its x_0 form, mu = c0 x_0 + c1 x_t (equal to the eps form
-    without clipping)."""
-    if steps not in (None, schedule.T):
-        raise UserError(f"DDPM runs all T = {schedule.T} steps; use DDIM for fewer (got steps={steps})")
+                clip_x0: Clip | None = None, callback=None) -> torch.Tensor:
+    """DDPM ancestral sampling (Ho et al. 2020); `timesteps` must be all T steps, T - 1 to 0."""
+    if list(timesteps) != list(range(schedule.T - 1, -1, -1)):
+        raise UserError(f"DDPM runs all T = {schedule.T} steps; use DDIM for fewer (got steps={len(timesteps)})")
     inpaint = inpaint or _identity
     x = inpaint(x)
-    var = schedule.posterior_variance()
-    for i in reversed(range(schedule.T)):
-        t = torch.full((x.shape[0],), i, dtype=torch.long)
-        ab, ab_prev = schedule.alpha_bar[i], schedule.alpha_bar_prev[i]
-        x0 = predict_x0(x, eps_fn(x, t), ab, clip_x0)
-        mean = (ab_prev.sqrt() * schedule.betas[i] * x0 + schedule.alphas[i].sqrt() * (1 - ab_prev) * x) / (1 - ab)
-        noise = torch.randn(x.shape, generator=generator) if i > 0 else torch.zeros_like(x)
-        x = inpaint(mean + var[i].sqrt() * noise)
+    for i in timesteps:
+        x = inpaint(ddpm_step(x, eps_fn(x, steps_of(x, i)), schedule, i, generator=generator, clip_x0=clip_x0))
         if callback is not None:
             callback(i, x)
     return x
 
 
-def ddim_timesteps(T: int, steps: int) -> list[int]:
-    """`steps` 0-based step indices, evenly spaced and leading (0, T/steps, ..., T - T/steps;
-    Song et al.'s DDIM): the first step is at 950 of 1000, not 999, because the cosine
-    schedule's last level (alpha_bar ~ 2e-9) would amplify the noise-prediction error of the
-    first x_0 estimate ~2e4-fold. Returned from high to low."""
-    if not 1 <= steps <= T:
-        raise UserError(f"steps must be in [1, {T}], got {steps}")
-    return sorted({round(i * T / steps) for i in range(steps)}, reverse=True)
-
-
-def sample_ddim(eps_fn: EpsFn, x: torch.Tensor, schedule: NoiseSchedule, steps: int | None = 20,
+def sample_ddim(eps_fn: EpsFn, x: torch.Tensor, schedule: NoiseSchedule, timesteps: list[int], *,
                 generator: torch.Generator | None = None, inpaint: Inpaint | None = None,
-                callback=None, clip_x0: Clip | None = None, eta: float = 0.0) -> torch.Tensor:
-    """DDIM (Song et al. 2021) on a uniform sub-sequence of `steps` steps; eta = 0 is deterministic
-    given x_T, eta = 1 is DDPM-like."""
+                clip_x0: Clip | None = None, callback=None, eta: float = DDIM_ETA) -> torch.Tensor:
+    """DDIM (Song et al. 2021) over `timesteps`; eta = 0 is deterministic given x_T, eta = 1 is DDPM-like."""
     inpaint = inpaint or _identity
     x = inpaint(x)
-    ts = ddim_timesteps(schedule.T, steps or 20)
-    for j, i in enumerate(ts):
-        t = torch.full((x.shape[0],), i, dtype=torch.long)
-        ab = schedule.alpha_bar[i]
-        ab_prev = schedule.alpha_bar[ts[j + 1]] if j + 1 < len(ts) else torch.tensor(1.0)
-        x0 = predict_x0(x, eps_fn(x, t), ab, clip_x0)
-        eps = (x - ab.sqrt() * x0) / (1 - ab).sqrt()  # consistent with the clamped x0
-        sigma = eta * ((1 - ab_prev) / (1 - ab) * (1 - ab / ab_prev)).clamp(min=0).sqrt()
-        direction = (1 - ab_prev - sigma**2).clamp(min=0).sqrt() * eps
-        noise = torch.randn(x.shape, generator=generator) if eta > 0 and j + 1 < len(ts) else 0.0
-        x = inpaint(ab_prev.sqrt() * x0 + direction + sigma * noise)
+    for j, i in enumerate(timesteps):
+        i_next = timesteps[j + 1] if j + 1 < len(timesteps) else None
+        x = inpaint(ddim_step(x, eps_fn(x, steps_of(x, i)), schedule, i, i_next, eta=eta, generator=generator,
+                              clip_x0=clip_x0))
         if callback is not None:
             callback(i, x)
     return x
 
 
-SAMPLERS = {"ddpm": sample_ddpm, "ddim": sample_ddim}
+EPS_SAMPLERS = {"ddim": sample_ddim, "ddpm": sample_ddpm}  # samplers of a noise prediction, by name

@@ -21,6 +21,11 @@ class NoiseSchedule:
     alpha_bar: torch.Tensor  # prod_{s <= t} alpha_s
     alpha_bar_prev: torch.Tensor  # alpha_bar_{t-1}, with alpha_bar_0 = 1
 
+    @property
+    def sigma(self) -> torch.Tensor:
+        """sigma_t = sqrt(1 - alpha_bar_t) (T,): level t's noise scale (eps = grad E / sigma_t, networks.py)."""
+        return (1 - self.alpha_bar).sqrt()
+
     def posterior_variance(self) -> torch.Tensor:
         """beta~_t = beta_t (1 - alpha_bar_{t-1}) / (1 - alpha_bar_t), the DDPM reverse variance."""
         return self.betas * (1 - self.alpha_bar_prev) / (1 - self.alpha_bar)

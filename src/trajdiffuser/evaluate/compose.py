@@ -7,7 +7,7 @@ paper's numbers beside ours. All metrics are in physical (non-dimensional proble
             negation, and product + annealed MCMC; with each set's dynamics violation.
 * warm:     SCvx with the STC enabled on held-out problems, warm-started from composed samples
             vs uncomposed samples vs cold: convergence and iterations.
-* bound:    the composition error bound of Eq. bound from this project's own variances, for
+* bound:    the composition error bound of the paper's Eq. (24) from this project's own variances, for
             T = 200, 400, 600, 800.
 * drag:     TrajDiffuser alone vs its product with the 3-DoF drag model: horizontal distance
             and speed (paper Figures drag and dragvel).
@@ -26,6 +26,7 @@ import torch
 from ..layout import Trajectory
 from ..optimizer import solve
 from ..problem import StcAoa, sample_problem
+from ..threads import limited
 from .metrics import node_defects
 from .paper import problem_from_sample
 
@@ -94,7 +95,7 @@ def stc_experiment(model, n: int = 50, seed: int = 0, reverse=None, mcmc=None, s
         violated = stc_violated(out.z, stc)
         rows[name] = {"violation_percent": 100.0 * float(violated.mean()), "violated_nodes": int(violated.sum()),
                       "nodes": int(violated.size), "dynamics_violation": dynamics_violation(out.z, out.t_f),
-                      "wall_s": out.wall_s, "sampling": sampling.to_dict(),
+                      "wall_s": out.wall_s, "sampling": sampling.to_dict(model),
                       "mean_accept": out.stats.get("mean_accept"),
                       "paper_percent": PAPER_STC_PERCENT.get(name)}
         samples[name] = (out.z, violated)
@@ -188,16 +189,16 @@ def stc_warm_start(model, n_problems: int = 20, seed: int = HELDOUT_SEED, sample
     both = [j for j in range(len(problems)) if all(per_kind[k][j]["converged"] for k in kinds)]
     paired = {k: float(np.median([per_kind[k][j]["iterations"] for j in both])) if both else None for k in kinds}
     return {"seed": seed, "V_alpha": stc.V_alpha, "n_problems": len(problems), "samples": samples,
-            "sampling": sampling.to_dict(), "summary": summary, "paired_iterations_median": paired,
+            "sampling": sampling.to_dict(model), "summary": summary, "paired_iterations_median": paired,
             "n_paired": len(both), "triggered_fraction": float(np.mean(triggered)) if triggered else None}
 
 
 # ---------------------------------------------------------------------------------------
-# the composition error bound (paper Eq. bound)
+# the composition error bound (the paper's Eq. (24))
 # ---------------------------------------------------------------------------------------
 
 def error_bound(trace_var_x0: float, trace_var_q0: float, d: int, T: int, N: int = 2) -> np.ndarray:
-    """Per-step terms of Eq. bound for a cosine schedule of T steps, t = 1..T:
+    """Per-step terms of the paper's Eq. (24) for a cosine schedule of T steps, t = 1..T:
     1/(1 - ab_t) ((N-1) sqrt(ab_t Tr Var(x0) + (1 - ab_t) d) + N sqrt(ab_t) sqrt(2 Tr Var_q0(x0)))."""
     from ..diffusion.schedule import cosine_schedule
 
@@ -278,7 +279,7 @@ def drag_experiment(model, n: int = 50, seed: int = 0, sampling=None, drag_model
         out[name] = {"metrics": drag_metrics(s.z), "dynamics_violation": dynamics_violation(s.z, s.t_f),
                      "wall_s": s.wall_s, "_z": s.z, "_t_f": s.t_f}
     change = {k: out["product_drag"]["metrics"][k] / v - 1 for k, v in out["alone"]["metrics"].items() if v}
-    return {"n": n, "seed": seed, "sampling": sampling.to_dict(), "alone": out["alone"],
+    return {"n": n, "seed": seed, "sampling": sampling.to_dict(model), "alone": out["alone"],
             "product_drag": out["product_drag"], "relative_change": change}
 
 
@@ -327,6 +328,7 @@ BUDGETS = {
 }
 
 
+@limited()
 def evaluate_compose(model, out_dir: str | Path, budget: str = "full", data: str | Path | None = None,
                      seed: int = 0, drag_model=None, mcmc=None, progress=None) -> dict[str, Any]:
     """Every experiment above; writes DIR/compose.json and the figures; returns the report."""

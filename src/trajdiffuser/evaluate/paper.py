@@ -1,5 +1,5 @@
-"""The paper's experiments, reproduced: degree of optimality (Table MSE) and runtime (Figure
-samplingruntime). Each returns a JSON-friendly dict with the paper's numbers beside ours.
+"""The paper's experiments, reproduced: degree of optimality (Table 4) and runtime (Figure
+10). Each returns a JSON-friendly dict with the paper's numbers beside ours.
 
 Variable names of the paper's table map to this project's rows as: Z, X, Y = r_up, r_2, r_3;
 Vz, Vx, Vy = v_up, v_2, v_3; wx, wy = omega_2, omega_3 (the rates the paper lists); Tz, Tx,
@@ -19,6 +19,7 @@ import numpy as np
 from ..layout import Trajectory
 from ..optimizer import solve
 from ..problem import Problem, sample_problem
+from ..threads import limited
 
 PAPER_MSE = {"M": 0.61, "Z": 4.50, "X": 0.47, "Y": 0.68, "Vz": 0.99, "Vx": 0.54, "Vy": 0.65, "q0": 0.60,
              "q1": 0.057, "q2": 0.30, "q3": 0.25, "wx": 3.56, "wy": 2.25, "Tz": 11.1, "Tx": 9.56, "Ty": 13.7}
@@ -51,11 +52,12 @@ def widest_bound_vehicle() -> Problem:
     return sample_problem(0, 1).replace(**WIDEST_BOUNDS)
 
 
+@limited()
 def degree_of_optimality(model, n: int = 50, seed: int = 0, steps: int | None = None,
                          conditional_seed: int | None = None, project: int = 0,
                          vehicle: bool = False, sampler: str = "ddim") -> dict[str, Any]:
     """MSE and its std over the samples between each sample and the local optimum reached by
-    warm-starting SCvx from it, per variable over the K nodes (paper Table MSE).
+    warm-starting SCvx from it, per variable over the K nodes (the paper's Table 4).
 
     conditional_seed None: the paper's protocol (unconditional samples, the problem each sample
     poses, widest bounds). Otherwise: samples conditioned on held-out problems 0..n-1 of that
@@ -138,7 +140,7 @@ def _redrawn(model, cases: list, sampler: str, steps: int | None, seed: int) -> 
 def runtime(model, counts: tuple[int, ...] = (1, 10, 50, 100), seed: int = 0, steps: int | None = None,
             workers: int = 2, include_ddpm: bool = False) -> dict[str, Any]:
     """Wall time to produce 1, 10, 50, 100 trajectories: diffusion sampling (batched) vs the
-    optimizer, sequential cold solves and the dataset process pool (paper Figure samplingruntime)."""
+    optimizer, sequential cold solves and the dataset process pool (the paper's Figure 10)."""
     from ..dataset import GenerateConfig, generate
 
     problems = [sample_problem(seed, i) for i in range(max(counts))]

@@ -24,6 +24,7 @@ import numpy as np
 
 from .. import __version__
 from ..jsonio import dumps
+from ..threads import limited
 
 BUDGETS = {
     # held-out problems (seed 2) for sample quality, warm-start and optimality experiments;
@@ -73,6 +74,7 @@ class Section:
     anchor: str = ""  # the section's id in the page (default: from the title)
 
 
+@limited()  # the thread policy for library callers too (the CLI sets it for the process)
 def make_report(out_dir: str | Path, budget: str = "small", model=None, progress=None) -> dict[str, Any]:
     from ..bench import bench_solve, bench_warmstart, machine_info
     from ..dataset import GenerateConfig, generate
@@ -552,7 +554,7 @@ def _landing_section(r: dict[str, Any], out: Path) -> Section:
                        f"no landing figure.</p>", anchor="landing")
     how = L.get("sampling") or {}
     steps = f" ({how['steps']} steps)" if how.get("steps") and how.get("sampler") != "distilled" else ""
-    project = f", each tried one projected onto the dynamics ({how['project']} Gauss–Newton steps)" \
+    project = f" (those tried projected onto the dynamics, {how['project']} Gauss–Newton steps)" \
         if how.get("project") else ""
     tried = L.get("tried") or []
     start = ("none of the tried warm starts converged and it fell back to a cold start" if L["fallback"]
@@ -624,7 +626,7 @@ def _quality_section(r: dict[str, Any], out: Path) -> Section:
                             "|x<sub>k+1</sub> − F(x<sub>k</sub>, u; t<sub>f</sub>)| over samples and intervals "
                             "(each sample propagated with its problem's constants), against the straight-line "
                             "guess of the same problems; the target is a ratio ≤ 0.25 in every group.")
-    table2 = _table(["sampling", *(GROUP_NAMES.get(g, g) for g in groups), "median t_f error"], variants,
+    table2 = _table(["sampling", *(GROUP_NAMES.get(g, g) for g in groups), _H("median t<sub>f</sub> error")], variants,
                     ident="variants", short="Violation ratio by sampler",
                     caption="Violation ratio (sample / straight-line guess) per state group, and the median "
                             "relative t<sub>f</sub> error, by how the samples are drawn (same problems and seeds).")

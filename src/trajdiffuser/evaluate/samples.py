@@ -20,6 +20,7 @@ import numpy as np
 
 from ..jsonio import dumps
 from ..layout import ROW_NAMES, Trajectory
+from ..threads import limited
 from .metrics import (STATE_GROUPS, group_violations, mass_increase, node_defects, quaternion_norm_error,
                       straight_line_guess)
 
@@ -27,6 +28,7 @@ VIOLATION_RATIO_TARGET = 0.25
 T_F_TARGET = 0.10
 
 
+@limited()
 def evaluate_samples(model, data: str | Path, out_dir: str | Path, n_problems: int = 20,
                      samples_per_problem: int = 10, steps: int | None = None, sampler: str = "ddim",
                      seed: int = 0, progress=None, compose: dict | None = None, sampling=None,
@@ -46,7 +48,7 @@ def evaluate_samples(model, data: str | Path, out_dir: str | Path, n_problems: i
     out_dir.mkdir(parents=True, exist_ok=True)
 
     sample_defects, guess_defects, tf_errors, quat_err, mass_viol, walls = [], [], [], [], [], []
-    shown, references = [], []
+    shown, references, spreads = [], [], []
     for i, problem in enumerate(problems):
         result = draw(model, problem, samples_per_problem, seed=seed + i, steps=steps, sampler=sampler,
                       compose=compose, sampling=sampling, project=project)
@@ -58,6 +60,7 @@ def evaluate_samples(model, data: str | Path, out_dir: str | Path, n_problems: i
         tf_errors.append(abs(float(np.median(result.t_f)) - t_opt) / t_opt)
         quat_err.append(quaternion_norm_error(result.z))
         mass_viol.append(mass_increase(result.z))
+        spreads.append(float(model.scaler.encode(result.z, result.t_f).std(dim=0).mean()))
         shown.append(Trajectory(result.z[0], float(result.t_f[0])) if result.t_f[0] > 0 else None)
         references.append(Trajectory(rec["z"][i], t_opt))
         if progress:
@@ -74,17 +77,23 @@ def evaluate_samples(model, data: str | Path, out_dir: str | Path, n_problems: i
                      "meets_target": bool(ratio is not None and ratio <= VIOLATION_RATIO_TARGET)}
     tf_errors_a = np.asarray(tf_errors)
     quat = np.concatenate(quat_err)
+    optima = model.scaler.encode(np.stack([r.z for r in references]), np.array([r.t_f for r in references]))
     report = {
         "data": str(data), "n_problems": len(problems), "samples_per_problem": samples_per_problem,
         "sampler": result.sampler, "steps": result.steps, "seed": seed,
         "compose": describe(compose) if compose else None, "project_iterations": project,
-        "sampling": sampling.to_dict() if sampling is not None else None,
+        "sampling": sampling.to_dict(model) if sampling is not None else None,
         "model": {k: model.meta.get(k) for k in ("net", "dataset", "train")},
         "dynamics_violation": groups,
         "dynamics_target_met": all(v["meets_target"] for v in groups.values()),
         "t_f_relative_error": {"median": float(np.median(tf_errors_a)), "mean": float(np.mean(tf_errors_a)),
                                "fraction_within_10pct": float(np.mean(tf_errors_a <= T_F_TARGET))},
         "t_f_target_met": bool(np.median(tf_errors_a) <= T_F_TARGET),
+        "first_interval": first_interval_ratio(sample_defects, G),
+        # per-entry std in the model's scaled units: of one problem's draws (mean over problems)
+        # and of the optima across the problems; conditioning should make the first far smaller
+        "spread": {"draws_per_problem": float(np.mean(spreads)),
+                   "optima_across_problems": float(optima.std(dim=0).mean()) if len(references) > 1 else None},
         "invalid_t_f_fraction": float(np.mean(~np.isfinite(D[:, 0, 0]))),
         "quaternion_norm_error": {"mean": float(quat.mean()), "max": float(quat.max())},
         "mass_increase_fraction": float(np.mean(np.concatenate(mass_viol) > 0)),
@@ -100,6 +109,26 @@ def evaluate_samples(model, data: str | Path, out_dir: str | Path, n_problems: i
     (out_dir / "evaluation.json").write_text(dumps(report, indent=2) + "\n")
     report["files"] = [str(out_dir / f) for f in ("evaluation.json", "dynamics_violation.png", "comparison.png")]
     return report
+
+
+def first_interval_ratio(sample_defects: list[np.ndarray], guess_defects: np.ndarray) -> dict[str, float | None]:
+    """How much more the first interval (from the inpainted initial state to node 1) violates
+    the dynamics than the others: per problem, |d_k| averaged over samples and over each state
+    group's rows in units of the straight line's mean for that group, then interval 0 over
+    the mean of intervals 1..K-2; the median (and max) over problems. Target <= 2."""
+    from ..layout import GROUPS
+
+    scale = np.ones(guess_defects.shape[-1])
+    for g in STATE_GROUPS:
+        scale[GROUPS[g]] = max(float(np.nanmean(np.abs(guess_defects[..., GROUPS[g]]))), 1e-12)
+    ratios = []
+    for D in sample_defects:  # (S, K-1, 14) of one problem
+        valid = D[np.isfinite(D[:, 0, 0])]
+        if not len(valid):
+            continue
+        per_interval = (np.abs(valid) / scale).mean(axis=(0, 2))
+        ratios.append(per_interval[0] / max(per_interval[1:].mean(), 1e-12))
+    return {"median": float(np.median(ratios)) if ratios else None, "max": float(np.max(ratios)) if ratios else None}
 
 
 def _nanmean(values: np.ndarray) -> float | None:

@@ -10,5 +10,5 @@ from pathlib import Path
 SHIPPED_MODEL = Path(__file__).resolve().parent / "default"
 SHIPPED_DRAG_MODEL = Path(__file__).resolve().parent / "drag"
 MODEL_JSON, MODEL_WEIGHTS = "model.json", "model.safetensors"  # MODEL_DIR/
-DISTILLED_DIR = "distilled"  # MODEL_DIR/distilled/: the one-step student (diffusion/distill.py)
+DISTILLED_DIR = "distilled"  # MODEL_DIR/distilled/: the one-step student (diffusion/student.py)
 STUDENT_JSON, STUDENT_WEIGHTS = "student.json", "student.safetensors"

@@ -1,0 +1,100 @@
+"""The one-step student of a model's few-step sampler, as inference uses it (`sampler="distilled"`).
+
+The student S is the teacher's backbone read as an image-to-image map (no energy): a draw is
+one forward pass without gradients from the (inpainted) start noise to the sample, for the
+problem's condition and boundary values. It is trained by distill.py.
+
+MODEL_DIR/distilled/ (DISTILLED_DIR)
+    student.json, student.safetensors   EMA weights, network config, the teacher's weights
+                                        hash, the teacher map (DDIM steps), training summary
+
+A student is bound to its teacher by the SHA-256 of the teacher's weights file: load_student
+refuses one distilled from other weights (it would draw another model's samples).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from .. import __version__
+from ..models import DISTILLED_DIR, MODEL_WEIGHTS, STUDENT_JSON, STUDENT_WEIGHTS
+from .checkpoint import ModelError, read_weights, write_json_atomic
+from .networks import BACKBONES, NetConfig, cpu_kernels_for
+
+FORMAT = "trajdiffuser.distilled"
+FORMAT_VERSION = 1
+
+
+class DistilledSampler:
+    """The student: one forward pass from start noise to sample (scaled image space)."""
+
+    def __init__(self, net: nn.Module, meta: dict[str, Any]) -> None:
+        self.net = net.eval()
+        self.meta = meta
+
+    @property
+    def teacher_steps(self) -> int:
+        return int(self.meta["teacher"]["steps"])
+
+    def draw(self, x_T: torch.Tensor, cond: torch.Tensor, inpaint, clip_x0) -> torch.Tensor:
+        with torch.no_grad(), cpu_kernels_for(x_T):
+            x0 = student_forward(self.net, inpaint(x_T), cond)
+        return inpaint(clip_x0(x0))
+
+
+def student_forward(net: nn.Module, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+    """The backbone at a fixed time input: the student has one step."""
+    return net(x, torch.zeros(x.shape[0], dtype=torch.long, device=x.device), cond)
+
+
+def build_student(cfg: NetConfig) -> nn.Module:
+    return BACKBONES[cfg.arch](cfg)
+
+
+def weights_sha256(model_dir: Path) -> str:
+    """The teacher's identity a student is bound to: the SHA-256 of its weights file."""
+    return hashlib.sha256((model_dir / MODEL_WEIGHTS).read_bytes()).hexdigest()
+
+
+def save_student(out: Path, net: nn.Module, cfg: NetConfig, meta: dict[str, Any]) -> None:
+    from safetensors.torch import save_file
+
+    out.mkdir(parents=True, exist_ok=True)
+    tmp = out / (STUDENT_WEIGHTS + ".tmp")
+    save_file({k: v.detach().cpu().contiguous() for k, v in net.state_dict().items()}, str(tmp))
+    tmp.replace(out / STUDENT_WEIGHTS)
+    write_json_atomic(out / STUDENT_JSON, {"format": FORMAT, "format_version": FORMAT_VERSION,
+                                           "code_version": __version__, "net": cfg.to_dict(), **meta})
+
+
+def load_student(model_dir: Path) -> DistilledSampler | None:
+    """The distilled sampler of the model in `model_dir`, or None if it has none. One whose
+    teacher weights differ from the model's is refused: it would draw another model's samples."""
+    out = model_dir / DISTILLED_DIR
+    path = out / STUDENT_JSON
+    if not path.is_file():
+        return None
+    try:
+        doc = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ModelError(f"{path}: corrupt distilled-sampler description ({exc})") from None
+    if not isinstance(doc, dict) or doc.get("format") != FORMAT or doc.get("format_version") != FORMAT_VERSION:
+        raise ModelError(f"{path}: not a trajdiffuser distilled sampler of format version {FORMAT_VERSION}")
+    teacher = doc.get("teacher") or {}
+    if teacher.get("sha256") != weights_sha256(model_dir):
+        raise ModelError(f"{out}: was distilled from other teacher weights than {model_dir / MODEL_WEIGHTS}; "
+                         f"run `trajdiffuser distill` again or remove {out}")
+    try:
+        cfg = NetConfig.from_dict(doc["net"])
+        net = build_student(cfg)
+        net.load_state_dict(read_weights(out / STUDENT_WEIGHTS), strict=True)
+    except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise ModelError(f"{out}: the weights do not match the distilled sampler's description ({first})") from None
+    return DistilledSampler(net, doc)

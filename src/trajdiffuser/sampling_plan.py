@@ -1,0 +1,216 @@
+"""The sampling plan: which sampler draws, over how many steps, with which MCMC settings.
+
+One function decides it, `resolve_plan`; TrajDiffuser.sample, compose.draw and
+compose.sample_composed, land (guidance.LandSettings.plan), the warm-started generation
+(warm_starts.WarmStarts) and the CLI all ask it, and every default is written here once. The
+plan is frozen and concrete (no "auto", no None steps). As k-diffusion's samplers take their
+sigmas from outside, the diffusion steps a sampler visits are chosen outside the sampler:
+`timesteps(schedule, plan)`, passed to diffusion/samplers.py and compose/mcmc.py.
+
+Samplers: ddim | ddpm | distilled are the model's own (a noise prediction, or the one-pass
+student); reverse | ula | mala | hmc sample an energy (compose/, the model's alone or a
+composition). `auto` (land's default): the distilled sampler where the model has one and
+nothing is composed, else DDIM.
+
+This module imports neither torch nor the model: light modules (guidance, warm_starts, the
+CLI's parser) import it.
+"""
+
+from __future__ import annotations
+
+import numbers
+from dataclasses import dataclass
+
+from .errors import UserError
+
+DDIM_STEPS = 20  # TrajDiffuser.sample, `sample`, `evaluate`: DDIM steps (ddpm: all T of the model's schedule)
+# land and the warm-started generation: 8 warm starts x 5 DDIM steps need the SCvx iterations of 8 x 10
+# at half the sampling time; 3 steps cost an iteration (guidance.py, docs/benchmarks.md)
+LAND_STEPS = 5
+MCMC_LEVELS = 50  # annealed MCMC: noise levels
+MCMC_STEPS = 4  # annealed MCMC: MCMC steps at every intermediate level
+STEP_SIZE = 0.05  # h_t = STEP_SIZE x the step scale's base at level t (compose/mcmc.mcmc_step_sizes)
+STEP_SCALES = ("sigma2", "beta", "constant")  # base: 1 - alpha_bar_t | beta_t | 1
+STEP_SCALE = "sigma2"
+LEAPFROG = 3  # HMC: leapfrog steps per move
+DDIM_ETA = 0.0  # DDIM: deterministic given x_T
+MCMC_ETA = 1.0  # annealed MCMC: its reverse steps are DDPM-like (with all T levels, DDPM itself)
+
+MODEL_SAMPLER_NAMES = ("ddim", "ddpm", "distilled")
+ENERGY_SAMPLER_NAMES = ("reverse", "ula", "mala", "hmc")
+SAMPLER_NAMES = MODEL_SAMPLER_NAMES + ENERGY_SAMPLER_NAMES  # what --sampler takes (land adds "auto")
+MCMC_SAMPLER_NAMES = ("ula", "mala", "hmc")
+REVERSE_METHODS = ("ddim", "ddpm")
+NOT_AN_ENERGY = ("sampler 'distilled' is not an energy and cannot sample a composition; "
+                 "use reverse, ula, mala or hmc")
+
+
+@dataclass(frozen=True)
+class SamplerSettings:
+    """How to sample an energy, as asked (`--sampler` and its options on the CLI); resolve_plan
+    makes it concrete. steps None: the sampler's default (reverse ddim: DDIM_STEPS, LAND_STEPS
+    in land; reverse ddpm: T; MCMC: MCMC_LEVELS)."""
+
+    sampler: str = "reverse"  # reverse | ula | mala | hmc
+    steps: int | None = None  # reverse steps or MCMC noise levels
+    method: str = "ddim"  # reverse only: ddim | ddpm
+    mcmc_steps: int = MCMC_STEPS  # MCMC steps at every intermediate level
+    step_size: float = STEP_SIZE  # h_t = step_size * step-scale base at level t (mcmc.mcmc_step_sizes)
+    step_scale: str = STEP_SCALE  # sigma2 | beta | constant
+    leapfrog: int = LEAPFROG  # HMC leapfrog steps per move
+
+    def __post_init__(self) -> None:
+        if self.sampler not in ENERGY_SAMPLER_NAMES:
+            raise UserError(f"--sampler '{self.sampler}' is not known (allowed: {', '.join(ENERGY_SAMPLER_NAMES)})")
+        if self.method not in REVERSE_METHODS:
+            raise UserError(f"reverse method must be ddim or ddpm, got {self.method!r}")
+        if self.steps is not None and not self.steps >= 1:
+            raise UserError(f"--steps must be >= 1, got {self.steps}")
+        if self.mcmc_steps < 0:
+            raise UserError(f"--mcmc-steps must be >= 0, got {self.mcmc_steps}")
+        if not self.step_size > 0:
+            raise UserError(f"--step-size must be > 0, got {self.step_size}")
+        if self.step_scale not in STEP_SCALES:
+            raise UserError(f"--step-scale must be one of {', '.join(STEP_SCALES)}, got {self.step_scale!r}")
+        if self.leapfrog < 1:
+            raise UserError(f"--leapfrog must be >= 1, got {self.leapfrog}")
+
+    def to_dict(self, model) -> dict:
+        """These settings with the steps `model` draws them with (resolve_plan)."""
+        return resolve_plan(model, sampling=self).to_dict()
+
+
+@dataclass(frozen=True)
+class SamplingPlan:
+    """What a draw runs, every choice made (resolve_plan makes it)."""
+
+    sampler: str  # ddim | ddpm | distilled: the model's own; reverse | ula | mala | hmc: an energy (compose/)
+    steps: int  # reverse steps or noise levels (distilled: 1, one network pass)
+    method: str = "ddim"  # the reverse update: ddim | ddpm (ddim / ddpm: the sampler; MCMC: DDIM with MCMC_ETA)
+    mcmc_steps: int = MCMC_STEPS
+    step_size: float = STEP_SIZE
+    step_scale: str = STEP_SCALE
+    leapfrog: int = LEAPFROG
+
+    @property
+    def composed(self) -> bool:
+        """True: an energy is sampled (compose.sample_composed), not the model's own sampler."""
+        return self.sampler in ENERGY_SAMPLER_NAMES
+
+    @property
+    def schedule_steps(self) -> int | None:
+        """The steps on the noise schedule: None for the distilled sampler (one network pass, no
+        schedule), as land's reports and warm-started stores record it."""
+        return None if self.sampler == "distilled" else self.steps
+
+    def to_dict(self) -> dict:
+        return {"sampler": self.sampler, "steps": self.steps, "method": self.method, "mcmc_steps": self.mcmc_steps,
+                "step_size": self.step_size, "step_scale": self.step_scale, "leapfrog": self.leapfrog}
+
+
+@dataclass(frozen=True)
+class ModelFacts:
+    """What resolve_plan needs of a model: its schedule's T (None: unknown, a stand-in without
+    a schedule) and whether it has a distilled sampler. A model's files give them before the
+    model loads (warm_starts.py)."""
+
+    T: int | None
+    has_student: bool = False
+
+
+def facts_of(model) -> ModelFacts:
+    """ModelFacts of a TrajDiffuser (or of anything with its `schedule` and `student`)."""
+    if isinstance(model, ModelFacts):
+        return model
+    schedule = getattr(model, "schedule", None)
+    return ModelFacts(None if schedule is None else int(schedule.T), getattr(model, "student", None) is not None)
+
+
+def composed_request(sampler: str, steps: int | None = None, compose: dict | None = None,
+                     **options) -> SamplerSettings | None:
+    """The energy sampling that `sampler` asks for, with `compose` (a spec or None) and the MCMC
+    `options` (SamplerSettings' fields); None: the model's own sampler (auto | ddim | ddpm |
+    distilled, nothing composed). With a composition, auto / ddim / ddpm are reverse diffusion
+    by that update."""
+    if compose is None and sampler not in ENERGY_SAMPLER_NAMES:
+        return None
+    if sampler == "distilled":
+        raise UserError(NOT_AN_ENERGY)
+    _check_name(sampler)
+    name = sampler if sampler in MCMC_SAMPLER_NAMES else "reverse"
+    return SamplerSettings(name, steps=steps, method="ddpm" if sampler == "ddpm" else "ddim", **options)
+
+
+def resolve_plan(model, sampler: str = "auto", steps: int | None = None, *, compose: dict | None = None,
+                 sampling: SamplerSettings | None = None, for_land: bool = False) -> SamplingPlan:
+    """The one rule for which sampler and how many steps.
+
+    model: a TrajDiffuser (or ModelFacts). sampler: auto | ddim | ddpm | distilled | reverse |
+    ula | mala | hmc. steps None: the sampler's default (distilled 1; ddpm all T; DDIM
+    DDIM_STEPS, in land LAND_STEPS; MCMC MCMC_LEVELS); `auto` picking the distilled sampler
+    ignores `steps`. compose: a composition spec (compose/spec.py), sampled by an energy
+    sampler. sampling: SamplerSettings, the energy sampling asked for, which decides the sampler
+    and its options (its steps, else `steps`). for_land: land's defaults (few DDIM steps)."""
+    facts = facts_of(model)
+    if sampling is None:
+        sampling = composed_request(sampler, steps, compose)
+    elif sampling.steps is not None:
+        steps = sampling.steps
+    if sampling is not None:
+        name, method = sampling.sampler, sampling.method
+        options = dict(mcmc_steps=sampling.mcmc_steps, step_size=sampling.step_size,
+                       step_scale=sampling.step_scale, leapfrog=sampling.leapfrog)
+    else:
+        name, options = sampler, {}
+        if name == "auto":
+            name = "distilled" if facts.has_student else "ddim"
+            steps = None if name == "distilled" else steps
+        _check_name(name)
+        method = "ddpm" if name == "ddpm" else "ddim"
+    return SamplingPlan(name, _steps(name, method, steps, facts, for_land), method, **options)
+
+
+def timesteps(schedule, plan: SamplingPlan) -> list[int]:
+    """The 0-based diffusion steps `plan` visits on `schedule`, high to low: what a sampler of
+    diffusion/samplers.py or compose/mcmc.py takes as `timesteps`."""
+    if plan.sampler == "distilled":
+        raise ValueError("the distilled sampler makes one network pass: it visits no diffusion steps")
+    return ddim_timesteps(schedule.T, plan.steps)
+
+
+def ddim_timesteps(T: int, steps: int) -> list[int]:
+    """`steps` 0-based step indices, evenly spaced and leading (0, T/steps, ..., T - T/steps;
+    Song et al.'s DDIM): the first step is at 950 of 1000, not 999, because the cosine
+    schedule's last level (alpha_bar ~ 2e-9) would amplify the noise-prediction error of the
+    first x_0 estimate ~2e4-fold. Returned from high to low; steps = T is every step (DDPM's)."""
+    if not 1 <= steps <= T:
+        raise UserError(f"steps must be in [1, {T}], got {steps}")
+    return sorted({round(i * T / steps) for i in range(steps)}, reverse=True)
+
+
+def _check_name(name: str) -> None:
+    if name not in ("auto",) + SAMPLER_NAMES:
+        raise UserError(f"sampler '{name}' is not known (allowed: auto, {', '.join(SAMPLER_NAMES)})")
+
+
+def _steps(name: str, method: str, steps: int | None, facts: ModelFacts, for_land: bool) -> int:
+    """The number of steps `name` runs: `steps` checked, or the sampler's default."""
+    T = facts.T
+    if name == "distilled":
+        if not facts.has_student:
+            raise UserError("sampler 'distilled': this model has no distilled sampler (MODEL_DIR/distilled; "
+                            "make one with `trajdiffuser distill`)")
+        if steps not in (None, 1):
+            raise UserError(f"sampler 'distilled' takes one step, got steps={steps}")
+        return 1
+    if method == "ddpm" and name in ("ddpm", "reverse"):
+        if T is None:
+            raise UserError("DDPM runs all T steps of the model's schedule, and this model has none")
+        if steps not in (None, T):
+            raise UserError(f"DDPM runs all T = {T} steps; use DDIM for fewer (got steps={steps})")
+        return T
+    if steps is None:
+        steps = MCMC_LEVELS if name in MCMC_SAMPLER_NAMES else LAND_STEPS if for_land else DDIM_STEPS
+    if isinstance(steps, bool) or not isinstance(steps, numbers.Integral) or steps < 1 or (T is not None and steps > T):
+        raise UserError(f"steps must be in [1, {T if T is not None else 'T'}], got {str(steps)[:40]}")
+    return int(steps)
