@@ -368,3 +368,26 @@ def test_robust_scaling_is_median_and_interquartile_range():
     center, scale = robust_center_scale(x)
     np.testing.assert_allclose(center, [3.0, 5.0, 3.0])
     np.testing.assert_allclose(scale, [4.0 - 2.0, 1.0, 4.0 - 2.0])
+
+
+def test_a_physics_fine_tune_starts_from_the_model_and_pays_the_defect(small_store, tmp_path):
+    """`train --init-from DIR --physics W`: the run starts from DIR's weights and scaler (so at
+    a tiny learning rate it stays next to them), and its training loss carries the dynamics
+    defect of the denoised estimate on top of the denoising loss."""
+    from trajdiffuser.diffusion.checkpoint import load_model
+
+    base = tmp_path / "base"
+    Trainer(TrainConfig(data=str(small_store.path), out=str(base), steps=4, batch=4, net=TINY_NET)).run()
+    plain = Trainer(TrainConfig(data=str(small_store.path), out=str(tmp_path / "plain"), steps=1, batch=4, lr=1e-9,
+                                init_from=str(base)))
+    physics = Trainer(TrainConfig(data=str(small_store.path), out=str(tmp_path / "ft"), steps=1, batch=4, lr=1e-9,
+                                  init_from=str(base), physics=1.0))
+    idx = torch.arange(4)
+    with_defect = float(physics.batch_loss(idx, torch.Generator().manual_seed(1)))
+    without = float(plain.batch_loss(idx, torch.Generator().manual_seed(1)))
+    assert math.isfinite(with_defect) and with_defect > without > 0
+    physics.run()
+    start, tuned = load_model(base), load_model(tmp_path / "ft")
+    assert np.array_equal(start.scaler.center, tuned.scaler.center)
+    for a, b in zip(start.net.parameters(), tuned.net.parameters()):
+        assert torch.allclose(a, b, atol=1e-6)

@@ -526,6 +526,10 @@ def _add_train(sub, fmt) -> None:
                    help="take this model's scaler instead of fitting one: for a drag3dof store, the model it "
                         "will be composed with (default: the shipped TrajDiffuser); for a full store, a model "
                         "whose scaled space the new one keeps (so partial models trained for it still compose)")
+    p.add_argument("--physics", type=_nonneg_float, metavar="W",
+                   help="weight of the dynamics defect of the denoised estimate x0(x_t) in the loss (default 0)")
+    p.add_argument("--init-from", metavar="MODEL_DIR",
+                   help="start from this model's weights and scaler (a fine-tune; its architecture is kept)")
     p.add_argument("--json", action="store_true", help="print the final summary as one JSON object")
     p.set_defaults(func=cmd_train)
 
@@ -546,7 +550,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     from .progress import LossProgress
 
     given = {"arch": args.arch, "steps": args.steps, "batch": args.batch, "lr": args.lr, "seed": args.seed,
-             "scaler_from": args.scaler_from, "net": {"dims": list(args.dims)} if args.dims else None}
+             "scaler_from": args.scaler_from, "net": {"dims": list(args.dims)} if args.dims else None,
+             "physics": args.physics, "init_from": args.init_from}
     # on --resume an option left out is the run's own (one given differently is refused, but --steps)
     saved = saved_settings(args.out, RESUME_TAKES) if args.resume else {}
     config = TrainConfig(data=args.data, out=args.out, device=args.device,

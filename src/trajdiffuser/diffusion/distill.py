@@ -139,6 +139,14 @@ class DefectLoss:
         self._scaler = scaler
         self._dynamics = Dynamics6DoF(reference[0])  # the constants (g, J, r_T, alpha) of the store
 
+    def per_sample(self, x: torch.Tensor) -> torch.Tensor:
+        """(N,) mean squared normalized defect of each sample."""
+        from ..compose.dynamics import interval_defects
+
+        z, t_f = self._scaler.decode_differentiable(x)
+        d = interval_defects(z, t_f.clamp(min=self.T_F_FLOOR), self._dynamics, substeps=self.SUBSTEPS) / self._row_scale
+        return (d ** 2).flatten(1).mean(dim=1)
+
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
         from ..compose.dynamics import interval_defects
 

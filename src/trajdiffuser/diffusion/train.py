@@ -51,6 +51,13 @@ class TrainConfig(RunConfig):
     # A full model fits its own scaler unless this names one (a retrained model that keeps the
     # scaled space of the partial models already trained for it).
     scaler_from: str | None = None
+    # Physics on the denoised estimate (issue "generative model"): weight of the dynamics defect
+    # of x0(x_t) = (x_t - sqrt(1 - ab) eps) / sqrt(ab), each example weighted by ab (its
+    # estimate is sharp only at low noise), in units of the straight line's defect (distill's
+    # DefectLoss). 0: the plain denoising loss. `init_from`: start from that model's weights
+    # and scaler (a fine-tune in the same scaled space).
+    physics: float = 0.0
+    init_from: str | None = None
 
     def net_config(self, K: int, rows: tuple[int, ...] | None = None) -> NetConfig:
         if self.arch not in ARCH_DEFAULTS:
@@ -135,12 +142,29 @@ class Trainer(TrainingRun):
             self._resumed_settings(state)
         # a partial model (drag3dof store): its rows only, unconditional, the partner's scaler
         self.rows = image_rows(self.store_identity["rows"]) if "rows" in self.store_identity else None
-        self.scaler = (_partial_model_scaler(config) if self.rows is not None or config.scaler_from
+        initial = None
+        if config.init_from is not None and state is None:
+            from .checkpoint import load_model
+
+            initial = load_model(config.init_from)
+        self.scaler = (initial.scaler if initial is not None
+                       else _partial_model_scaler(config) if self.rows is not None or config.scaler_from
                        else TrajectoryScaler.fit(train["z"], train["t_f"], train["limits"]))
         self.train, self.val = _tensors(train, self.scaler, self.device), _tensors(val, self.scaler, self.device)
-        self.net_cfg = (config.net_config(K, self.rows) if state is None
-                        else NetConfig.from_dict(state["json"]["net"]))
+        self.net_cfg = (NetConfig.from_dict(state["json"]["net"]) if state is not None
+                        else initial.config if initial is not None else config.net_config(K, self.rows))
         self._build(lambda: EnergyModel(self.net_cfg).to(self.device), state)
+        if initial is not None:  # the EMA starts from the same weights
+            self.net.load_state_dict(initial.net.state_dict())
+            self.ema.module.load_state_dict(initial.net.state_dict())
+        self.defect = None
+        if config.physics > 0:
+            from ..dataset import TrajectoryStore
+            from .distill import DefectLoss
+
+            self.defect = DefectLoss(self.scaler, TrajectoryStore.open(config.data).problems("converged"),
+                                     self.device)
+            self.clip = self.scaler.clip_x0()
         self.schedule = cosine_schedule(1000)
         self.mask = torch.as_tensor(boundary_mask(K), device=self.device)
         self.loss_rows = torch.ones(self.mask.shape[0], 1, dtype=torch.bool, device=self.device)
@@ -166,7 +190,11 @@ class Trainer(TrainingRun):
         c = cond * conditioned.view(-1, 1).float()
         eps = net.eps(x_t, t, c, create_graph=create_graph)
         weight = ((~known) & self.loss_rows[None]).float()
-        return ((eps - noise) ** 2 * weight).sum() / weight.sum()
+        loss = ((eps - noise) ** 2 * weight).sum() / weight.sum()
+        if self.defect is not None and create_graph:  # training steps only: validation stays comparable
+            x0_hat = torch.where(known, x0, self.clip((x_t - (1 - ab).sqrt() * eps) / ab.sqrt()))
+            loss = loss + self.config.physics * (ab.view(-1) * self.defect.per_sample(x0_hat)).mean()
+        return loss
 
     # --- the model's parts of the training loop ------------------------------------------
     def _probe_step(self, n: int) -> None:
