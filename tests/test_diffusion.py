@@ -383,8 +383,8 @@ def test_a_physics_fine_tune_starts_from_the_model_and_pays_the_defect(small_sto
     physics = Trainer(TrainConfig(data=str(small_store.path), out=str(tmp_path / "ft"), steps=1, batch=4, lr=1e-9,
                                   init_from=str(base), physics=1.0))
     idx = torch.arange(4)
-    with_defect = float(physics.batch_loss(idx, torch.Generator().manual_seed(1)))
-    without = float(plain.batch_loss(idx, torch.Generator().manual_seed(1)))
+    with_defect = float(physics.batch_loss(idx, torch.Generator().manual_seed(1)).detach())
+    without = float(plain.batch_loss(idx, torch.Generator().manual_seed(1)).detach())
     assert math.isfinite(with_defect) and with_defect > without > 0
     physics.run()
     start, tuned = load_model(base), load_model(tmp_path / "ft")

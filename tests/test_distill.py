@@ -18,6 +18,7 @@ from trajdiffuser.diffusion.train import Trainer
 from trajdiffuser.errors import UserError
 from trajdiffuser.guidance import LandSettings, land
 from trajdiffuser.problem import sample_problem
+from trajdiffuser.sampling_plan import ddim_timesteps
 
 
 @pytest.fixture(scope="module")
@@ -64,7 +65,7 @@ def test_pairs_are_the_teachers_ddim_samples(distilled):
         index = f["index"]
     assert len(x_T) == 3 * 4 and list(index) == sorted(index)  # 3 problems x 4 noises, in index order
     mask = distiller.mask
-    again = sample_ddim(teacher.eps_fn(cond), x_T, teacher.schedule, steps=3,
+    again = sample_ddim(teacher.eps_fn(cond), x_T, teacher.schedule, ddim_timesteps(teacher.schedule.T, 3),
                         inpaint=lambda x: torch.where(mask, values, x), clip_x0=teacher.scaler.clip_x0())
     torch.testing.assert_close(again, x0, rtol=0, atol=1e-5)
     assert torch.equal(x0[:, mask], values[:, mask])  # the boundary values are inpainted

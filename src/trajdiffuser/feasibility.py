@@ -3,7 +3,7 @@
 Each check is a proof, not a heuristic: when it fires, no trajectory of the continuous-time
 problem exists (the vehicle above the ground at all times), so `solve` answers `infeasible`
 in microseconds instead of stalling for 50 SCvx iterations. A check that cannot decide says
-nothing. Measured on the 20,000-problem training set (docs/benchmarks.md): none of the
+nothing. Measured on the 20,000-problem training set (docs/journal.md): none of the
 16,718 problems SCvx solved is flagged.
 """
 

@@ -30,7 +30,7 @@ from .problem import PAPER_DISTRIBUTION, Distribution, Problem
 from .sampling_plan import LAND_STEPS, SamplingPlan, resolve_plan
 from .threads import limited
 
-# Defaults, measured on held-out problems (docs/benchmarks.md, docs/recipes/warmstart_variants.md).
+# Defaults, measured on held-out problems (docs/journal.md, docs/recipes/warmstart_variants.md).
 # With the model's distilled one-step sampler (diffusion/distill.py) a draw is one forward pass:
 # 8 samples cost ~0.005 s where 8 DDIM draws of 5 steps cost ~0.05 s, for about one more
 # median iteration; two Gauss-Newton steps of the tried sample onto the dynamics

@@ -1,6 +1,6 @@
 """Gauss-Newton projection of a trajectory onto the nonlinear dynamics.
 
-A model sample follows the equations of motion only approximately (docs/benchmarks.md, "Sample
+A model sample follows the equations of motion only approximately (docs/journal.md, "Sample
 quality"). This finds a nearby trajectory whose intervals follow them:
 
     min |y - y_sample|_W^-1   s.t.   d(y) = x_end(x_k, u_k, u_{k+1}; t_f) - x_{k+1} = 0,   k < K-1,

@@ -25,7 +25,7 @@ from .errors import UserError
 
 DDIM_STEPS = 20  # TrajDiffuser.sample, `sample`, `evaluate`: DDIM steps (ddpm: all T of the model's schedule)
 # land and the warm-started generation: 8 warm starts x 5 DDIM steps need the SCvx iterations of 8 x 10
-# at half the sampling time; 3 steps cost an iteration (guidance.py, docs/benchmarks.md)
+# at half the sampling time; 3 steps cost an iteration (guidance.py, docs/journal.md)
 LAND_STEPS = 5
 MCMC_LEVELS = 50  # annealed MCMC: noise levels
 MCMC_STEPS = 4  # annealed MCMC: MCMC steps at every intermediate level

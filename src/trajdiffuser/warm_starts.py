@@ -6,7 +6,7 @@ it in, so that the store never imports the model. The model runs in the writing 
 problem at a time as the executor asks for the next task, and the guess travels in the task,
 so workers (local or on a Ray cluster) need neither torch nor the model files. One draw per
 problem with the model's `land` sampler (the distilled one where the model has it): its draws
-for one problem are nearly alike (docs/benchmarks.md), so ranking several does not pay here. A
+for one problem are nearly alike (docs/journal.md), so ranking several does not pay here. A
 worker falls back to the cold start when the warm start does not converge (records.solve_task).
 
 Reproducible like a cold store: the draw for problem i is seeded from (root seed, i) alone and

@@ -46,11 +46,11 @@ OPS = ("product", "mixture", "negation")
 # The satisfied amount of a negated constraint counts up to DEFAULT_CAP (physical units; a speed
 # margin for the STC). The paper's Eq. statetrigenergyneg is uncapped ("cap": "none"): its
 # energy falls without bound as the margin grows, and it pushed samples so far that their
-# dynamics violation grew 6x (docs/benchmarks.md); with the cap it stops once satisfied.
+# dynamics violation grew 6x (docs/journal.md); with the cap it stops once satisfied.
 DEFAULT_CAP = 0.5
 # lambda of a constraint energy unless the spec gives one. The dynamics energy sums squared
 # defects over all 14 x 19 entries: at lambda 10 it swamped the model's score and multiplied
-# the violation ~20x; 0.1 was the best of 0.01 / 0.1 / 1 / 10 measured (docs/benchmarks.md).
+# the violation ~20x; 0.1 was the best of 0.01 / 0.1 / 1 / 10 measured (docs/journal.md).
 DEFAULT_LAM = {"dynamics": 0.1}
 CONSTRAINTS = ("stc_aoa", "thrust_bounds", "gimbal", "glideslope", "max_time", "dynamics")
 LEAVES = ("model", "drag", *CONSTRAINTS)

@@ -2,7 +2,7 @@
 
 Why: the energy parameterization makes every network evaluation a forward and a backward
 pass, and DDIM needs several: 8 warm starts x 5 steps cost ~0.045 s on the 2-core CPU, as much
-as a warm-started solve saves over a cold one (docs/benchmarks.md, "Does the warm start pay?").
+as a warm-started solve saves over a cold one (docs/journal.md, "Does the warm start pay?").
 
 What: a student network S (the teacher's backbone, read as an image-to-image map, no energy;
 student.py) learns the teacher's deterministic DDIM map from the start noise to the sample,
@@ -23,7 +23,7 @@ their dynamics defects, d_k = x_{k+1} - F(x_k, u_k, u_{k+1}; t_f) through the 6-
 of motion in torch (compose/dynamics.py), each state group measured in units of the mean
 defect of the straight-line guess on the training problems (the yardstick of the sample
 metrics). The teacher samples from noised data and leaves defects as large as a straight
-line's (docs/benchmarks.md); the student is trained on its samples, so it can be taught to
+line's (docs/journal.md); the student is trained on its samples, so it can be taught to
 close them. `optimum_weight` > 0 adds the MSE to the optimizer's solution of the pair's
 problem, where the training store has one: the teacher's samples are not on the dynamics, so
 the defect alone pulls the student away from them to the nearest trajectory that is, not to

@@ -26,7 +26,7 @@ from ..sampling_plan import SamplingPlan, resolve_plan, timesteps
 from .samplers import EPS_SAMPLERS
 from .schedule import NoiseSchedule, cosine_schedule
 
-PROJECT_T_F_WEIGHT = 0.1  # measured: t_f moves 10x less in the weighted norm, so samples keep their t_f (docs/benchmarks.md)
+PROJECT_T_F_WEIGHT = 0.1  # measured: t_f moves 10x less in the weighted norm, so samples keep their t_f (docs/journal.md)
 
 
 @dataclass

@@ -208,7 +208,7 @@ BACKBONES = {"unet1d": UNet1d, "unet2d": UNet2d}
 # On CPU, oneDNN's convolutions carry a fixed cost per call that dominates for the few samples
 # a warm start draws, while ATen's own kernels fall off a cliff between 12 and 16 samples, and
 # work this small gains nothing from a second thread but waits for it. Measured
-# (docs/recipes/conv_backend.md, docs/benchmarks.md "Sampling speed"): 8 samples x 5 DDIM steps
+# (docs/recipes/conv_backend.md, docs/journal.md "Sampling speed"): 8 samples x 5 DDIM steps
 # 0.043 s instead of 0.069 s, 1 sample 0.026 instead of 0.043 s; 16 samples 6x slower, 100 9x.
 # So batches of up to 8 samples on the CPU run on ATen's kernels in one thread.
 SMALL_BATCH = 8

@@ -319,7 +319,7 @@ def plot_drag(report: dict[str, Any], out_dir: Path) -> list[Path]:
 
 # MCMC of the full budget: 100 levels x 8 MALA steps. 4 steps per level left 1.2 % of the nodes
 # violating the STC with the retrained model (0.7 % with the first one); 8 steps, at twice the
-# sampling time, 0.5 % (docs/benchmarks.md).
+# sampling time, 0.5 % (docs/journal.md).
 BUDGETS = {
     "small": {"n": 8, "reverse_steps": 10, "reverse_method": "ddim", "mcmc_levels": 10, "mcmc_steps": 4,
               "warm_problems": 2, "warm_samples": 2},

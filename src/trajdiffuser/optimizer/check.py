@@ -45,7 +45,7 @@ def propagate(problem: Problem, z: np.ndarray, t_f: float) -> np.ndarray:
     interval at a time (the thrust's kinks are at the nodes).
 
     LSODA (ODEPACK, scipy's odeint) at RTOL / ATOL: 1.5-2.5x faster here than DOP853 through
-    solve_ivp, whose stepping runs in Python, and the same nodes to 4e-9 (docs/benchmarks.md).
+    solve_ivp, whose stepping runs in Python, and the same nodes to 4e-9 (docs/journal.md).
     An interval LSODA does not finish is integrated again with DOP853."""
     K = z.shape[1]
     U = z[CONTROL]

@@ -4,7 +4,7 @@ It is the same SOCP as the CVXPY model in `subproblem.py`, term for term (see th
 docstring for the deviation form and the objective); a test solves both on the same iterates
 and compares. CVXPY stays the reference and drives ECOS and QOCO. Why Clarabel gets its own
 assembly: per subproblem, CVXPY's parameter mapping, validation and unpacking cost ~4-5 ms next
-to Clarabel's ~7.5 ms (profiled, docs/benchmarks.md). Here the sparsity patterns are fixed per
+to Clarabel's ~7.5 ms (profiled, docs/journal.md). Here the sparsity patterns are fixed per
 structure, each iteration writes the numbers into them with one numpy gather, and Clarabel's
 data-update API keeps the KKT system's symbolic factorization between iterations.
 

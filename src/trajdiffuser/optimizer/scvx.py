@@ -18,7 +18,7 @@ SCvx runs on to a stationary point instead of freezing the iterate (the earlier 
 growth of w_tr did that, 6-9 % above the stationary t_f). Steps are never rejected: with the
 L1 merit function a rejection test (Mao et al.'s ratio test) also rejects the good, nearly
 Newton steps near the solution (the Maratos effect) and was measured to cost iterations and
-convergences (docs/benchmarks.md). After freeze_after iterations the paper's rule takes over
+convergences (docs/journal.md). After freeze_after iterations the paper's rule takes over
 (w_tr grows by w_tr_growth per iteration), so that the few problems that keep zigzagging still
 end, at a frozen point. Such a point can lie above the stationary t_f (by up to ~5e-3 s
 measured), so a solve that converged under the freeze is polished: SCvx restarts from it with
@@ -60,7 +60,7 @@ STATUSES = ("converged", "infeasible", "max_iterations", "solver_error", "time_l
 
 @dataclass(frozen=True)
 class Settings:
-    """SCvx settings; the defaults are the tuned ones reported in docs/benchmarks.md."""
+    """SCvx settings; the defaults are the tuned ones reported in docs/journal.md."""
 
     solver: str = "clarabel"  # clarabel | ecos | qoco
     max_iterations: int = 50
@@ -336,7 +336,7 @@ def _scvx(problem: Problem, warm_start: Trajectory | None, settings: Settings) -
 def _diagnose_virtual_control(nu: np.ndarray, X: np.ndarray) -> str:
     """Where the last subproblem still needed virtual control, in words.
 
-    Measured on the cold solves that do not converge (docs/benchmarks.md): the virtual control
+    Measured on the cold solves that do not converge (docs/journal.md): the virtual control
     sits on the quaternion's scalar part in the first interval. It inflates |q|, and the
     dynamics rotate the thrust by C(q), which scales with |q|^2: the subproblem buys thrust
     beyond T_max. Such problems converge with ~15 % more T_max: they are most likely
@@ -434,7 +434,7 @@ def project_thrust(U: np.ndarray, problem: Problem) -> np.ndarray:
     Why: the lower bound is linearized about the reference thrust direction (d . T >= T_min,
     d = T_ref / |T_ref|), and for a reference further than delta_max + acos(T_min / T_max) from
     e1 no thrust in the gimbal cone meets it, so the first subproblem is infeasible. Samples
-    of the model do this at a node now and then (docs/benchmarks.md)."""
+    of the model do this at a node now and then (docs/journal.md)."""
     U = np.array(U, dtype=float)
     U[:, np.linalg.norm(U, axis=0) <= 1e-12] = np.array([[problem.T_min], [0.0], [0.0]])
     delta = math.radians(problem.delta_max_deg)
