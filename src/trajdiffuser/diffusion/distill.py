@@ -55,6 +55,7 @@ from torch import nn
 
 from ..errors import UserError
 from ..models import DISTILLED_DIR, STUDENT_JSON, STUDENT_WEIGHTS
+from ..sampling_plan import LAND_STEPS
 from .checkpoint import SHIPPED_MODEL, read_weights
 from .loop import (LOSS_PLOT, RESUME_MAY_CHANGE, TRAIN_JSON, TRAIN_WEIGHTS, RunConfig, TrainingRun,
                    mean_over_chunks, read_training_state, torch_device)
@@ -76,7 +77,7 @@ class DistillConfig(RunConfig):
 
     teacher: str | None = None  # MODEL_DIR of the energy model (None: the shipped one)
     out: str | None = None  # None: TEACHER/distilled, where TrajDiffuser.load finds it
-    teacher_steps: int = 5  # DDIM steps of the teacher map (land's default)
+    teacher_steps: int = LAND_STEPS  # DDIM steps of the teacher map (land's default)
     noises: int = 8  # start noises per problem
     problems: int | None = None  # the store's first N feasible problems (None: all)
     chunk: int = 64  # problems per pair file

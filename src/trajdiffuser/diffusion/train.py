@@ -153,7 +153,8 @@ class Trainer(TrainingRun):
         self.train, self.val = _tensors(train, self.scaler, self.device), _tensors(val, self.scaler, self.device)
         self.net_cfg = (NetConfig.from_dict(state["json"]["net"]) if state is not None
                         else initial.config if initial is not None else config.net_config(K, self.rows))
-        self._build(lambda: EnergyModel(self.net_cfg).to(self.device), state)
+        self.schedule = cosine_schedule(1000)  # the one the checkpoint records and the samplers read
+        self._build(lambda: EnergyModel(self.net_cfg, self.schedule).to(self.device), state)
         if initial is not None:  # the EMA starts from the same weights
             self.net.load_state_dict(initial.net.state_dict())
             self.ema.module.load_state_dict(initial.net.state_dict())
@@ -165,7 +166,6 @@ class Trainer(TrainingRun):
             self.defect = DefectLoss(self.scaler, TrajectoryStore.open(config.data).problems("converged"),
                                      self.device)
             self.clip = self.scaler.clip_x0()
-        self.schedule = cosine_schedule(1000)
         self.mask = torch.as_tensor(boundary_mask(K), device=self.device)
         self.loss_rows = torch.ones(self.mask.shape[0], 1, dtype=torch.bool, device=self.device)
         if self.rows is not None:
