@@ -29,12 +29,12 @@ def problem_file(tmp_path_factory) -> Path:
     return path
 
 
-def fails(capsys, argv: list[str], *needles: str) -> str:
+def fails(capsys, argv: list[str], *needles: str, max_line: int = MAX_LINE) -> str:
     code = main([str(a) for a in argv])
     err = capsys.readouterr().err.strip()
     assert code == 2, (code, err)
     lines = err.splitlines()
-    assert len(lines) == 1 and len(lines[0]) <= MAX_LINE, err[:2000]
+    assert len(lines) == 1 and len(lines[0]) <= max_line, err[:2000]
     for needle in needles:
         assert needle in lines[0], (needle, lines[0])
     return lines[0]
@@ -202,3 +202,67 @@ def test_library_errors_do_not_speak_in_cli_flags():
 def test_problem_from_json_names_the_source():
     with pytest.raises(UserError, match="mine.json"):
         Problem.from_json("{", where="mine.json")
+
+
+# --- found by a hostile probe of the CLI (2026-12-17) ---------------------------------------
+
+def test_a_figure_never_replaces_an_input_or_a_store_file(tmp_path, problem_file, capsys):
+    victim = tmp_path / "problem.json"
+    victim.write_text(problem_file.read_text())
+    before = victim.read_bytes()
+    fails(capsys, ["solve", victim, "--plot", victim], ".png")  # the input itself
+    fails(capsys, ["solve", victim, "--plot", tmp_path / "model.safetensors"], ".png")
+    link = tmp_path / "link.png"
+    link.symlink_to(victim)
+    fails(capsys, ["solve", victim, "--plot", link], "symbolic link")
+    assert victim.read_bytes() == before
+
+
+def test_a_tiny_guess_file_claiming_a_huge_array_is_refused_from_its_header(tmp_path, problem_file, capsys):
+    bomb = tmp_path / "bomb.npz"
+    np.savez_compressed(bomb, z=np.zeros((17, 400_000)), t_f=np.array(3.0))
+    assert bomb.stat().st_size < 200_000
+    fails(capsys, ["solve", problem_file, "--init", bomb], "far larger")
+
+
+def test_absurd_numbers_in_files_and_options(tmp_path, problem_file, capsys):
+    text = problem_file.read_text().rstrip().rstrip("}") + ', "K": 1' + "0" * 5000 + "}"
+    path = tmp_path / "p.json"
+    path.write_text(text)  # an integer beyond Python's int-from-string limit (4,300 digits)
+    fails(capsys, ["solve", path], "cannot be read")
+    fails(capsys, ["sample", "--seed", str(2**64), "--n", "2", "--out", tmp_path / "s.npz"], "--seed")
+    fails(capsys, ["sample", "--seed", "-1", "--n", "2", "--out", tmp_path / "s.npz"], "--seed")
+    fails(capsys, ["sample", "--sampler", "mala", "--mcmc-steps", "100000000", "--out", tmp_path / "s.npz"],
+          "--mcmc-steps")
+    fails(capsys, ["sample", "--sampler", "mala", "--step-size", "inf", "--out", tmp_path / "s.npz"], "--step-size")
+
+
+def test_a_near_zero_dry_mass_is_answered_not_crashed(tmp_path):
+    from trajdiffuser.optimizer import solve
+
+    r = solve(sample_problem(0, 1).replace(m_dry=1e-300))
+    assert r.status in ("converged", "infeasible", "max_iterations", "solver_error", "time_limit")
+
+
+def test_empty_paths_and_pipes_are_refused(tmp_path, problem_file, capsys):
+    import os
+
+    fails(capsys, ["land", problem_file, "--out", ""], "--out")
+    fails(capsys, ["solve", problem_file, "--init", ""], "--init")
+    fifo = tmp_path / "pipe.json"
+    os.mkfifo(fifo)
+    fails(capsys, ["solve", fifo], "not a regular file")  # would block forever on open
+
+
+def test_a_network_that_cannot_be_built_is_one_line(small_store, tmp_path, capsys):
+    for dims in ("8,16,32,64,128,256", "100000,100000"):
+        fails(capsys, ["train", "--data", small_store.path, "--out", tmp_path / dims.replace(",", "_"),
+                       "--steps", "1", "--batch", "2", "--dims", dims], "network")
+
+
+def test_a_huge_unknown_key_is_not_echoed(tmp_path, problem_file, capsys):
+    doc = json.loads(problem_file.read_text())
+    doc["k" * 500_000] = 1
+    path = tmp_path / "p.json"
+    path.write_text(json.dumps(doc))
+    fails(capsys, ["solve", path], "not a known field", max_line=600)  # the allowed fields are listed

@@ -71,9 +71,17 @@ def _os_message(exc: OSError) -> str:
     return str(exc)
 
 
+class _OneLineParser(argparse.ArgumentParser):
+    """argparse, but a usage error is one line (the command and what is wrong, no usage
+    block): `--help` shows the usage."""
+
+    def error(self, message: str):
+        self.exit(EXIT_USER_ERROR, f"{self.prog}: error: {message[:300]} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
     fmt = argparse.RawDescriptionHelpFormatter
-    parser = argparse.ArgumentParser(
+    parser = _OneLineParser(
         prog=PROG, formatter_class=fmt, epilog=EXIT_CODES_EPILOG,
         description="6-DoF minimum-time powered-descent trajectories by successive convexification (SCvx).")
     parser.add_argument("--version", action="version", version=f"{PROG} {__version__}")
@@ -116,7 +124,7 @@ def _add_problem(sub, fmt) -> None:
     p = sub.add_parser("problem", formatter_class=fmt, epilog=EXIT_CODES_EPILOG,
                        help="print a problem of the paper's sampling distribution as JSON",
                        description="Print problem INDEX of root seed SEED (the paper's Table 'sampled') as JSON.")
-    p.add_argument("--seed", type=int, default=0, help="root seed (default 0)")
+    p.add_argument("--seed", type=_seed, default=0, help="root seed (default 0)")
     p.add_argument("--index", type=_nonneg_int, default=0, help="problem index within the seed (default 0)")
     p.set_defaults(func=cmd_problem)
 
@@ -136,11 +144,11 @@ def _add_solve(sub, fmt) -> None:
     p = sub.add_parser("solve", formatter_class=fmt, epilog=EXIT_CODES_EPILOG,
                        help="solve a problem file by SCvx",
                        description="Solve the landing problem in PROBLEM.json by SCvx, cold or warm-started.")
-    p.add_argument("problem", metavar="PROBLEM.json", help="problem file (see README: problem-file format)")
-    p.add_argument("--init", metavar="GUESS.npz", help="warm start: an .npz with z (17 x K) and t_f")
+    p.add_argument("problem", type=_nonempty, metavar="PROBLEM.json", help="problem file (see README: problem-file format)")
+    p.add_argument("--init", type=_nonempty, metavar="GUESS.npz", help="warm start: an .npz with z (17 x K) and t_f")
     p.add_argument("--solver", choices=SOLVER_CHOICES, default="clarabel", help="conic solver (default clarabel)")
-    p.add_argument("--out", metavar="SOL.npz", help="write the solution (z, t_f, converged, iterations, status)")
-    p.add_argument("--plot", metavar="FILE.png", help="write a figure of the trajectory")
+    p.add_argument("--out", type=_nonempty, metavar="SOL.npz", help="write the solution (z, t_f, converged, iterations, status)")
+    p.add_argument("--plot", type=_nonempty, metavar="FILE.png", help="write a figure of the trajectory")
     p.add_argument("--json", action="store_true", help="print one JSON object (the result summary) instead")
     p.set_defaults(func=cmd_solve)
 
@@ -176,17 +184,28 @@ def _load_problem(path: str):
         raise UserError(f"{path}: {exc}") from None
 
 
-def _check_writable(*paths: str | None, npz: tuple[str | None, ...] = ()) -> None:
+FIGURE_SUFFIXES = (".png", ".svg", ".pdf")
+
+
+def _check_writable(*figures: str | None, npz: tuple[str | None, ...] = ()) -> None:
     """Fail before the work, not after it, when an output cannot be written as named: its
-    folder does not exist, it is a folder, or (the `npz` outputs) it does not end in .npz,
-    the file that would be written under another name."""
-    for p in (*paths, *npz):
+    folder does not exist, it is a folder or a link, or its name does not end as what is
+    written (.npz; a figure .png, .svg or .pdf), so that no input, store or model file is
+    ever replaced by an output."""
+    for p in (*figures, *npz):
         if p is None:
             continue
         if Path(p).is_dir():
             raise UserError(f"cannot write {p}: it is a folder; give a file name")
-        if not Path(p).resolve().parent.is_dir():
-            raise UserError(f"cannot write {p}: folder {Path(p).resolve().parent} does not exist")
+        if Path(p).is_symlink():
+            raise UserError(f"cannot write {p}: it is a symbolic link; give the file's own path")
+        parent = Path(p).resolve().parent
+        if not parent.is_dir():
+            raise UserError(f"cannot write {p}: {parent} is not a folder" if parent.exists()
+                            else f"cannot write {p}: folder {parent} does not exist")
+    for p in figures:
+        if p is not None and Path(p).suffix.lower() not in FIGURE_SUFFIXES:
+            raise UserError(f"cannot write {p}: a figure's name must end in {', '.join(FIGURE_SUFFIXES)}")
     for p in npz:
         if p is not None and Path(p).suffix.lower() != ".npz":
             raise UserError(f"cannot write {p}: an .npz archive is written, so the name must end in .npz")
@@ -244,13 +263,13 @@ def _add_land(sub, fmt) -> None:
                                    "the next best), and fall back to a cold start if none converges. Writes "
                                    "DIR/solution.npz, DIR/report.json, DIR/problem.json and, with --plot, "
                                    "DIR/trajectory.png.")
-    p.add_argument("problem", metavar="PROBLEM.json", help="problem file (see README: problem-file format)")
+    p.add_argument("problem", type=_nonempty, metavar="PROBLEM.json", help="problem file (see README: problem-file format)")
     p.add_argument("--samples", type=_positive_int, default=8, help="warm starts to draw (default 8)")
     p.add_argument("--tries", type=_positive_int, default=2, help="best samples tried before the cold fallback (default 2)")
-    p.add_argument("--model", metavar="MODEL_DIR", help="model directory (default: the shipped model)")
+    p.add_argument("--model", type=_nonempty, metavar="MODEL_DIR", help="model directory (default: the shipped model)")
     p.add_argument("--solver", choices=SOLVER_CHOICES, default="clarabel", help="conic solver (default clarabel)")
-    p.add_argument("--seed", type=int, default=0, help="sampling seed (default 0)")
-    p.add_argument("--out", metavar="DIR", default="out/land", help="output folder (default out/land)")
+    p.add_argument("--seed", type=_seed, default=0, help="sampling seed (default 0)")
+    p.add_argument("--out", type=_nonempty, metavar="DIR", default="out/land", help="output folder (default out/land)")
     p.add_argument("--compare", action="store_true", help="also solve from a cold start and report both")
     p.add_argument("--plot", action="store_true", help="also draw DIR/trajectory.png (~1 s: matplotlib)")
     _add_project_arg(p, "each tried sample before its solve (default: land's, guidance.DEFAULT_PROJECT)", None)
@@ -281,11 +300,11 @@ def _add_compose_args(p: argparse.ArgumentParser,
                           "conditioned only); reverse = ddim on the composed energy; "
                           "ula / mala / hmc = annealed MCMC (Du et al. 2023)")
     p.add_argument("--steps", type=_positive_int, help=f"reverse steps or MCMC levels (default: {steps_default})")
-    p.add_argument("--mcmc-steps", type=_nonneg_int, default=MCMC_STEPS, help=f"MCMC steps per level (default {MCMC_STEPS})")
-    p.add_argument("--step-size", type=float, default=STEP_SIZE, help=f"MCMC step size factor (default {STEP_SIZE})")
+    p.add_argument("--mcmc-steps", type=_int_in(0, 1000), default=MCMC_STEPS, help=f"MCMC steps per level (default {MCMC_STEPS})")
+    p.add_argument("--step-size", type=_positive_float, default=STEP_SIZE, help=f"MCMC step size factor (default {STEP_SIZE})")
     p.add_argument("--step-scale", choices=STEP_SCALES, default=STEP_SCALE,
                    help=f"MCMC step h_t = step-size x (1 - alpha_bar_t) | beta_t | 1 (default {STEP_SCALE})")
-    p.add_argument("--leapfrog", type=_positive_int, default=LEAPFROG, help=f"HMC leapfrog steps (default {LEAPFROG})")
+    p.add_argument("--leapfrog", type=_int_in(1, 1000), default=LEAPFROG, help=f"HMC leapfrog steps (default {LEAPFROG})")
 
 
 def _compose_from_args(args: argparse.Namespace):
@@ -359,7 +378,7 @@ def _add_demo(sub, fmt) -> None:
                        description="Run `land` on the built-in problem (trajdiffuser.demo.DEFAULT_PROBLEM) with "
                                    "the shipped model, next to a cold start; write DIR/problem.json, "
                                    "DIR/solution.npz, DIR/trajectory.png, DIR/report.json.")
-    p.add_argument("--out", metavar="DIR", default="out/demo", help="output folder (default out/demo)")
+    p.add_argument("--out", type=_nonempty, metavar="DIR", default="out/demo", help="output folder (default out/demo)")
     p.add_argument("--solver", choices=SOLVER_CHOICES, default="clarabel", help="conic solver (default clarabel)")
     p.set_defaults(func=cmd_demo)
 
@@ -387,12 +406,12 @@ def _add_generate(sub, fmt) -> None:
                                    "Zarr store DATA. Rerunning the same command resumes; other arguments are "
                                    "refused. Failed and infeasible problems are kept as records.")
     p.add_argument("--n", type=_positive_int, required=True, help="number of problems")
-    p.add_argument("--seed", type=int, required=True, help="root seed")
-    p.add_argument("--out", metavar="DATA", required=True, help="store directory (created, or resumed)")
+    p.add_argument("--seed", type=_seed, required=True, help="root seed")
+    p.add_argument("--out", type=_nonempty, metavar="DATA", required=True, help="store directory (created, or resumed)")
     p.add_argument("--workers", type=_positive_int, default=None,
                    help="worker processes (default 2; with --executor ray: the Ray cluster's CPUs)")
     p.add_argument("--executor", choices=("local", "ray"), default="local", help="local process pool or Ray")
-    p.add_argument("--ray-address", metavar="ADDR",
+    p.add_argument("--ray-address", type=_nonempty, metavar="ADDR",
                    help="Ray cluster address, or 'local' for a private instance (default: as ray.init(): "
                         "RAY_ADDRESS, else a cluster `ray start` started on this machine, else a private one)")
     p.add_argument("--solver", choices=SOLVER_CHOICES, default="clarabel", help="conic solver (default clarabel)")
@@ -403,7 +422,7 @@ def _add_generate(sub, fmt) -> None:
     p.add_argument("--time-limit", type=float, default=20.0, metavar="S",
                    help="per-problem time limit in seconds (default 20); a worker hung past 2x+10 s is replaced")
     _add_warm_start_arg(p)
-    p.add_argument("--distribution", metavar="FILE.json",
+    p.add_argument("--distribution", type=_nonempty, metavar="FILE.json",
                    help="draw from other ranges than the paper's: a JSON object of [low, high] per field to "
                         "replace, e.g. {\"T_max\": [9, 10]} (fields as in Distribution)")
     p.add_argument("--json", action="store_true", help="print the run summary as one JSON object")
@@ -466,15 +485,15 @@ def _add_data(sub, fmt) -> None:
                          help="counts, t_f and iteration statistics, fingerprint",
                          description="Counts per status, t_f / iteration / wall statistics of converged "
                                      "records, and a fingerprint (SHA-256 over the records in index order).")
-    i.add_argument("data", metavar="DATA", help="store directory")
+    i.add_argument("data", type=_nonempty, metavar="DATA", help="store directory")
     i.add_argument("--json", action="store_true", help="print one JSON object")
     i.set_defaults(func=cmd_data_info)
     pl = kinds.add_parser("plot", formatter_class=fmt, epilog=EXIT_CODES_EPILOG,
                           help="the paper's 'numerical optimizer' panels for the first N converged trajectories",
                           description="3-D positions, mass, velocity, quaternion, angular velocity and thrust "
                                       "over time for the first N converged trajectories (index order).")
-    pl.add_argument("data", metavar="DATA", help="store directory")
-    pl.add_argument("--out", metavar="FILE.png", required=True, help="PNG to write")
+    pl.add_argument("data", type=_nonempty, metavar="DATA", help="store directory")
+    pl.add_argument("--out", type=_nonempty, metavar="FILE.png", required=True, help="PNG to write")
     pl.add_argument("--n", type=_positive_int, default=50, help="number of trajectories (default 50)")
     pl.set_defaults(func=cmd_data_plot)
 
@@ -516,19 +535,19 @@ def _add_train(sub, fmt) -> None:
                        description="Train the energy-parameterized diffusion model on the converged trajectories "
                                    "of DATA. Writes MODEL_DIR/model.{json,safetensors} (EMA weights), the training "
                                    "state for --resume, and MODEL_DIR/loss.png.")
-    p.add_argument("--data", metavar="DATA", required=True, help="dataset store (trajdiffuser generate)")
-    p.add_argument("--out", metavar="MODEL_DIR", required=True, help="model directory")
+    p.add_argument("--data", type=_nonempty, metavar="DATA", required=True, help="dataset store (trajdiffuser generate)")
+    p.add_argument("--out", type=_nonempty, metavar="MODEL_DIR", required=True, help="model directory")
     p.add_argument("--arch", choices=("unet1d", "unet2d"), help="backbone (default unet1d)")
     _add_training_args(p, batch=50, seed_help="training seed", out="MODEL_DIR")
     p.add_argument("--dims", type=_dims, metavar="C1,C2,...",
                    help="channels per U-Net level (default: the architecture's, 32,64,128 for unet1d)")
-    p.add_argument("--scaler-from", metavar="MODEL_DIR",
+    p.add_argument("--scaler-from", type=_nonempty, metavar="MODEL_DIR",
                    help="take this model's scaler instead of fitting one: for a drag3dof store, the model it "
                         "will be composed with (default: the shipped TrajDiffuser); for a full store, a model "
                         "whose scaled space the new one keeps (so partial models trained for it still compose)")
     p.add_argument("--physics", type=_nonneg_float, metavar="W",
                    help="weight of the dynamics defect of the denoised estimate x0(x_t) in the loss (default 0)")
-    p.add_argument("--init-from", metavar="MODEL_DIR",
+    p.add_argument("--init-from", type=_nonempty, metavar="MODEL_DIR",
                    help="start from this model's weights and scaler (a fine-tune; its architecture is kept)")
     p.add_argument("--json", action="store_true", help="print the final summary as one JSON object")
     p.set_defaults(func=cmd_train)
@@ -576,12 +595,12 @@ def _add_distill(sub, fmt) -> None:
                                    "(EMA, validation on the store's validation problems, exact --resume). Writes "
                                    "OUT/student.{json,safetensors}; in TEACHER/distilled (the default OUT) "
                                    "`land` and `sample --sampler distilled` find it.")
-    p.add_argument("--data", metavar="DATA", required=True, help="the teacher's training store (its problems)")
-    p.add_argument("--model", metavar="MODEL_DIR", help="the teacher (default: the shipped model)")
-    p.add_argument("--out", metavar="DIR", help="output directory (default: MODEL_DIR/distilled)")
+    p.add_argument("--data", type=_nonempty, metavar="DATA", required=True, help="the teacher's training store (its problems)")
+    p.add_argument("--model", type=_nonempty, metavar="MODEL_DIR", help="the teacher (default: the shipped model)")
+    p.add_argument("--out", type=_nonempty, metavar="DIR", help="output directory (default: MODEL_DIR/distilled)")
     p.add_argument("--teacher-steps", type=_positive_int, default=LAND_STEPS,
                    help=f"DDIM steps of the teacher (default {LAND_STEPS}, land's)")
-    p.add_argument("--noises", type=_positive_int, default=8, help="start noises per problem (default 8)")
+    p.add_argument("--noises", type=_int_in(1, 1024), default=8, help="start noises per problem (default 8)")
     p.add_argument("--problems", type=_positive_int, help="use the store's first N feasible problems (default: all)")
     p.add_argument("--physics", type=_nonneg_float, default=0.0, metavar="W",
                    help="weight of the dynamics-defect loss on the student's samples (default 0: plain distillation)")
@@ -591,9 +610,9 @@ def _add_distill(sub, fmt) -> None:
     p.add_argument("--optimum-weight", type=_nonneg_float, default=0.0, metavar="W",
                    help="weight of the MSE to the optimizer's solution of each pair's problem, where DATA has one "
                         "(default 0: the teacher's samples only)")
-    p.add_argument("--init-from", metavar="DIR",
+    p.add_argument("--init-from", type=_nonempty, metavar="DIR",
                    help="start from the student in DIR (an earlier distill OUT of the same teacher) and use its pairs")
-    p.add_argument("--extra-data", metavar="DATA", action="append", default=[],
+    p.add_argument("--extra-data", type=_nonempty, metavar="DATA", action="append", default=[],
                    help="another store whose problems join the pairs (repeatable), e.g. a region of the problem "
                         "space DATA rarely reaches (`generate --distribution`)")
     _add_training_args(p, batch=256, seed_help="seed of the pairs and of training", out="OUT")
@@ -607,7 +626,7 @@ def _add_training_args(p: argparse.ArgumentParser, batch: int, seed_help: str, o
     p.add_argument("--steps", type=_positive_int, help="total optimizer steps (default 20000)")
     p.add_argument("--batch", type=_positive_int, help=f"batch size (default {batch})")
     p.add_argument("--lr", type=float, help="peak learning rate, a finite number > 0 (default 1e-3)")
-    p.add_argument("--seed", type=int, help=f"{seed_help} (default 0)")
+    p.add_argument("--seed", type=_seed, help=f"{seed_help} (default 0)")
     again = p.add_mutually_exclusive_group()
     again.add_argument("--resume", action="store_true",
                        help=f"continue the run in {out} exactly where it stopped, with the settings it was "
@@ -654,13 +673,13 @@ def _add_sample(sub, fmt) -> None:
                                    "(inpainting) and are conditioned on its vehicle limits; without, they are "
                                    "unconditional, as in the paper. SAMPLES.npz holds z (N x 17 x K) and t_f (N), "
                                    "in physical (non-dimensional problem) units.")
-    p.add_argument("--model", metavar="MODEL_DIR", help="model directory (default: the shipped model)")
-    p.add_argument("--problem", metavar="P.json", help="problem to condition on")
+    p.add_argument("--model", type=_nonempty, metavar="MODEL_DIR", help="model directory (default: the shipped model)")
+    p.add_argument("--problem", type=_nonempty, metavar="P.json", help="problem to condition on")
     p.add_argument("--n", type=_positive_int, default=16, help="number of samples (default 16)")
     _add_compose_args(p)
     _add_project_arg(p, "each sample, after sampling (needs --problem; default 0)")
-    p.add_argument("--seed", type=int, default=0, help="sampling seed (default 0)")
-    p.add_argument("--out", metavar="SAMPLES.npz", required=True, help="where to write the samples")
+    p.add_argument("--seed", type=_seed, default=0, help="sampling seed (default 0)")
+    p.add_argument("--out", type=_nonempty, metavar="SAMPLES.npz", required=True, help="where to write the samples")
     p.add_argument("--json", action="store_true", help="print one JSON object (n, wall_s, ...)")
     p.set_defaults(func=cmd_sample)
 
@@ -702,14 +721,14 @@ def _add_evaluate(sub, fmt) -> None:
                                      "line guess, t_f error against the optimizer, quaternion-norm and mass-increase "
                                      "violations (physical units). Writes DIR/evaluation.json, "
                                      "DIR/dynamics_violation.png, DIR/comparison.png.")
-    s.add_argument("--data", metavar="DATA", required=True, help="held-out dataset store")
-    s.add_argument("--model", metavar="MODEL_DIR", help="model directory (default: the shipped model)")
+    s.add_argument("--data", type=_nonempty, metavar="DATA", required=True, help="held-out dataset store")
+    s.add_argument("--model", type=_nonempty, metavar="MODEL_DIR", help="model directory (default: the shipped model)")
     s.add_argument("--problems", type=_positive_int, default=20, help="held-out problems (default 20)")
     s.add_argument("--samples", type=_positive_int, default=10, help="samples per problem (default 10)")
     _add_project_arg(s, "each sample, after sampling (default 0)")
     _add_compose_args(s)
-    s.add_argument("--seed", type=int, default=0, help="sampling seed (default 0)")
-    s.add_argument("--out", metavar="DIR", required=True, help="output folder")
+    s.add_argument("--seed", type=_seed, default=0, help="sampling seed (default 0)")
+    s.add_argument("--out", type=_nonempty, metavar="DIR", required=True, help="output folder")
     s.add_argument("--json", action="store_true", help="print the report as one JSON object")
     s.set_defaults(func=cmd_evaluate_samples)
     c = kinds.add_parser("compose", formatter_class=fmt, epilog=EXIT_CODES_EPILOG,
@@ -719,13 +738,13 @@ def _add_evaluate(sub, fmt) -> None:
                                      "violation, STC-enabled SCvx warm-started from composed vs uncomposed samples "
                                      "vs cold, the error bound of the paper's Eq. (24) for T = 200..800, and the product with "
                                      "the 3-DoF drag model. Writes DIR/compose.json and figures.")
-    c.add_argument("--model", metavar="MODEL_DIR", help="model directory (default: the shipped model)")
-    c.add_argument("--drag-model", metavar="MODEL_DIR", help="drag model (default: the shipped one)")
-    c.add_argument("--data", metavar="DATA", help="store of optimizer trajectories for the bound (default: solve 50)")
+    c.add_argument("--model", type=_nonempty, metavar="MODEL_DIR", help="model directory (default: the shipped model)")
+    c.add_argument("--drag-model", type=_nonempty, metavar="MODEL_DIR", help="drag model (default: the shipped one)")
+    c.add_argument("--data", type=_nonempty, metavar="DATA", help="store of optimizer trajectories for the bound (default: solve 50)")
     c.add_argument("--budget", choices=("small", "full"), default="full",
                    help="full: the paper's 50 samples, DDPM 1000 (default); small: a quick check")
-    c.add_argument("--seed", type=int, default=0, help="sampling seed (default 0)")
-    c.add_argument("--out", metavar="DIR", default="out/compose", help="output folder (default out/compose)")
+    c.add_argument("--seed", type=_seed, default=0, help="sampling seed (default 0)")
+    c.add_argument("--out", type=_nonempty, metavar="DIR", default="out/compose", help="output folder (default out/compose)")
     c.add_argument("--json", action="store_true", help="print the report as one JSON object")
     c.set_defaults(func=cmd_evaluate_compose)
     o = kinds.add_parser("optimality", formatter_class=fmt, epilog=EXIT_CODES_EPILOG,
@@ -735,12 +754,12 @@ def _add_evaluate(sub, fmt) -> None:
                                      "unconditional samples, each posing its own problem with the widest bounds), "
                                      "paper-vehicle (the same, samples conditioned on the widest-bound vehicle), "
                                      "conditional (a sample per held-out problem of --heldout-seed).")
-    o.add_argument("--model", metavar="MODEL_DIR", help="model directory (default: the shipped model)")
+    o.add_argument("--model", type=_nonempty, metavar="MODEL_DIR", help="model directory (default: the shipped model)")
     o.add_argument("--protocol", choices=("paper", "paper-vehicle", "conditional"), default="paper",
                    help="default paper")
     o.add_argument("--n", type=_positive_int, default=50, help="samples (default 50, the paper's)")
-    o.add_argument("--seed", type=int, default=0, help="sampling seed (default 0)")
-    o.add_argument("--heldout-seed", type=int, default=2, help="conditional: problems' root seed (default 2)")
+    o.add_argument("--seed", type=_seed, default=0, help="sampling seed (default 0)")
+    o.add_argument("--heldout-seed", type=_seed, default=2, help="conditional: problems' root seed (default 2)")
     o.add_argument("--steps", type=_positive_int, help="DDIM steps (default: the sampler's)")
     o.add_argument("--sampler", choices=MODEL_SAMPLER_NAMES, default="ddim",
                    help="sampler of the conditioned samples (default ddim); in the paper protocols another "
@@ -837,10 +856,10 @@ def _add_report(sub, fmt) -> None:
                        description="Held-out problems, cold vs warm-started solves, sample quality, degree of "
                                    "optimality (the paper's Table 4) and runtime (its Figure 10), with "
                                    "the paper's numbers alongside: DIR/report.html, DIR/report.json and PNGs.")
-    p.add_argument("--out", metavar="DIR", required=True, help="output folder")
+    p.add_argument("--out", type=_nonempty, metavar="DIR", required=True, help="output folder")
     p.add_argument("--budget", choices=("small", "full"), default="small",
                    help="small: minutes (CI); full: the published one (default small)")
-    p.add_argument("--model", metavar="MODEL_DIR", help="model directory (default: the shipped model)")
+    p.add_argument("--model", type=_nonempty, metavar="MODEL_DIR", help="model directory (default: the shipped model)")
     p.set_defaults(func=cmd_report)
 
 
@@ -893,13 +912,13 @@ def _add_bench(sub, fmt) -> None:
                                      "convergence rate (T/W >= 1), median iterations and wall time (sampling "
                                      "included) of cold starts and of `land`.")
     _add_sample_args(w, n_default=50, seed_default=2)  # the shipped model is trained on seed 1
-    w.add_argument("--model", metavar="MODEL_DIR", help="model directory (default: the shipped model)")
+    w.add_argument("--model", type=_nonempty, metavar="MODEL_DIR", help="model directory (default: the shipped model)")
     w.add_argument("--samples", type=_positive_int, help="warm starts drawn per problem (default: land's)")
     w.set_defaults(func=cmd_bench_warmstart)
     sm = kinds.add_parser("sample", formatter_class=fmt, epilog=EXIT_CODES_EPILOG,
                           help="TrajDiffuser sampling time: 1 and 100 samples (DDIM 20), 100 (DDPM 1000)",
                           description="Median wall time of conditioned sampling on the demo problem.")
-    sm.add_argument("--model", metavar="MODEL_DIR", help="model directory (default: the shipped model)")
+    sm.add_argument("--model", type=_nonempty, metavar="MODEL_DIR", help="model directory (default: the shipped model)")
     sm.add_argument("--no-ddpm", action="store_true", help="skip the 1000-step DDPM run")
     sm.add_argument("--json", action="store_true", help="print one JSON object")
     sm.set_defaults(func=cmd_bench_sample)
@@ -912,7 +931,7 @@ def _add_bench(sub, fmt) -> None:
     mi.add_argument("--glideslope", type=float, default=10.0, metavar="DEG", help="glide slope (default 10 deg)")
     mi.add_argument("--tilt", type=float, default=75.0, metavar="DEG", help="tilt limit (default 75 deg)")
     mi.add_argument("--rate", type=float, default=90.0, metavar="DEG", help="rate limit (default 90 deg per unit time)")
-    mi.add_argument("--model", metavar="MODEL_DIR", help="model directory (default: the shipped model)")
+    mi.add_argument("--model", type=_nonempty, metavar="MODEL_DIR", help="model directory (default: the shipped model)")
     mi.set_defaults(func=cmd_bench_mission)
     ld = kinds.add_parser("load", formatter_class=fmt, epilog=EXIT_CODES_EPILOG,
                           help="the same work idle and beside busy processes: land, solve, sample, generate, train",
@@ -938,7 +957,7 @@ def _add_bench(sub, fmt) -> None:
 def _add_sample_args(p: argparse.ArgumentParser, n_default: int, seed_default: int = 0) -> None:
     """--n, --seed and --json, shared by the benchmarks over sampled problems."""
     p.add_argument("--n", type=_positive_int, default=n_default, help=f"number of problems (default {n_default})")
-    p.add_argument("--seed", type=int, default=seed_default, help=f"root seed (default {seed_default})")
+    p.add_argument("--seed", type=_seed, default=seed_default, help=f"root seed (default {seed_default})")
     p.add_argument("--json", action="store_true", help="print the results as one JSON object")
 
 
@@ -1090,6 +1109,33 @@ def _int_at_least(low: int):
 
 
 _positive_int, _nonneg_int = _int_at_least(1), _int_at_least(0)
+MAX_SEED = 2**63 - 1  # what torch's and numpy's generators take
+
+
+def _int_in(low: int, high: int):
+    def parse(text: str) -> int:
+        value = _int_at_least(low)(text)
+        if value > high:
+            raise argparse.ArgumentTypeError(f"must be an integer in [{low}, {high}], got {value}")
+        return value
+    return parse
+
+
+_seed = _int_in(0, MAX_SEED)
+
+
+def _nonempty(text: str) -> str:
+    """A path argument: an empty one would silently mean the current folder."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError("must not be empty")
+    return text
+
+
+def _positive_float(text: str) -> float:
+    value = _nonneg_float(text)
+    if value == 0:
+        raise argparse.ArgumentTypeError("must be a finite number > 0, got 0")
+    return value
 
 
 def _nonneg_float(text: str) -> float:

@@ -110,11 +110,14 @@ def braking_height(problem: "Problem") -> float | None:
     beta = alpha * T_max / m_wet
     t_dry = (m_wet - problem.m_dry) / (alpha * T_max)  # the fastest burn reaches the dry mass
 
+    def mass_ratio(t: float) -> float:  # m(t) / m_wet at the fastest burn, > 0 (round-off at m_dry ~ 0)
+        return max(1.0 - beta * t, 1e-300)
+
     def v_up(t: float) -> float:
-        return v0 - math.log(1.0 - beta * t) / alpha - g * t
+        return v0 - math.log(mass_ratio(t)) / alpha - g * t
 
     def h_up(t: float) -> float:
-        u = 1.0 - beta * t
+        u = mass_ratio(t)
         return h0 + v0 * t - 0.5 * g * t * t + (u * math.log(u) - u + 1.0) / (alpha * beta)
 
     if v_up(t_dry) < vf:

@@ -24,6 +24,8 @@ def read_text_file(path: str | Path, what: str, max_bytes: int = MAX_INPUT_BYTES
     try:
         if path.is_dir():
             raise error(f"{path}: is a folder, not a {what}")
+        if path.exists() and not path.is_file() and not str(path).startswith("/dev/"):
+            raise error(f"{path}: not a regular file (a pipe or device would block); a {what} is a file")
         with open(path, "rb") as f:
             data = f.read(max_bytes + 1)
     except OSError as exc:
@@ -44,6 +46,8 @@ def loads_user_json(text: str, where: str, error: type[UserError] = UserError) -
         raise error(f"{where}: not valid JSON ({exc.msg} at line {exc.lineno}, column {exc.colno})") from None
     except RecursionError:
         raise error(f"{where}: JSON nested too deeply") from None
+    except ValueError as exc:  # e.g. an integer of more than 4,300 digits
+        raise error(f"{where}: a value cannot be read ({str(exc)[:60]})") from None
 
 
 def finite_or_none(x: float | None) -> float | None:

@@ -40,6 +40,30 @@ def times(t_f: float, K: int) -> np.ndarray:
 MAX_GUESS_BYTES = 1 << 22  # 4 MiB: a 17 x K guess is ~3 kB at K = 20
 
 
+def _check_npz_shapes(path: Path) -> None:
+    """Refuse an archive whose arrays claim more than a guess can hold, from their headers
+    alone: a few hundred compressed bytes can declare terabytes."""
+    import zipfile
+
+    if not zipfile.is_zipfile(path):
+        return  # np.load says what it is (an .npy, or not numpy at all)
+    with zipfile.ZipFile(path) as archive:
+        for info in archive.infolist():
+            if not info.filename.endswith(".npy"):
+                continue
+            with archive.open(info) as member:
+                version = np.lib.format.read_magic(member)
+                read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                               else np.lib.format.read_array_header_2_0)
+                shape, _, dtype = read_header(member)
+            if int(np.prod(shape, dtype=np.float64)) * dtype.itemsize > MAX_GUESS_ARRAY_BYTES:
+                raise GuessError(f"{path}: array '{info.filename[:-4][:40]}' of shape {str(shape)[:60]} is far larger "
+                                 f"than a guess (17 x K <= 200 nodes)")
+
+
+MAX_GUESS_ARRAY_BYTES = 1 << 20  # 17 x 200 float64 is 27 kB
+
+
 def save_npz_atomic(path: str | Path, **arrays) -> Path:
     """np.savez to exactly `path`, through a temporary file renamed over it at the end."""
     import os
@@ -108,8 +132,11 @@ class Trajectory:
         try:
             if path.is_dir():
                 raise GuessError(f"{path}: is a folder, not a guess file")
+            if not path.is_file():
+                raise GuessError(f"{path}: not a regular file; a guess is an .npz file")
             if path.stat().st_size > MAX_GUESS_BYTES:
                 raise GuessError(f"{path}: larger than {MAX_GUESS_BYTES // 1024} KiB; a guess (17 x K, t_f) is small")
+            _check_npz_shapes(path)
             data = np.load(path, allow_pickle=False)
             if not isinstance(data, np.lib.npyio.NpzFile):
                 raise GuessError(f"{path}: an .npy array, not an .npz archive with 'z' and 't_f' (np.savez)")

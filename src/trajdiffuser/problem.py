@@ -190,9 +190,9 @@ class Problem:
         allowed = [f.name for f in dataclasses.fields(cls)]
         for key in data:
             if key not in allowed:
-                near = difflib.get_close_matches(str(key), allowed, n=1)
+                near = difflib.get_close_matches(str(key)[:100], allowed, n=1)
                 hint = f"; did you mean '{near[0]}'?" if near else ""
-                raise ProblemError(str(key), data[key], f"is not a known field{hint} (allowed: {', '.join(allowed)})")
+                raise ProblemError(excerpt(str(key)).strip("'"), data[key], f"is not a known field{hint} (allowed: {', '.join(allowed)})")
         required = [f.name for f in dataclasses.fields(cls) if f.default is dataclasses.MISSING]
         missing = [k for k in required if k not in data]
         if missing:
@@ -265,9 +265,9 @@ class Distribution:
         allowed = [f.name for f in dataclasses.fields(cls)]
         for key in data:
             if key not in allowed:
-                near = difflib.get_close_matches(str(key), allowed, n=1)
+                near = difflib.get_close_matches(str(key)[:100], allowed, n=1)
                 hint = f"; did you mean '{near[0]}'?" if near else ""
-                raise UserError(f"distribution field '{key}' is not known{hint} (allowed: {', '.join(allowed)})")
+                raise UserError(f"distribution field {excerpt(str(key))} is not known{hint} (allowed: {', '.join(allowed)})")
         return dataclasses.replace(PAPER_DISTRIBUTION, **data)
 
     @classmethod
@@ -373,9 +373,9 @@ def _stc_from_dict(value: Any) -> StcAoa:
     allowed = [f.name for f in dataclasses.fields(StcAoa)]
     for key in value:
         if key not in allowed:
-            near = difflib.get_close_matches(str(key), allowed, n=1)
+            near = difflib.get_close_matches(str(key)[:100], allowed, n=1)
             hint = f"; did you mean '{near[0]}'?" if near else ""
-            raise ProblemError(f"stc_aoa.{key}", value[key], f"is not a known field{hint} (allowed: {', '.join(allowed)})")
+            raise ProblemError(f"stc_aoa.{excerpt(str(key))}", value[key], f"is not a known field{hint} (allowed: {', '.join(allowed)})")
     return StcAoa(**value)
 
 

@@ -96,7 +96,7 @@ def parse_spec(text: str) -> dict[str, Any]:
                                f"op:term[,term...] with op in {', '.join(OPS)}, or a .json / .toml spec file)")
         for name in terms:
             if name not in LEAVES or name == "model":
-                raise ComposeError(f"composition '{excerpt(text)}': term '{name}' is not known (allowed: "
+                raise ComposeError(f"composition '{excerpt(text)}': term {excerpt(name)} is not known (allowed: "
                                    f"{', '.join(n for n in LEAVES if n != 'model')})")
         if op == "negation" and len(terms) != 1:
             raise ComposeError(f"composition '{excerpt(text)}': negation takes exactly one term (the model is negated by it)")
@@ -174,7 +174,7 @@ class _Builder:
     def op(self, spec: dict, where: str) -> Energy:
         op = spec["op"]
         if op not in OPS:
-            raise ComposeError(f"{where}.op: '{op}' is not known (allowed: {', '.join(OPS)})")
+            raise ComposeError(f"{where}.op: {excerpt(op)} is not known (allowed: {', '.join(OPS)})")
         _check_keys(spec, _OP_KEYS[op], where)
         terms = spec.get("terms")
         if not isinstance(terms, list) or not terms:
@@ -204,7 +204,7 @@ class _Builder:
     def leaf(self, spec: dict, where: str, second_of_negation: bool) -> Energy:
         name = spec["energy"]
         if name not in LEAVES:
-            raise ComposeError(f"{where}.energy: '{name}' is not known (allowed: {', '.join(LEAVES)})")
+            raise ComposeError(f"{where}.energy: {excerpt(name)} is not known (allowed: {', '.join(LEAVES)})")
         _check_keys(spec, _COMMON | _LEAF_KEYS[name], where)
         if name == "model":
             return ModelEnergy(self.model, self.model.condition(self.problem, self.n))
@@ -272,7 +272,7 @@ _PAPER_CONSTANTS = type("PaperConstants", (), {name: Problem.__dataclass_fields_
 def _check_keys(spec: dict, allowed: set[str], where: str) -> None:
     unknown = sorted(set(spec) - allowed)
     if unknown:
-        raise ComposeError(f"{where}: unknown field(s) {', '.join(unknown)} (allowed: {', '.join(sorted(allowed))})")
+        raise ComposeError(f"{where}: unknown field(s) {excerpt(', '.join(map(str, unknown)))} (allowed: {', '.join(sorted(allowed))})")
 
 
 def _number(spec: dict, key: str, where: str, default: float | None, minimum: float | None = None,

@@ -64,7 +64,10 @@ def load_model(model_dir: str | Path | None = None) -> TrajDiffuser:
         state = {k[4:]: v for k, v in tensors.items() if k.startswith("net.")}
         _check_keys(net, state)
         net.load_state_dict(state, strict=True)
-        schedule = cosine_schedule(int(doc["schedule"]["T"]), float(doc["schedule"]["s"]))
+        T = int(doc["schedule"]["T"])
+        if not 1 <= T <= MAX_SCHEDULE_T:  # a damaged or hostile file must not allocate T-sized tables
+            raise ValueError(f"schedule T = {str(T)[:20]} is outside [1, {MAX_SCHEDULE_T}]")
+        schedule = cosine_schedule(T, float(doc["schedule"]["s"]))
     except (KeyError, TypeError, ValueError, RuntimeError) as exc:
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise ModelError(f"{model_dir}: the weights do not match the model description ({first})") from None
@@ -86,6 +89,9 @@ def _check_keys(net: EnergyModel, state: dict[str, torch.Tensor]) -> None:
         raise ValueError("tensors " + "; ".join(problems))
 
 
+MAX_SCHEDULE_T = 100_000  # diffusion steps a checkpoint may declare (the models here use 1,000)
+
+
 def read_model_json(model_dir: Path) -> dict[str, Any]:
     path = model_dir / MODEL_JSON
     if not model_dir.is_dir():
@@ -94,8 +100,8 @@ def read_model_json(model_dir: Path) -> dict[str, Any]:
         raise ModelError(f"{model_dir}: not a trajdiffuser model (no {MODEL_JSON})")
     try:
         doc = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise ModelError(f"{path}: corrupt model description ({exc})") from None
+    except (json.JSONDecodeError, UnicodeDecodeError, ValueError, RecursionError) as exc:
+        raise ModelError(f"{path}: corrupt model description ({str(exc)[:80]})") from None
     if not isinstance(doc, dict) or doc.get("format") != FORMAT:
         raise ModelError(f"{path}: not a trajdiffuser model (format is {doc.get('format')!r}"
                          if isinstance(doc, dict) else f"{path}: not a trajdiffuser model")

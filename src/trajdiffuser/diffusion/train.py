@@ -35,6 +35,8 @@ from .networks import ARCH_DEFAULTS, EnergyModel, NetConfig
 from .representation import LIMIT_FIELDS, TrajectoryScaler, boundary_mask
 from .schedule import cosine_schedule
 
+MAX_CHANNELS = 1024  # per U-Net level; the shipped unet1d has 128
+
 TRAIN_OUTPUTS = (MODEL_JSON, MODEL_WEIGHTS, TRAIN_JSON, TRAIN_WEIGHTS, LOSS_PLOT)  # what save() writes
 
 
@@ -63,7 +65,14 @@ class TrainConfig(RunConfig):
         if self.arch not in ARCH_DEFAULTS:
             raise UserError(f"--arch '{self.arch}' is not known (allowed: {', '.join(ARCH_DEFAULTS)})")
         base = ARCH_DEFAULTS[self.arch].to_dict()
-        return NetConfig.from_dict({**base, **self.net, "K": K, "rows": rows})
+        try:
+            cfg = NetConfig.from_dict({**base, **self.net, "K": K, "rows": rows})
+            n_parameters = EnergyModel(cfg).n_parameters() if max(cfg.dims) <= MAX_CHANNELS else None
+        except (ValueError, TypeError) as exc:
+            raise UserError(f"network: {str(exc)[:160]}") from None
+        if n_parameters is None:
+            raise UserError(f"network: at most {MAX_CHANNELS} channels per level, got {max(cfg.dims)}")
+        return cfg
 
 
 # what a resumed run takes from the saved run where it is not told otherwise (loop.saved_settings)

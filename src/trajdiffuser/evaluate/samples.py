@@ -60,7 +60,7 @@ def evaluate_samples(model, data: str | Path, out_dir: str | Path, n_problems: i
         tf_errors.append(abs(float(np.median(result.t_f)) - t_opt) / t_opt)
         quat_err.append(quaternion_norm_error(result.z))
         mass_viol.append(mass_increase(result.z))
-        spreads.append(float(model.scaler.encode(result.z, result.t_f).std(dim=0).mean()))
+        spreads.append(float(model.scaler.encode(result.z, result.t_f).std(dim=0).mean()) if len(result.z) > 1 else 0.0)
         shown.append(Trajectory(result.z[0], float(result.t_f[0])) if result.t_f[0] > 0 else None)
         references.append(Trajectory(rec["z"][i], t_opt))
         if progress:
