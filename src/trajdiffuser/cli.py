@@ -598,16 +598,16 @@ def _add_distill(sub, fmt) -> None:
     p.add_argument("--data", type=_nonempty, metavar="DATA", required=True, help="the teacher's training store (its problems)")
     p.add_argument("--model", type=_nonempty, metavar="MODEL_DIR", help="the teacher (default: the shipped model)")
     p.add_argument("--out", type=_nonempty, metavar="DIR", help="output directory (default: MODEL_DIR/distilled)")
-    p.add_argument("--teacher-steps", type=_positive_int, default=LAND_STEPS,
+    p.add_argument("--teacher-steps", type=_positive_int,
                    help=f"DDIM steps of the teacher (default {LAND_STEPS}, land's)")
-    p.add_argument("--noises", type=_int_in(1, 1024), default=8, help="start noises per problem (default 8)")
+    p.add_argument("--noises", type=_int_in(1, 1024), help="start noises per problem (default 8)")
     p.add_argument("--problems", type=_positive_int, help="use the store's first N feasible problems (default: all)")
-    p.add_argument("--physics", type=_nonneg_float, default=0.0, metavar="W",
+    p.add_argument("--physics", type=_nonneg_float, metavar="W",
                    help="weight of the dynamics-defect loss on the student's samples (default 0: plain distillation)")
-    p.add_argument("--t-f-weight", type=_nonneg_float, default=1.0, metavar="W",
+    p.add_argument("--t-f-weight", type=_nonneg_float, metavar="W",
                    help="weight of the t_f row in the distillation MSE (default 1; raise it with --physics, "
                         "whose defect also pulls on t_f)")
-    p.add_argument("--optimum-weight", type=_nonneg_float, default=0.0, metavar="W",
+    p.add_argument("--optimum-weight", type=_nonneg_float, metavar="W",
                    help="weight of the MSE to the optimizer's solution of each pair's problem, where DATA has one "
                         "(default 0: the teacher's samples only)")
     p.add_argument("--init-from", type=_nonempty, metavar="DIR",
@@ -642,14 +642,16 @@ def cmd_distill(args: argparse.Namespace) -> int:
     from .diffusion.loop import TrainInterrupted, saved_settings
     from .progress import LossProgress, StepsProgress
 
-    given = {"steps": args.steps, "batch": args.batch, "lr": args.lr, "seed": args.seed}
-    # on --resume a training option left out is the run's own (one given differently is refused, but --steps)
+    given = {"steps": args.steps, "batch": args.batch, "lr": args.lr, "seed": args.seed,
+             "teacher_steps": args.teacher_steps, "noises": args.noises, "problems": args.problems,
+             "physics": args.physics, "t_f_weight": args.t_f_weight, "optimum_weight": args.optimum_weight,
+             "init_from": args.init_from}
+    # on --resume an option left out is the run's own (one given differently is refused, but --steps);
+    # otherwise DistillConfig's default
     out = DistillConfig(data=args.data, teacher=args.model, out=args.out).out_dir()
     saved = saved_settings(out, tuple(given)) if args.resume else {}
-    config = DistillConfig(data=args.data, teacher=args.model, out=args.out, teacher_steps=args.teacher_steps,
-                           noises=args.noises, problems=args.problems, device=args.device, physics=args.physics,
-                           t_f_weight=args.t_f_weight, init_from=args.init_from,
-                           optimum_weight=args.optimum_weight, extra_data=tuple(args.extra_data),
+    config = DistillConfig(data=args.data, teacher=args.model, out=args.out, device=args.device,
+                           extra_data=tuple(args.extra_data),
                            **{**saved, **{k: v for k, v in given.items() if v is not None}})
     distiller = Distiller(config, resume=args.resume, overwrite=args.overwrite)
     try:
