@@ -24,7 +24,7 @@ def read_text_file(path: str | Path, what: str, max_bytes: int = MAX_INPUT_BYTES
     try:
         if path.is_dir():
             raise error(f"{path}: is a folder, not a {what}")
-        if path.exists() and not path.is_file() and not str(path).startswith("/dev/"):
+        if path.exists() and not path.is_file() and str(path) not in ("/dev/zero", "/dev/stdin"):
             raise error(f"{path}: not a regular file (a pipe or device would block); a {what} is a file")
         with open(path, "rb") as f:
             data = f.read(max_bytes + 1)

@@ -38,30 +38,36 @@ def times(t_f: float, K: int) -> np.ndarray:
 
 
 MAX_GUESS_BYTES = 1 << 22  # 4 MiB: a 17 x K guess is ~3 kB at K = 20
+MAX_GUESS_ARRAY_BYTES = 1 << 20  # per array: 17 x 200 float64 is 27 kB
+_NPY_MAGIC = b"\x93NUMPY"
 
 
 def _check_npz_shapes(path: Path) -> None:
-    """Refuse an archive whose arrays claim more than a guess can hold, from their headers
-    alone: a few hundred compressed bytes can declare terabytes."""
+    """Refuse a file whose arrays claim more than a guess can hold, from their headers alone
+    (a few hundred compressed bytes can declare terabytes): every member of an archive that
+    is an array, whatever its name, or the file itself when it is a bare .npy."""
     import zipfile
 
-    if not zipfile.is_zipfile(path):
-        return  # np.load says what it is (an .npy, or not numpy at all)
-    with zipfile.ZipFile(path) as archive:
-        for info in archive.infolist():
-            if not info.filename.endswith(".npy"):
-                continue
-            with archive.open(info) as member:
-                version = np.lib.format.read_magic(member)
-                read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
-                               else np.lib.format.read_array_header_2_0)
-                shape, _, dtype = read_header(member)
-            if int(np.prod(shape, dtype=np.float64)) * dtype.itemsize > MAX_GUESS_ARRAY_BYTES:
-                raise GuessError(f"{path}: array '{info.filename[:-4][:40]}' of shape {str(shape)[:60]} is far larger "
-                                 f"than a guess (17 x K <= 200 nodes)")
+    def check(stream, name: str) -> None:
+        if stream.read(len(_NPY_MAGIC)) != _NPY_MAGIC or not stream.seekable():
+            return  # not an array: np.load decides what it is
+        stream.seek(0)
+        version = np.lib.format.read_magic(stream)
+        read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                       else np.lib.format.read_array_header_2_0)
+        shape, _, dtype = read_header(stream)
+        if float(np.prod(shape, dtype=np.float64)) * dtype.itemsize > MAX_GUESS_ARRAY_BYTES:
+            raise GuessError(f"{path}: array '{name[:40]}' of shape {str(shape)[:60]} is far larger "
+                             f"than a guess (17 x K <= 200 nodes)")
 
-
-MAX_GUESS_ARRAY_BYTES = 1 << 20  # 17 x 200 float64 is 27 kB
+    if zipfile.is_zipfile(path):
+        with zipfile.ZipFile(path) as archive:
+            for info in archive.infolist():
+                with archive.open(info) as member:
+                    check(member, info.filename.removesuffix(".npy"))
+    else:
+        with open(path, "rb") as f:
+            check(f, path.name)
 
 
 def save_npz_atomic(path: str | Path, **arrays) -> Path:
@@ -152,6 +158,8 @@ class Trajectory:
                 return cls(z=z, t_f=float(t_f.reshape(-1)[0]))
         except GuessError:
             raise
+        except MemoryError:
+            raise GuessError(f"{path}: its arrays do not fit in memory; a guess (17 x K, t_f) is small") from None
         except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as exc:
             why = getattr(exc, "strerror", None) or str(exc)[:80] or type(exc).__name__
             raise GuessError(f"{path}: not a readable .npz guess file ({why})") from None

@@ -18,6 +18,8 @@ CLI's parser) import it.
 
 from __future__ import annotations
 
+import math
+
 import numbers
 from dataclasses import dataclass
 
@@ -64,16 +66,17 @@ class SamplerSettings:
             raise UserError(f"--sampler '{self.sampler}' is not known (allowed: {', '.join(ENERGY_SAMPLER_NAMES)})")
         if self.method not in REVERSE_METHODS:
             raise UserError(f"reverse method must be ddim or ddpm, got {self.method!r}")
-        if self.steps is not None and not self.steps >= 1:
-            raise UserError(f"--steps must be >= 1, got {self.steps}")
-        if self.mcmc_steps < 0:
-            raise UserError(f"--mcmc-steps must be >= 0, got {self.mcmc_steps}")
-        if not self.step_size > 0:
-            raise UserError(f"--step-size must be > 0, got {self.step_size}")
+        for name, low in (("steps", 1), ("mcmc_steps", 0), ("leapfrog", 1)):
+            value = getattr(self, name)
+            if value is None and name == "steps":
+                continue
+            if isinstance(value, bool) or not isinstance(value, int) or value < low:
+                raise UserError(f"{name} must be an integer >= {low}, got {str(value)[:40]}")
+        if (isinstance(self.step_size, bool) or not isinstance(self.step_size, (int, float))
+                or not math.isfinite(self.step_size) or not self.step_size > 0):
+            raise UserError(f"step_size must be a finite number > 0, got {str(self.step_size)[:40]}")
         if self.step_scale not in STEP_SCALES:
             raise UserError(f"--step-scale must be one of {', '.join(STEP_SCALES)}, got {self.step_scale!r}")
-        if self.leapfrog < 1:
-            raise UserError(f"--leapfrog must be >= 1, got {self.leapfrog}")
 
     def to_dict(self, model) -> dict:
         """These settings with the steps `model` draws them with (resolve_plan)."""

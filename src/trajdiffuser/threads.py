@@ -26,6 +26,7 @@ MAX_THREADS = 256
 # the pools that read these at start-up (a library loaded later in the process, or a child process)
 _POOL_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 _inside = threading.local()  # a hot path inside another (land -> solve) keeps the outer policy
+_process_threads: int | None = None  # set by limit_process: the whole process already runs this policy
 
 
 def resolve_threads(threads: int | None = None) -> int:
@@ -49,6 +50,7 @@ def limit_process(threads: int | None = None) -> int:
     """Set the whole process's policy (the CLI calls this once, first): the pools already loaded
     are limited now, the ones loaded later (torch, scipy's OpenBLAS) and child processes read
     the environment. Returns the thread count."""
+    global _process_threads
     n = resolve_threads(threads)
     for var in _POOL_ENV:
         os.environ[var] = str(n)
@@ -59,6 +61,7 @@ def limit_process(threads: int | None = None) -> int:
     threadpool_limits(n)
     if "torch" in sys.modules:
         sys.modules["torch"].set_num_threads(n)
+    _process_threads = n
     return n
 
 
@@ -67,10 +70,12 @@ def limited(threads: int | None = None) -> Iterator[int]:
     """Run a hot path (solve, land, sample, a training run) under the policy, restoring the
     caller's settings afterwards. Import the libraries the block uses before entering: a BLAS
     loaded inside the block is limited by the environment only."""
-    if getattr(_inside, "depth", 0):
-        yield resolve_threads(threads)
-        return
     n = resolve_threads(threads)
+    if getattr(_inside, "depth", 0) or n == _process_threads:
+        # inside another hot path, or the process runs this policy already (the CLI, a
+        # dataset worker: libraries loaded later read it from the environment): ~1 ms saved
+        yield n
+        return
     from threadpoolctl import threadpool_limits
 
     torch = sys.modules.get("torch")

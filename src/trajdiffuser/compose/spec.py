@@ -272,7 +272,7 @@ _PAPER_CONSTANTS = type("PaperConstants", (), {name: Problem.__dataclass_fields_
 def _check_keys(spec: dict, allowed: set[str], where: str) -> None:
     unknown = sorted(set(spec) - allowed)
     if unknown:
-        raise ComposeError(f"{where}: unknown field(s) {excerpt(', '.join(map(str, unknown)))} (allowed: {', '.join(sorted(allowed))})")
+        raise ComposeError(f"{where}: unknown field(s) {', '.join(map(str, unknown))[:120]} (allowed: {', '.join(sorted(allowed))})")
 
 
 def _number(spec: dict, key: str, where: str, default: float | None, minimum: float | None = None,

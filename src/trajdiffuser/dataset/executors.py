@@ -34,10 +34,11 @@ _THREAD_ENV = {k: "1" for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_
 
 
 def limit_threads() -> None:
+    """A worker's policy, once: one thread (threads.py), so solves pay no per-call limit."""
     os.environ.update(_THREAD_ENV)
-    from threadpoolctl import threadpool_limits
+    from ..threads import limit_process
 
-    threadpool_limits(1)
+    limit_process(1)
 
 
 def failure_record(task: Task, status: str, wall_s: float) -> dict[str, Any]:
