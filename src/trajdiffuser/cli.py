@@ -76,7 +76,7 @@ class _OneLineParser(argparse.ArgumentParser):
     block): `--help` shows the usage."""
 
     def error(self, message: str):
-        self.exit(EXIT_USER_ERROR, f"{self.prog}: error: {message[:300]} (see {self.prog} --help)\n")
+        self.exit(EXIT_USER_ERROR, f"{PROG}: error: {message[:300]} (see {self.prog} --help)\n")
 
 
 def build_parser() -> argparse.ArgumentParser:
