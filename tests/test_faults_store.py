@@ -229,10 +229,10 @@ def test_a_negative_seed_is_refused_up_front(tmp_path, capsys):
     out = tmp_path / "data"
     assert main(["generate", "--n", "2", "--seed", "-1", "--out", str(out), "--workers", "1"]) == 2
     err = _one_line_error(capsys)
-    assert "seed -1" in err and "must be an integer >= 0" in err
+    assert "--seed" in err and "-1" in err and "must be an integer >= 0" in err  # refused by the CLI's parser
     assert not out.exists()
     assert main(["problem", "--seed", "-1"]) == 2
-    assert "seed -1" in _one_line_error(capsys)
+    assert "--seed" in _one_line_error(capsys)
     with pytest.raises(UserError, match=r"seed -1: a root seed .*must be an integer >= 0"):
         GenerateConfig(n=2, seed=-1, out=out)
     from trajdiffuser.problem import sample_problem
