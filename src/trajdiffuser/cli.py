@@ -995,12 +995,16 @@ def cmd_bench_warmstart(args: argparse.Namespace) -> int:
 
     report = bench_warmstart(n=args.n, seed=args.seed, model=TrajDiffuser.load(args.model), samples=args.samples,
                              progress=_Progress("bench warmstart"))
-    if args.json:
+    _print_report(report, args.json)
+    return EXIT_OK
+
+
+def _print_report(report: dict, as_json: bool) -> None:
+    """One JSON object, or the table without the per-problem rows."""
+    if as_json:
         print(_dumps(report))
     else:
-        report.pop("rows")
-        print(_table(list(_flatten(report))))
-    return EXIT_OK
+        print(_table(list(_flatten({k: v for k, v in report.items() if k != "rows"}))))
 
 
 def cmd_bench_sample(args: argparse.Namespace) -> int:
@@ -1019,11 +1023,7 @@ def cmd_bench_mission(args: argparse.Namespace) -> int:
     report = bench_mission(n=args.n, seed=args.seed, glideslope_deg=args.glideslope, tilt_max_deg=args.tilt,
                            omega_max_deg=args.rate, model=TrajDiffuser.load(args.model),
                            progress=_Progress("bench mission"))
-    if args.json:
-        print(_dumps(report))
-    else:
-        report.pop("rows")
-        print(_table(list(_flatten(report))))
+    _print_report(report, args.json)
     return EXIT_OK
 
 

@@ -126,7 +126,10 @@ def node_violations(problem: Problem, z: np.ndarray) -> dict[str, float]:
 
 
 def mission_violation_nodes(problem: Problem, z: np.ndarray, tol: float = CONSTRAINT_TOL) -> dict[str, int]:
-    """For each mission constraint violated by more than `tol` at some node, that worst node."""
+    """For each mission constraint violated by more than `tol` at some node, that worst node
+    (nothing to compute for a problem without mission constraints)."""
+    if not problem.mission_constraints:
+        return {}
     return {name: int(np.argmax(g)) for name, g in mission_values(z[STATE], problem).items() if g.max() > tol}
 
 
