@@ -71,7 +71,7 @@ def test_small_batches_run_without_onednn_to_the_same_eps():
     torch.manual_seed(0)
     net = EnergyModel(NetConfig("unet1d", **{**TINY_NET, "dims": tuple(TINY_NET["dims"])}))
     x = torch.randn(SMALL_BATCH + 4, N_CHANNELS, 20)
-    t, c = torch.randint(0, 1000, (x.shape[0],)), torch.randn(x.shape[0], 5)
+    t, c = torch.randint(0, 1000, (x.shape[0],)), torch.randn(x.shape[0], net.cfg.n_cond)
     was, threads = torch.backends.mkldnn.enabled, torch.get_num_threads()
     small = net.eps(x[:SMALL_BATCH], t[:SMALL_BATCH], c[:SMALL_BATCH])
     assert torch.backends.mkldnn.enabled == was and torch.get_num_threads() == threads
@@ -182,6 +182,47 @@ def test_vehicle_only_conditioning_draws_the_boundary_values(trained):
         model.sample(None, n=1, boundary=False)
 
 
+def test_the_condition_carries_the_initial_state(trained):
+    """A network made now takes the problem's initial state as a condition input (beside the
+    limits), so that every node can follow it, not only node 0's neighbours; a vehicle-only
+    draw (boundary=False) leaves it out, an unconditional one is all zeros; the network reads it."""
+    from trajdiffuser.diffusion.representation import N_COND, N_COND_STATE
+
+    model = TrajDiffuser.load(trained[0])
+    assert model.config.cond_state and model.config.n_cond == N_COND + N_COND_STATE
+    problem = sample_problem(3, 2)
+    cond = model.condition(problem, 3)
+    assert cond.shape == (3, N_COND + N_COND_STATE)
+    scaled = (problem.x0 - model.scaler.center[:14, 0]) / model.scaler.scale[:14, 0]
+    np.testing.assert_allclose(cond[0, N_COND:-1].numpy(), scaled, rtol=1e-5, atol=1e-6)
+    assert cond[0, -1] == 1.0 and cond[0, N_COND - 1] == 1.0
+    vehicle = model.condition(problem, 1, boundary=False)
+    assert torch.equal(vehicle[0, :N_COND], cond[0, :N_COND]) and not vehicle[0, N_COND:].any()
+    assert not model.condition(None, 2).any()
+    other = problem.replace(r0=tuple(np.asarray(problem.r0) + 0.5))
+    x, t = torch.randn(1, N_CHANNELS, 20, generator=torch.Generator().manual_seed(1)), torch.tensor([500])
+    assert not torch.allclose(model.net.eps(x, t, cond[:1]), model.net.eps(x, t, model.condition(other, 1)))
+
+
+def test_a_checkpoint_without_the_state_condition_still_loads(trained, tmp_path):
+    """Models made before the initial state entered the condition (the shipped drag model) keep
+    their 5-entry condition."""
+    import shutil
+
+    from trajdiffuser.diffusion.checkpoint import save_model
+    from trajdiffuser.diffusion.representation import N_COND
+
+    model = TrajDiffuser.load(trained[0])
+    cfg = NetConfig.from_dict({k: v for k, v in model.config.to_dict().items() if k != "cond_state"})
+    assert not cfg.cond_state and cfg.n_cond == N_COND
+    old = EnergyModel(cfg)
+    save_model(tmp_path / "old", old, model.scaler, {})
+    loaded = TrajDiffuser.load(tmp_path / "old")
+    assert loaded.condition(sample_problem(3, 2), 2).shape == (2, N_COND)
+    assert loaded.sample(sample_problem(3, 2), n=2, steps=2).z.shape == (2, 17, 20)
+    shutil.rmtree(tmp_path / "old")
+
+
 def test_inpainting_is_exact(trained):
     model = TrajDiffuser.load(trained[0])
     problem = sample_problem(3, 2)
@@ -267,7 +308,7 @@ def test_checkpoint_round_trip(trained):
     out, trainer = trained
     model = TrajDiffuser.load(out)
     x = torch.randn(2, N_CHANNELS, 20)
-    t, c = torch.tensor([3, 400]), torch.randn(2, 5)
+    t, c = torch.tensor([3, 400]), torch.randn(2, model.config.n_cond)
     torch.testing.assert_close(model.net.eps(x, t, c), trainer.ema.module.eval().eps(x, t, c), rtol=0, atol=0)
     np.testing.assert_array_equal(model.scaler.center, trainer.scaler.center)
     doc = json.loads((out / "model.json").read_text())

@@ -208,6 +208,20 @@ def test_frozen_point_is_polished(solved):
     assert not quick.polished and quick.iterations < Settings().freeze_after
 
 
+def test_reset_w_tr_feasible_saves_iterations(solved):
+    """Opt-in `reset_w_tr_feasible`: once the virtual control first vanishes, w_tr restarts at
+    its first value instead of the larger weight the infeasible phase's zigzags built up, and
+    problem 1 reaches the same t_f in fewer iterations (12 against 15 when measured)."""
+    p, r = solved(1, "clarabel")
+    on = solve(p, settings=Settings(reset_w_tr_feasible=True))
+    assert on.converged and abs(on.t_f - r.t_f) <= T_F_TOL
+    assert on.iterations < r.iterations
+    first = next(k for k, h in enumerate(r.history) if h.nu_norm <= Settings().nu_tol)
+    assert r.history[first + 1].w_tr > Settings().w_tr  # off (the default): the weight stays up
+    assert on.history[first + 1].w_tr <= Settings().w_tr  # on: it restarts
+    assert [(h.t_f, h.w_tr) for h in on.history[:first + 1]] == [(h.t_f, h.w_tr) for h in r.history[:first + 1]]
+
+
 def test_warm_start_tries_the_exact_subproblem_first(solved):
     """A warm start solves its first subproblem without virtual control when it can (the L1
     penalty is exact, so the iterates are the same) and falls back to the penalized form when

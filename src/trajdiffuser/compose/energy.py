@@ -89,7 +89,8 @@ class ModelEnergy(Energy):
     E_theta(x, t, cond) / sigma_t, whose gradient is the network's eps (EnergyModel follows the
     paper, eps = grad E_theta / sigma_t).
 
-    `cond` is (N, 5) or (1, 5) (broadcast over the batch), from model.condition(problem_or_None, n).
+    `cond` is (N, n_cond) or (1, n_cond) (broadcast over the batch; n_cond = model.config.n_cond),
+    from model.condition(problem_or_None, n).
     `model` is a TrajDiffuser (its .net is used) or a bare EnergyModel.
     """
 

@@ -60,7 +60,7 @@ from .checkpoint import SHIPPED_MODEL, read_weights
 from .loop import (LOSS_PLOT, RESUME_MAY_CHANGE, TRAIN_JSON, TRAIN_WEIGHTS, RunConfig, TrainingRun,
                    mean_over_chunks, read_training_state, torch_device)
 from .pairs import PAIR_SETTINGS, PairCache, Pairs, check_same_run, holds_pairs
-from .representation import N_CHANNELS, N_COND, TF_ROW
+from .representation import N_CHANNELS, TF_ROW
 from .student import build_student, save_student, student_forward, weights_sha256
 
 __all__ = ["DISTILLED_DIR", "DefectLoss", "DistillConfig", "Distiller", "student_forward"]
@@ -250,7 +250,7 @@ class Distiller(TrainingRun):
         """The loss and weight gradients of a training step on n made-up pairs (memory
         measurement: touches no weight, gradient buffer or random state of the run)."""
         x = torch.randn((n, N_CHANNELS, self.teacher.K), generator=torch.Generator().manual_seed(0)).to(self.device)
-        cond = torch.zeros((n, N_COND), device=self.device)
+        cond = torch.zeros((n, self.cfg.n_cond), device=self.device)
         has = torch.ones(n, dtype=torch.bool, device=self.device) if self.config.optimum_weight > 0 else None
         pairs = Pairs(x, cond, x.clone(), x.clone(), x.clone() if has is not None else None, has)
         loss = self.loss_on(self.net, pairs)

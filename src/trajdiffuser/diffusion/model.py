@@ -21,7 +21,7 @@ from ..problem import Problem
 from ..threads import limited
 from .networks import EnergyModel, NetConfig
 from ..layout import N_ROWS, N_STATE
-from .representation import N_CHANNELS, TrajectoryScaler, boundary_mask, final_values, limits_of
+from .representation import N_CHANNELS, TrajectoryScaler, boundary_mask, condition_of, final_values
 from ..sampling_plan import SamplingPlan, resolve_plan, timesteps
 from .samplers import EPS_SAMPLERS
 from .schedule import NoiseSchedule, cosine_schedule
@@ -71,10 +71,15 @@ class TrajDiffuser:
     def energy(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         return self.net.energy(x, t, cond)
 
-    def condition(self, problem: Problem | None, n: int) -> torch.Tensor:
+    def condition(self, problem: Problem | None, n: int, config: NetConfig | None = None,
+                  boundary: bool = True) -> torch.Tensor:
+        """The (n, config.n_cond) network input for `problem` (None: unconditional; `boundary`
+        False: its vehicle limits only); `config`: of the network that reads it (default: the
+        energy's; the student's may differ)."""
+        config = config or self.config
         if problem is None:
-            return self.scaler.unconditional(n)
-        return self.scaler.condition(np.repeat(limits_of([problem]), n, axis=0))
+            return torch.zeros(n, config.n_cond)
+        return condition_of(self.scaler, [problem], config.cond_state, boundary).expand(n, -1)
 
     def inpainter(self, problem: Problem | None, n: int):
         if problem is None:
@@ -131,8 +136,9 @@ class TrajDiffuser:
                  generator: torch.Generator) -> torch.Tensor:
         """One batch of start noise -> scaled samples."""
         n = len(x)
-        cond, inpaint = self.condition(problem, n), self.inpainter(problem if boundary else None, n)
+        cond, inpaint = self.condition(problem, n, boundary=boundary), self.inpainter(problem if boundary else None, n)
         if plan.sampler == "distilled":
+            cond = self.condition(problem, n, self.student.cfg)
             return self.student.draw(x, cond, inpaint or (lambda v: v), self.scaler.clip_x0())
         return EPS_SAMPLERS[plan.sampler](self.eps_fn(cond), x, self.schedule, timesteps(self.schedule, plan),
                                           generator=generator, inpaint=inpaint, clip_x0=self.scaler.clip_x0())

@@ -16,7 +16,7 @@ Training supervises grad_x E with the denoising loss and so differentiates throu
 gradient (double backprop); sampling needs one backward pass per step. Because eps is a
 gradient of a scalar, energies can be added, mixed and negated (compose/).
 
-Backbones (both take x (N, 18, K), t (N,) step indices, c (N, 5) condition):
+Backbones (both take x (N, 18, K), t (N,) step indices, c (N, cfg.n_cond) condition):
   * UNet2d: the paper's Table Unet. The image is one channel, 18 x K, zero-padded to a size
     that halves three times; conv blocks (two 3x3 convs, layer norm, Swish) of 32, 64, 128,
     256 channels with max-pooling, then transposed convolutions back up with skip
@@ -35,7 +35,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .representation import N_CHANNELS, N_COND
+from .representation import N_CHANNELS, N_COND, N_COND_STATE
 from .schedule import NoiseSchedule, cosine_schedule
 
 
@@ -49,6 +49,15 @@ class NetConfig:
     blocks: int = 1  # residual blocks per level (unet1d)
     rows: tuple[int, ...] | None = None  # image rows the energy reads (None: all 18); a model of
     # part of the trajectory (the 3-DoF drag model: r, v, T) has zero gradient on the others
+    # The condition also carries the initial state (representation.N_COND_STATE entries): the
+    # whole trajectory depends on it, and seen only as node 0 of a noisy image it was followed
+    # badly (issue "generative model": node 1 broke the dynamics 12x more than later nodes).
+    # False in checkpoints made before it (their condition is the limits alone).
+    cond_state: bool = False
+
+    @property
+    def n_cond(self) -> int:
+        return N_COND + (N_COND_STATE if self.cond_state else 0)
 
     @property
     def channels(self) -> int:
@@ -64,8 +73,8 @@ class NetConfig:
 
 
 ARCH_DEFAULTS = {
-    "unet1d": NetConfig("unet1d", dims=(32, 64, 128), emb_dim=64, kernel=5),
-    "unet2d": NetConfig("unet2d", dims=(32, 64, 128, 256), emb_dim=32, kernel=3),  # paper Table Unet
+    "unet1d": NetConfig("unet1d", dims=(32, 64, 128), emb_dim=64, kernel=5, cond_state=True),
+    "unet2d": NetConfig("unet2d", dims=(32, 64, 128, 256), emb_dim=32, kernel=3, cond_state=True),  # paper Table Unet
 }
 
 
@@ -80,11 +89,11 @@ def sinusoidal_embedding(t: torch.Tensor, dim: int) -> torch.Tensor:
 class Embedding(nn.Module):
     """Time embedding plus condition embedding, through a small MLP."""
 
-    def __init__(self, dim: int) -> None:
+    def __init__(self, dim: int, n_cond: int = N_COND) -> None:
         super().__init__()
         self.dim = dim
         self.time = nn.Sequential(nn.Linear(dim, 2 * dim), nn.SiLU(), nn.Linear(2 * dim, dim))
-        self.cond = nn.Sequential(nn.Linear(N_COND, 2 * dim), nn.SiLU(), nn.Linear(2 * dim, dim))
+        self.cond = nn.Sequential(nn.Linear(n_cond, 2 * dim), nn.SiLU(), nn.Linear(2 * dim, dim))
 
     def forward(self, t: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
         return F.silu(self.time(sinusoidal_embedding(t, self.dim).to(c.dtype)) + self.cond(c))
@@ -115,7 +124,7 @@ class UNet1d(nn.Module):
         if cfg.K % (2 ** (len(cfg.dims) - 1)):
             raise ValueError(f"unet1d halves K {len(cfg.dims) - 1} times; K = {cfg.K} is not divisible by "
                              f"{2 ** (len(cfg.dims) - 1)}")
-        self.embed = Embedding(cfg.emb_dim)
+        self.embed = Embedding(cfg.emb_dim, cfg.n_cond)
         k, e = cfg.kernel, cfg.emb_dim
         chans = [cfg.channels, *cfg.dims]
         def blocks(c_in: int, c_out: int) -> nn.ModuleList:
@@ -181,7 +190,7 @@ class UNet2d(nn.Module):
         self.H, self.W = cfg.channels, cfg.K
         self.pad_h, self.pad_w = -self.H % m, -self.W % m  # pad so the image halves cleanly
         e = cfg.emb_dim
-        self.embed = Embedding(e)
+        self.embed = Embedding(e, cfg.n_cond)
         chans = [1, *cfg.dims]
         self.down = nn.ModuleList(ConvBlock2d(a, b, e) for a, b in zip(chans[:-1], chans[1:]))
         rev = list(reversed(cfg.dims))

@@ -34,7 +34,7 @@ from ..models import STUDENT_JSON
 from ..sampling_plan import ddim_timesteps
 from ..signals import stop_signals_as_interrupt
 from .checkpoint import ModelError, write_json_atomic
-from .representation import N_CHANNELS, limits_of
+from .representation import N_CHANNELS, condition_of
 from .samplers import sample_ddim
 
 PAIRS_DIR, EXTRA_PAIRS_DIR = "pairs", "pairs-extra"
@@ -47,7 +47,7 @@ def teacher_pairs(teacher, problems: list, noises: int, steps: int, generator: t
     values and conditions the teacher saw are kept with them."""
     reps = [p for p in problems for _ in range(noises)]
     scaler = teacher.scaler
-    cond = scaler.condition(limits_of(reps))
+    cond = condition_of(scaler, reps, teacher.config.cond_state)
     mask, values = scaler.boundary(reps)
     x_T = torch.randn((len(reps), N_CHANNELS, teacher.K), generator=generator)
     x0 = sample_ddim(teacher.eps_fn(cond), x_T, teacher.schedule, ddim_timesteps(teacher.schedule.T, steps),

@@ -12,7 +12,9 @@ Conditioning on a problem (beyond the paper):
     node K-1: r = 0, v = v_f, q = identity, omega = 0, and thrust along body e1) are set to
     their scaled values after every reverse step, so node 0 equals the initial state exactly;
   * the vehicle limits (m_dry, T_min, T_max, delta_max) enter the network as a vector, with a
-    flag that is 0 when the condition is dropped (unconditional sampling, as in the paper).
+    flag that is 0 when the condition is dropped (unconditional sampling, as in the paper);
+    networks made with NetConfig.cond_state also get the initial state there (scaled as node 0
+    of the image), a global input the whole trajectory can follow.
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ N_CHANNELS = N_ROWS + 1  # 17 trajectory rows + the t_f row
 TF_ROW = N_ROWS
 LIMIT_FIELDS = ("m_dry", "T_min", "T_max", "delta_max_deg")
 N_COND = len(LIMIT_FIELDS) + 1  # the scaled limits and a "condition present" flag
+N_COND_STATE = N_STATE + 1  # then, where the network takes it (NetConfig.cond_state), the scaled initial state and its flag
 # Floor on every entry's scale (non-dimensional units). Entries that are almost constant in
 # the data (the roll rate omega_1 ~ 1e-15, say) would otherwise be scaled by ~1e15 and turn
 # round-off into huge network inputs.
@@ -106,16 +109,21 @@ class TrajectoryScaler:
         return img[:, :N_ROWS, :], img[:, TF_ROW, :].mean(axis=1)
 
     # --- conditions --------------------------------------------------------------------
-    def condition(self, limits: np.ndarray, present: np.ndarray | None = None) -> torch.Tensor:
-        """(N, 4) physical limits -> (N, 5) network input; rows with present = False are zeroed."""
+    def condition(self, limits: np.ndarray, present: np.ndarray | None = None,
+                  initial_states: np.ndarray | None = None, state_present: np.ndarray | None = None) -> torch.Tensor:
+        """(N, 4) physical limits -> (N, 5) network input [limits, flag]; with (N, 14) physical
+        initial states -> (N, 20) [limits, flag, x0, state flag], x0 scaled like node 0 of the
+        image. Rows with present = False are zeroed (the unconditional input), rows with
+        state_present = False keep the limits only (a vehicle-only condition)."""
         limits = np.atleast_2d(np.asarray(limits, dtype=np.float64))
         present = np.ones(len(limits), bool) if present is None else np.asarray(present, bool)
-        scaled = (limits - self.limit_center) / self.limit_scale
-        out = np.concatenate([scaled, np.ones((len(limits), 1))], axis=1) * present[:, None]
+        parts = [(limits - self.limit_center) / self.limit_scale, np.ones((len(limits), 1))]
+        if initial_states is not None:
+            state = np.ones(len(limits), bool) if state_present is None else np.asarray(state_present, bool)
+            scaled = (np.atleast_2d(initial_states) - self.center[:N_STATE, 0]) / self.scale[:N_STATE, 0]
+            parts.append(np.concatenate([scaled, np.ones((len(limits), 1))], axis=1) * state[:, None])
+        out = np.concatenate(parts, axis=1) * present[:, None]
         return torch.as_tensor(out, dtype=torch.float32)
-
-    def unconditional(self, n: int) -> torch.Tensor:
-        return torch.zeros(n, N_COND)
 
     def boundary(self, problems: Sequence[Problem]) -> tuple[torch.Tensor, torch.Tensor]:
         """Inpainting mask (18, K) bool and the scaled known values (N, 18, K)."""
@@ -141,6 +149,15 @@ def robust_center_scale(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def limits_of(problems: Sequence[Problem]) -> np.ndarray:
     return np.array([[getattr(p, f) for f in LIMIT_FIELDS] for p in problems], dtype=np.float64)
+
+
+def condition_of(scaler: TrajectoryScaler, problems: Sequence[Problem], cond_state: bool,
+                 boundary: bool = True) -> torch.Tensor:
+    """The network input conditioning on `problems`: (N, 5), or (N, 20) with cond_state, whose
+    state part is left out (zeros) when `boundary` is False (the vehicle's limits only)."""
+    states = np.array([p.x0 for p in problems], dtype=np.float64) if cond_state else None
+    return scaler.condition(limits_of(problems), initial_states=states,
+                            state_present=np.full(len(problems), bool(boundary)))
 
 
 def boundary_mask(K: int) -> np.ndarray:

@@ -34,9 +34,10 @@ FORMAT_VERSION = 1
 class DistilledSampler:
     """The student: one forward pass from start noise to sample (scaled image space)."""
 
-    def __init__(self, net: nn.Module, meta: dict[str, Any]) -> None:
+    def __init__(self, net: nn.Module, meta: dict[str, Any], cfg: NetConfig) -> None:
         self.net = net.eval()
         self.meta = meta
+        self.cfg = cfg  # its condition input may differ from a teacher's (cond_state)
 
     @property
     def teacher_steps(self) -> int:
@@ -97,4 +98,4 @@ def load_student(model_dir: Path) -> DistilledSampler | None:
     except (KeyError, TypeError, ValueError, RuntimeError) as exc:
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise ModelError(f"{out}: the weights do not match the distilled sampler's description ({first})") from None
-    return DistilledSampler(net, doc)
+    return DistilledSampler(net, doc, cfg)

@@ -26,13 +26,13 @@ import numpy as np
 import torch
 
 from ..errors import UserError
-from ..layout import GROUPS
+from ..layout import GROUPS, N_STATE
 from ..models import MODEL_JSON, MODEL_WEIGHTS
 from .checkpoint import save_model
 from .loop import (LOSS_PLOT, TRAIN_JSON, TRAIN_WEIGHTS, RunConfig, TrainingRun, mean_over_chunks,
                    read_training_state, torch_device)
 from .networks import ARCH_DEFAULTS, EnergyModel, NetConfig
-from .representation import LIMIT_FIELDS, TrajectoryScaler, boundary_mask
+from .representation import LIMIT_FIELDS, N_COND, TF_ROW, TrajectoryScaler, boundary_mask
 from .schedule import cosine_schedule
 
 MAX_CHANNELS = 1024  # per U-Net level; the shipped unet1d has 128
@@ -47,6 +47,10 @@ class TrainConfig(RunConfig):
     out: str
     arch: str = "unet1d"
     cond_dropout: float = 0.1
+    # of the conditioned examples of a network that takes the initial state (NetConfig.cond_state),
+    # this fraction sees the vehicle's limits only: no initial state, nothing inpainted, as
+    # TrajDiffuser.sample(boundary=False) draws them
+    state_dropout: float = 0.1
     net: dict = field(default_factory=dict)  # overrides of the architecture's NetConfig
     # A model of part of the trajectory (a drag3dof store) shares the scaled space of the model
     # it will be composed with, so it takes that model's scaler: MODEL_DIR, None = the shipped one.
@@ -54,9 +58,9 @@ class TrainConfig(RunConfig):
     # scaled space of the partial models already trained for it).
     scaler_from: str | None = None
     # Physics on the denoised estimate (issue "generative model"): weight of the dynamics defect
-    # of x0(x_t) = (x_t - sqrt(1 - ab) eps) / sqrt(ab), each example weighted by ab (its
-    # estimate is sharp only at low noise), in units of the straight line's defect (distill's
-    # DefectLoss). 0: the plain denoising loss. `init_from`: start from that model's weights
+    # of x0(x_t) = (x_t - sqrt(1 - ab) eps) / sqrt(ab) at the example's t_f, each example
+    # weighted by ab (its estimate is sharp only at low noise), in units of the straight line's
+    # defect (distill's DefectLoss). 0: the plain denoising loss. `init_from`: start from that model's weights
     # and scaler (a fine-tune in the same scaled space).
     physics: float = 0.0
     init_from: str | None = None
@@ -66,7 +70,9 @@ class TrainConfig(RunConfig):
             raise UserError(f"--arch '{self.arch}' is not known (allowed: {', '.join(ARCH_DEFAULTS)})")
         base = ARCH_DEFAULTS[self.arch].to_dict()
         try:
-            cfg = NetConfig.from_dict({**base, **self.net, "K": K, "rows": rows})
+            # a partial model has no problem condition (train.loss_on), so no initial state in it
+            cfg = NetConfig.from_dict({**base, **self.net, "K": K, "rows": rows,
+                                       **({"cond_state": False} if rows is not None else {})})
             n_parameters = EnergyModel(cfg).n_parameters() if max(cfg.dims) <= MAX_CHANNELS else None
         except (ValueError, TypeError) as exc:
             raise UserError(f"network: {str(exc)[:160]}") from None
@@ -120,11 +126,13 @@ def _partial_model_scaler(config: TrainConfig) -> TrajectoryScaler:
     return load_model(config.scaler_from).scaler
 
 
-def _tensors(split: dict, scaler: TrajectoryScaler, device: str) -> TrainingData:
+def _tensors(split: dict, scaler: TrajectoryScaler, device: str, cond_state: bool) -> TrainingData:
     # rows a partial model does not define are NaN in its store; they are never read (the
     # network sees cfg.rows only) and are set to the scaled center so no NaN enters a tensor
     x = torch.nan_to_num(scaler.encode(split["z"], split["t_f"]), nan=0.0)
-    return TrainingData(x.to(device), scaler.condition(split["limits"]).to(device), split["index"])
+    states = split["z"][:, :N_STATE, 0] if cond_state else None
+    cond = scaler.condition(split["limits"], initial_states=states)
+    return TrainingData(x.to(device), cond.to(device), split["index"])
 
 
 class Trainer(TrainingRun):
@@ -159,9 +167,9 @@ class Trainer(TrainingRun):
         self.scaler = (initial.scaler if initial is not None
                        else _partial_model_scaler(config) if self.rows is not None or config.scaler_from
                        else TrajectoryScaler.fit(train["z"], train["t_f"], train["limits"]))
-        self.train, self.val = _tensors(train, self.scaler, self.device), _tensors(val, self.scaler, self.device)
         self.net_cfg = (NetConfig.from_dict(state["json"]["net"]) if state is not None
                         else initial.config if initial is not None else config.net_config(K, self.rows))
+        self.train, self.val = (_tensors(split, self.scaler, self.device, self.net_cfg.cond_state) for split in (train, val))
         self.schedule = cosine_schedule(1000)  # the one the checkpoint records and the samplers read
         self._build(lambda: EnergyModel(self.net_cfg, self.schedule).to(self.device), state)
         if initial is not None:  # the EMA starts from the same weights
@@ -191,17 +199,24 @@ class Trainer(TrainingRun):
         conditioned = (torch.rand(n, generator=g) >= self.config.cond_dropout).to(self.device)
         if self.rows is not None:  # a partial model has no problem condition
             conditioned = torch.zeros_like(conditioned)
+        c = cond * conditioned.view(-1, 1).float()
+        inpainted = conditioned
+        if self.net_cfg.cond_state:  # vehicle-only examples: limits only, nothing inpainted
+            inpainted = conditioned & (torch.rand(n, generator=g) >= self.config.state_dropout).to(self.device)
+            c = torch.cat([c[:, :N_COND], c[:, N_COND:] * inpainted.view(-1, 1).float()], dim=1)
         sched = self.schedule
         ab = sched.alpha_bar.to(self.device)[t].view(-1, 1, 1)
         x_t = ab.sqrt() * x0 + (1 - ab).sqrt() * noise
-        known = self.mask[None] & conditioned.view(-1, 1, 1)
+        known = self.mask[None] & inpainted.view(-1, 1, 1)
         x_t = torch.where(known, x0, x_t)
-        c = cond * conditioned.view(-1, 1).float()
         eps = net.eps(x_t, t, c, create_graph=create_graph)
         weight = ((~known) & self.loss_rows[None]).float()
         loss = ((eps - noise) ** 2 * weight).sum() / weight.sum()
         if self.defect is not None and create_graph:  # training steps only: validation stays comparable
             x0_hat = torch.where(known, x0, self.clip((x_t - (1 - ab).sqrt() * eps) / ab.sqrt()))
+            # at the example's own t_f: with the estimate's, the term also pulls t_f to where an
+            # inconsistent estimate's defect is smallest (measured: t_f error 12.5 -> 24.5 %)
+            x0_hat = torch.cat([x0_hat[:, :TF_ROW], x0[:, TF_ROW:]], dim=1)
             loss = loss + self.config.physics * (ab.view(-1) * self.defect.per_sample(x0_hat)).mean()
         return loss
 

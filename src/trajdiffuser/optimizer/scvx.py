@@ -25,6 +25,17 @@ measured), so a solve that converged under the freeze is polished: SCvx restarts
 a fresh, moderate trust region for at most polish_iterations iterations, and the polished
 result is kept if it converges (nonlinear check included) to a lower t_f.
 
+Opt-in (`reset_w_tr_feasible`, off by default): once a subproblem first needs no virtual
+control, w_tr restarts at the run's first weight (if it is above it). The zigzags of the first,
+infeasible iterations (steps of 1-4 while the virtual control is bought off) double w_tr to
+~0.02-0.4 by then, and the cosine rule then spends ~5-8 iterations halving it back down along
+the valley of t_f. Measured on cold solves (docs/solver.md): median iterations 16 -> 15
+(seed 0's 50), 17 -> 15 and 18 -> 15 (seed 20261219's 0-59 and 60-159), mean -8 to -16 %, the
+same problems converge, fewer run past freeze_after; but 13 of 170 t_f differ by > 1e-4
+relative, all on solves that ran past freeze_after in one of the two runs (frozen points move):
+10 lower, 3 higher, seed 0 problem 3 by +1.4 % (6.691 against the 6.5995 of the default and of
+ECOS). That misses the >= 95 %-same-t_f bar, so it stays off.
+
 Stopping rule (all three at once, after a subproblem solve):
   * virtual control   max |nu| (and STC slack)                 <= nu_tol     (1e-6)
   * stationarity      |t_f change| of the step                  <= opt_tol    (1e-5)
@@ -73,6 +84,7 @@ class Settings:
     cos_grow: float = 0.3  # consecutive steps more aligned than this: grow the region
     cos_shrink: float = -0.1  # less aligned than this (a zigzag): shrink it
     rho_shrink: float = -2.0  # actual / predicted decrease of J below this: shrink it
+    reset_w_tr_feasible: bool = False  # w_tr restarts once the virtual control first vanishes (opt-in: docstring)
     w_merit: float = 10.0  # defect weight in J (above the dynamics multipliers, ~3 here)
     freeze_after: int = 25  # after this many iterations w_tr grows by w_tr_growth per iteration ...
     w_tr_growth: float = 1.6  # ... (the paper's w_Delta^i), so that every solve ends
@@ -269,8 +281,9 @@ def _scvx(problem: Problem, warm_start: Trajectory | None, settings: Settings) -
     ev = _Evaluator(problem, Vehicle.from_problem(problem), settings)
     cur = ev(np.array(guess.x), np.array(guess.u), guess.t_f)
     history: list[Iteration] = []
-    w_tr = settings.w_tr if warm_start is None else settings.w_tr_warm
+    w_tr = w_first = settings.w_tr if warm_start is None else settings.w_tr_warm
     prev_step = None
+    feasible_seen = False  # has a subproblem needed no virtual control yet (reset_w_tr_feasible)
     status, why = "max_iterations", f"not converged in {settings.max_iterations} iterations"
     for it in range(1, settings.max_iterations + 1):
         if not _finite(cur.disc):  # a wild guess or iterate overflowed the dynamics
@@ -305,6 +318,10 @@ def _scvx(problem: Problem, warm_start: Trajectory | None, settings: Settings) -
             status, why = "time_limit", f"stopped after {it} iterations: time limit {settings.time_limit_s:g} s"
             break
         w_tr = _next_weight(w_tr, it, _cosine(step, prev_step), rho, settings)
+        if slack <= settings.nu_tol and not feasible_seen:
+            feasible_seen = True
+            if settings.reset_w_tr_feasible:  # the weight the wild steps built up says nothing about the next ones
+                w_tr = min(w_tr, w_first)
         prev_step = step
 
     X, U, sigma = cur.X, cur.U, cur.sigma
