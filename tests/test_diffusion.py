@@ -331,7 +331,7 @@ def test_scaler_round_trip_and_floor(small_store):
     assert boundary_mask(20).sum() == 14 + 15
 
 
-@pytest.mark.parametrize("damage", ["weights", "json", "foreign", "missing"])
+@pytest.mark.parametrize("damage", ["weights", "flipped", "json", "foreign", "missing"])
 def test_corrupt_or_foreign_checkpoint(trained, tmp_path, capsys, damage):
     import shutil
 
@@ -339,6 +339,10 @@ def test_corrupt_or_foreign_checkpoint(trained, tmp_path, capsys, damage):
     shutil.copytree(trained[0], bad)
     if damage == "weights":
         (bad / "model.safetensors").write_bytes(b"\x00garbage" * 10)
+    elif damage == "flipped":  # one bit of one weight: the file still parses, the recorded hash differs
+        data = bytearray((bad / "model.safetensors").read_bytes())
+        data[-5] ^= 0x10
+        (bad / "model.safetensors").write_bytes(bytes(data))
     elif damage == "json":
         (bad / "model.json").write_text("{oops")
     elif damage == "foreign":

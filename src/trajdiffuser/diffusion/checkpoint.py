@@ -2,7 +2,8 @@
 
 MODEL_DIR/
     model.json          format, network config, schedule, dataset fingerprint, code version,
-                        training summary
+                        training summary, the SHA-256 of model.safetensors (checked on load:
+                        a damaged weight still parses, and would sample silently)
     model.safetensors   EMA network weights ("net.*") and the scaler's arrays ("scaler.*")
     train_state.*       (training only) raw weights, EMA, Adam moments and the step, for resume
     distilled/          (optional) the one-step student of the few-step sampler (student.py)
@@ -48,15 +49,32 @@ def save_model(model_dir: str | Path, net: EnergyModel, scaler: TrajectoryScaler
            "net": net.cfg.to_dict(), "schedule": {"kind": "cosine", "T": 1000, "s": 0.008}, **meta}
     tmp = model_dir / (MODEL_WEIGHTS + ".tmp")
     save_file(tensors, str(tmp))
+    doc["weights_sha256"] = file_sha256(tmp)
     tmp.replace(model_dir / MODEL_WEIGHTS)
     write_json_atomic(model_dir / MODEL_JSON, doc)
     return model_dir
+
+
+def file_sha256(path: Path) -> str:
+    import hashlib
+
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def check_weights(path: Path, doc: dict[str, Any]) -> None:
+    """Refuse a weights file whose SHA-256 differs from the one its description records
+    (descriptions written before the hash was recorded have none, and are read as they are)."""
+    expected = doc.get("weights_sha256")
+    if expected is not None and file_sha256(path) != expected:
+        raise ModelError(f"{path}: damaged weights file (its SHA-256 is not the one {path.parent.name}'s "
+                         "description records)")
 
 
 def load_model(model_dir: str | Path | None = None) -> TrajDiffuser:
     model_dir = Path(model_dir) if model_dir is not None else SHIPPED_MODEL
     doc = read_model_json(model_dir)
     tensors = read_weights(model_dir / MODEL_WEIGHTS)
+    check_weights(model_dir / MODEL_WEIGHTS, doc)
     try:
         cfg = NetConfig.from_dict(doc["net"])
         net = EnergyModel(cfg)

@@ -14,7 +14,6 @@ refuses one distilled from other weights (it would draw another model's samples)
 
 from __future__ import annotations
 
-import hashlib
 import json
 from pathlib import Path
 from typing import Any
@@ -24,7 +23,7 @@ from torch import nn
 
 from .. import __version__
 from ..models import DISTILLED_DIR, MODEL_WEIGHTS, STUDENT_JSON, STUDENT_WEIGHTS
-from .checkpoint import ModelError, read_weights, write_json_atomic
+from .checkpoint import ModelError, check_weights, file_sha256, read_weights, write_json_atomic
 from .networks import BACKBONES, NetConfig, cpu_kernels_for
 
 FORMAT = "trajdiffuser.distilled"
@@ -60,7 +59,7 @@ def build_student(cfg: NetConfig) -> nn.Module:
 
 def weights_sha256(model_dir: Path) -> str:
     """The teacher's identity a student is bound to: the SHA-256 of its weights file."""
-    return hashlib.sha256((model_dir / MODEL_WEIGHTS).read_bytes()).hexdigest()
+    return file_sha256(model_dir / MODEL_WEIGHTS)
 
 
 def save_student(out: Path, net: nn.Module, cfg: NetConfig, meta: dict[str, Any]) -> None:
@@ -69,9 +68,11 @@ def save_student(out: Path, net: nn.Module, cfg: NetConfig, meta: dict[str, Any]
     out.mkdir(parents=True, exist_ok=True)
     tmp = out / (STUDENT_WEIGHTS + ".tmp")
     save_file({k: v.detach().cpu().contiguous() for k, v in net.state_dict().items()}, str(tmp))
+    sha = file_sha256(tmp)
     tmp.replace(out / STUDENT_WEIGHTS)
     write_json_atomic(out / STUDENT_JSON, {"format": FORMAT, "format_version": FORMAT_VERSION,
-                                           "code_version": __version__, "net": cfg.to_dict(), **meta})
+                                           "code_version": __version__, "net": cfg.to_dict(), **meta,
+                                           "weights_sha256": sha})
 
 
 def load_student(model_dir: Path) -> DistilledSampler | None:
@@ -91,10 +92,12 @@ def load_student(model_dir: Path) -> DistilledSampler | None:
     if teacher.get("sha256") != weights_sha256(model_dir):
         raise ModelError(f"{out}: was distilled from other teacher weights than {model_dir / MODEL_WEIGHTS}; "
                          f"run `trajdiffuser distill` again or remove {out}")
+    weights = read_weights(out / STUDENT_WEIGHTS)
+    check_weights(out / STUDENT_WEIGHTS, doc)
     try:
         cfg = NetConfig.from_dict(doc["net"])
         net = build_student(cfg)
-        net.load_state_dict(read_weights(out / STUDENT_WEIGHTS), strict=True)
+        net.load_state_dict(weights, strict=True)
     except (KeyError, TypeError, ValueError, RuntimeError) as exc:
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise ModelError(f"{out}: the weights do not match the distilled sampler's description ({first})") from None
