@@ -436,3 +436,26 @@ def test_a_physics_fine_tune_starts_from_the_model_and_pays_the_defect(small_sto
     assert np.array_equal(start.scaler.center, tuned.scaler.center)
     for a, b in zip(start.net.parameters(), tuned.net.parameters()):
         assert torch.allclose(a, b, atol=1e-6)
+
+
+def test_classifier_free_guidance_is_the_guided_energys_gradient(trained):
+    """guidance w: eps = eps_c + w (eps_c - eps_u), the gradient of (1 + w) E_c - w E_u; an
+    unconditional draw is unchanged; the plan carries GUIDANCE for ddim / ddpm only."""
+    from trajdiffuser.errors import UserError
+    from trajdiffuser.sampling_plan import GUIDANCE, resolve_plan
+
+    model = TrajDiffuser.load(trained[0])
+    problem = sample_problem(3, 2)
+    x, t = torch.randn(3, N_CHANNELS, 20, generator=torch.Generator().manual_seed(2)), torch.tensor([10, 300, 900])
+    cond, none = model.condition(problem, 3), model.condition(None, 3)
+    e_c, e_u = model.net.eps(x, t, cond), model.net.eps(x, t, none)
+    torch.testing.assert_close(model.net.eps(x, t, cond, guidance=1.5), e_c + 1.5 * (e_c - e_u), rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(model.net.eps(x, t, none, guidance=1.5), e_u)
+    assert resolve_plan(model, "ddim").guidance == GUIDANCE and resolve_plan(model, "ddim", guidance=0).guidance == 0
+    assert resolve_plan(model, "ula").guidance == 0.0
+    guided, plain = model.sample(problem, n=2, steps=4), model.sample(problem, n=2, steps=4, guidance=0)
+    assert guided.guidance == GUIDANCE and plain.guidance == 0 and not np.array_equal(guided.z, plain.z)
+    np.testing.assert_array_equal(model.sample(None, n=2, steps=4).z, model.sample(None, n=2, steps=4, guidance=0).z)
+    for bad in (-1.0, float("nan"), 100.0):
+        with pytest.raises(UserError, match="guidance"):
+            model.sample(problem, n=1, steps=2, guidance=bad)

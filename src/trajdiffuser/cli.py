@@ -18,7 +18,7 @@ import numpy as np
 from . import __version__
 from .errors import UserError
 from .jsonio import dumps as _dumps
-from .sampling_plan import (DDIM_STEPS, LAND_STEPS, LEAPFROG, MCMC_LEVELS, MCMC_STEPS, MODEL_SAMPLER_NAMES, SAMPLER_NAMES,
+from .sampling_plan import (DDIM_STEPS, GUIDANCE, LAND_STEPS, LEAPFROG, MCMC_LEVELS, MCMC_STEPS, MODEL_SAMPLER_NAMES, SAMPLER_NAMES,
                             STEP_SCALE, STEP_SCALES, STEP_SIZE)
 
 PROG = "trajdiffuser"
@@ -305,6 +305,10 @@ def _add_compose_args(p: argparse.ArgumentParser,
     p.add_argument("--step-scale", choices=STEP_SCALES, default=STEP_SCALE,
                    help=f"MCMC step h_t = step-size x (1 - alpha_bar_t) | beta_t | 1 (default {STEP_SCALE})")
     p.add_argument("--leapfrog", type=_int_in(1, 1000), default=LEAPFROG, help=f"HMC leapfrog steps (default {LEAPFROG})")
+    if not land:
+        p.add_argument("--guidance", type=float, metavar="W",
+                       help=f"classifier-free guidance of ddim / ddpm on a conditioned draw, eps_c + W (eps_c - eps_u) "
+                            f"(default {GUIDANCE}; 0: none)")
 
 
 def _compose_from_args(args: argparse.Namespace):
@@ -696,7 +700,7 @@ def cmd_sample(args: argparse.Namespace) -> int:
 
     compose, sampling = _compose_from_args(args)
     result = draw(model, problem, args.n, seed=args.seed, steps=args.steps, sampler=args.sampler,
-                  compose=compose, sampling=sampling, project=args.project)
+                  compose=compose, sampling=sampling, project=args.project, guidance=args.guidance)
     extra = {}
     if sampling is not None:  # composed or MCMC sampling (a composition always comes with its settings)
         extra = {"compose": describe(compose) if compose else None, "sampling": sampling.to_dict(model),
@@ -844,7 +848,7 @@ def cmd_evaluate_samples(args: argparse.Namespace) -> int:
         report = evaluate_samples(model, args.data, args.out, n_problems=args.problems,
                                   samples_per_problem=args.samples, steps=args.steps, sampler=args.sampler,
                                   project=args.project, seed=args.seed, progress=_Progress("evaluate"),
-                                  compose=compose, sampling=sampling)
+                                  compose=compose, sampling=sampling, guidance=args.guidance)
     except ValueError as exc:
         raise UserError(str(exc)) from None
     report.pop("model", None)

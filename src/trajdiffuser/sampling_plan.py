@@ -36,6 +36,9 @@ STEP_SCALES = ("sigma2", "beta", "constant")  # base: 1 - alpha_bar_t | beta_t |
 STEP_SCALE = "sigma2"
 LEAPFROG = 3  # HMC: leapfrog steps per move
 DDIM_ETA = 0.0  # DDIM: deterministic given x_T
+# classifier-free guidance of the model's own samplers (ddim / ddpm) on a conditioned draw:
+# eps_c + w (eps_c - eps_u), networks.EnergyModel.energy; measured in docs/benchmarks.md
+GUIDANCE = 1.0
 MCMC_ETA = 1.0  # annealed MCMC: its reverse steps are DDPM-like (with all T levels, DDPM itself)
 
 MODEL_SAMPLER_NAMES = ("ddim", "ddpm", "distilled")
@@ -94,6 +97,7 @@ class SamplingPlan:
     step_size: float = STEP_SIZE
     step_scale: str = STEP_SCALE
     leapfrog: int = LEAPFROG
+    guidance: float = 0.0  # classifier-free guidance weight (the model's own ddim / ddpm only)
 
     @property
     def composed(self) -> bool:
@@ -108,7 +112,8 @@ class SamplingPlan:
 
     def to_dict(self) -> dict:
         return {"sampler": self.sampler, "steps": self.steps, "method": self.method, "mcmc_steps": self.mcmc_steps,
-                "step_size": self.step_size, "step_scale": self.step_scale, "leapfrog": self.leapfrog}
+                "step_size": self.step_size, "step_scale": self.step_scale, "leapfrog": self.leapfrog,
+                "guidance": self.guidance}
 
 
 @dataclass(frozen=True)
@@ -145,7 +150,8 @@ def composed_request(sampler: str, steps: int | None = None, compose: dict | Non
 
 
 def resolve_plan(model, sampler: str = "auto", steps: int | None = None, *, compose: dict | None = None,
-                 sampling: SamplerSettings | None = None, for_land: bool = False) -> SamplingPlan:
+                 sampling: SamplerSettings | None = None, for_land: bool = False,
+                 guidance: float | None = None) -> SamplingPlan:
     """The one rule for which sampler and how many steps.
 
     model: a TrajDiffuser (or ModelFacts). sampler: auto | ddim | ddpm | distilled | reverse |
@@ -153,7 +159,9 @@ def resolve_plan(model, sampler: str = "auto", steps: int | None = None, *, comp
     DDIM_STEPS, in land LAND_STEPS; MCMC MCMC_LEVELS); `auto` picking the distilled sampler
     ignores `steps`. compose: a composition spec (compose/spec.py), sampled by an energy
     sampler. sampling: SamplerSettings, the energy sampling asked for, which decides the sampler
-    and its options (its steps, else `steps`). for_land: land's defaults (few DDIM steps)."""
+    and its options (its steps, else `steps`). for_land: land's defaults (few DDIM steps).
+    guidance None: GUIDANCE for the model's own ddim / ddpm, none for the others (the distilled
+    student makes one pass; a composition is sampled as composed)."""
     facts = facts_of(model)
     if sampling is None:
         sampling = composed_request(sampler, steps, compose)
@@ -170,7 +178,15 @@ def resolve_plan(model, sampler: str = "auto", steps: int | None = None, *, comp
             steps = None if name == "distilled" else steps
         _check_name(name)
         method = "ddpm" if name == "ddpm" else "ddim"
+        if name in ("ddim", "ddpm"):
+            options["guidance"] = GUIDANCE if guidance is None else _check_guidance(guidance)
     return SamplingPlan(name, _steps(name, method, steps, facts, for_land), method, **options)
+
+
+def _check_guidance(w) -> float:
+    if isinstance(w, bool) or not isinstance(w, numbers.Real) or not math.isfinite(w) or not 0 <= w <= 20:
+        raise UserError(f"guidance must be a number in [0, 20], got {str(w)[:40]}")
+    return float(w)
 
 
 def timesteps(schedule, plan: SamplingPlan) -> list[int]:

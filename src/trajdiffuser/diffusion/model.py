@@ -38,6 +38,7 @@ class SampleResult:
     steps: int
     conditional: bool
     stats: dict = field(default_factory=dict)  # composed MCMC sampling: accept rates per level and sample
+    guidance: float = 0.0  # the classifier-free guidance weight the draw used (ddim / ddpm, conditioned)
 
 
 class TrajDiffuser:
@@ -65,8 +66,8 @@ class TrajDiffuser:
         return load_model(model_dir)
 
     # --- energies and noise predictions (used by samplers and by compose/) --------------
-    def eps_fn(self, cond: torch.Tensor) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
-        return lambda x, t: self.net.eps(x, t, cond)
+    def eps_fn(self, cond: torch.Tensor, guidance: float = 0.0) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
+        return lambda x, t: self.net.eps(x, t, cond, guidance=guidance)
 
     def energy(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         return self.net.energy(x, t, cond)
@@ -103,19 +104,20 @@ class TrajDiffuser:
     @limited()  # small network passes: one torch thread unless asked (threads.py)
     def sample(self, problem: Problem | None = None, n: int = 1, steps: int | None = None,
                sampler: str = "ddim", seed: int = 0, return_scaled: bool = False,
-               project: int = 0, boundary: bool = True) -> SampleResult:
+               project: int = 0, boundary: bool = True, guidance: float | None = None) -> SampleResult:
         """n samples for `problem` (boundary conditions inpainted, limits as condition) or,
         with problem None, unconditional ones. Deterministic for a given seed. `project` > 0:
         that many Gauss-Newton steps of each sample onto the nonlinear dynamics afterwards
         (projection.py; needs a problem), weighted by this model's scales. `boundary` False:
         the problem's vehicle limits condition the samples, but their initial and final states
         are drawn too (trajectories of that vehicle from anywhere). `sampler` and `steps` are
-        resolved by sampling_plan.resolve_plan (steps None: the sampler's default)."""
+        resolved by sampling_plan.resolve_plan (steps None: the sampler's default; guidance None:
+        GUIDANCE, classifier-free guidance of ddim / ddpm on a conditioned draw)."""
         if not boundary and (problem is None or project or sampler == "distilled"):
             raise UserError("boundary=False conditions on a problem's vehicle limits: it needs a problem, and "
                             "neither projection nor the distilled sampler (both need the boundary values)")
         check_projectable(problem, project)
-        plan = self._plan(sampler, problem, steps)
+        plan = self._plan(sampler, problem, steps, guidance)
         check_sample_count(n)
         check_problem_shape(self, problem)
         steps = plan.steps
@@ -130,7 +132,8 @@ class TrajDiffuser:
             impose_boundary(z, problem)
         if project:
             stats["projection_defects"] = self.project(problem, z, t_f, project)
-        return SampleResult(z, t_f, time.perf_counter() - t0, sampler, steps, problem is not None, stats)
+        return SampleResult(z, t_f, time.perf_counter() - t0, sampler, steps, problem is not None, stats,
+                            plan.guidance if problem is not None else 0.0)
 
     def _reverse(self, x: torch.Tensor, problem: Problem | None, boundary: bool, plan: SamplingPlan,
                  generator: torch.Generator) -> torch.Tensor:
@@ -140,7 +143,7 @@ class TrajDiffuser:
         if plan.sampler == "distilled":
             cond = self.condition(problem, n, self.student.cfg)
             return self.student.draw(x, cond, inpaint or (lambda v: v), self.scaler.clip_x0())
-        return EPS_SAMPLERS[plan.sampler](self.eps_fn(cond), x, self.schedule, timesteps(self.schedule, plan),
+        return EPS_SAMPLERS[plan.sampler](self.eps_fn(cond, plan.guidance), x, self.schedule, timesteps(self.schedule, plan),
                                           generator=generator, inpaint=inpaint, clip_x0=self.scaler.clip_x0())
 
     def project(self, problem: Problem, z: np.ndarray, t_f: np.ndarray, iterations: int) -> list[list[float]]:
@@ -163,12 +166,12 @@ class TrajDiffuser:
         self.project(problem, zs, t_fs, iterations)
         return zs[0], float(t_fs[0])
 
-    def _plan(self, sampler: str, problem: Problem | None, steps: int | None) -> SamplingPlan:
+    def _plan(self, sampler: str, problem: Problem | None, steps: int | None, guidance: float | None = None) -> SamplingPlan:
         """The plan of this model's own sampler `sampler` (ddim | ddpm | distilled)."""
         if sampler not in EPS_SAMPLERS and sampler != "distilled":
             raise UserError(f"sampler '{sampler}' is not known (allowed: {', '.join([*EPS_SAMPLERS, 'distilled'])}; "
                             "reverse / ula / mala / hmc sample an energy: compose.draw)")
-        plan = resolve_plan(self, sampler, steps)
+        plan = resolve_plan(self, sampler, steps, guidance=guidance)
         if plan.sampler == "distilled" and problem is None:
             raise UserError("sampler 'distilled' draws conditioned samples only (it was distilled for warm "
                              "starts); give a problem, or use ddim / ddpm")

@@ -265,17 +265,30 @@ class EnergyModel(nn.Module):
         self.sigma = schedule.sigma.to(self.sigma)
         return self
 
-    def energy(self, x: torch.Tensor, t: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
-        """(N,) energies, 1/2 |x - f|^2 with f = x - h: 1/2 |h(x, t, c)|^2 (on cfg.rows of x)."""
+    def energy(self, x: torch.Tensor, t: torch.Tensor, c: torch.Tensor, guidance: float = 0.0) -> torch.Tensor:
+        """(N,) energies, 1/2 |x - f|^2 with f = x - h: 1/2 |h(x, t, c)|^2 (on cfg.rows of x).
+
+        guidance w > 0: classifier-free guidance (Ho & Salimans 2022) of the conditioned rows,
+        (1 + w) E(x, t, c) - w E(x, t, 0), whose gradient is eps_c + w (eps_c - eps_u); the
+        training's condition dropout taught the network both. Rows with c = 0 are unchanged."""
         if self.rows is not None:
             x = x[:, self.rows]
+        if guidance and bool(c.any()):
+            n = x.shape[0]
+            both = self._plain_energy(torch.cat([x, x]), torch.cat([t, t]), torch.cat([c, torch.zeros_like(c)]))
+            return (1 + guidance) * both[:n] - guidance * both[n:]
+        return self._plain_energy(x, t, c)
+
+    def _plain_energy(self, x: torch.Tensor, t: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
         return 0.5 * self.backbone(x, t, c).pow(2).flatten(1).sum(1)
 
-    def eps(self, x: torch.Tensor, t: torch.Tensor, c: torch.Tensor, create_graph: bool = False) -> torch.Tensor:
-        """grad_x E / sigma_t: the predicted noise. create_graph=True for training (double backprop)."""
+    def eps(self, x: torch.Tensor, t: torch.Tensor, c: torch.Tensor, create_graph: bool = False,
+            guidance: float = 0.0) -> torch.Tensor:
+        """grad_x E / sigma_t: the predicted noise (guidance: see energy). create_graph=True for
+        training (double backprop)."""
         with torch.enable_grad(), cpu_kernels_for(x):
             x = x if x.requires_grad else x.detach().requires_grad_(True)
-            energy = self.energy(x, t, c).sum()
+            energy = self.energy(x, t, c, guidance).sum()
             (grad,) = torch.autograd.grad(energy, x, create_graph=create_graph)
         return grad / self.sigma.to(grad)[t].view(-1, *([1] * (grad.dim() - 1)))
 
