@@ -129,14 +129,28 @@ def test_a_model_without_a_student_says_how_to_make_one(teacher):
 
 @pytest.mark.slow
 def test_a_stale_or_corrupt_student_is_refused(distilled, tmp_path):
-    stale = tmp_path / "stale"
-    shutil.copytree(distilled[0], stale)
-    weights = stale / "model.safetensors"
-    data = bytearray(weights.read_bytes())
-    data[-1] ^= 1  # other teacher weights than the student was distilled from
-    weights.write_bytes(bytes(data))
+    """A student beside other teacher weights: taken where the model kept the scaled space the
+    student draws in (a retrained model before its own distillation, flagged from_teacher
+    False), refused where the space differs; a corrupt student file is refused."""
+    import dataclasses
+
+    from trajdiffuser.diffusion.checkpoint import save_model
+
+    model = TrajDiffuser.load(distilled[0])
+    assert model.student.from_teacher
+    with torch.no_grad():
+        for p in model.net.parameters():
+            p.add_(0.01)
+    retrained = tmp_path / "retrained"
+    shutil.copytree(distilled[0], retrained)
+    save_model(retrained, model.net, model.scaler, {})
+    kept = TrajDiffuser.load(retrained)
+    assert kept.student is not None and not kept.student.from_teacher
+    other_space = tmp_path / "other-space"
+    shutil.copytree(distilled[0], other_space)
+    save_model(other_space, model.net, dataclasses.replace(model.scaler, scale=model.scaler.scale * 1.01), {})
     with pytest.raises(ModelError, match="other teacher weights"):
-        TrajDiffuser.load(stale)
+        TrajDiffuser.load(other_space)
     corrupt = tmp_path / "corrupt"
     shutil.copytree(distilled[0], corrupt)
     (corrupt / DISTILLED_DIR / "student.safetensors").write_bytes(b"\x00garbage" * 10)

@@ -93,7 +93,7 @@ def load_model(model_dir: str | Path | None = None) -> TrajDiffuser:
         raise ModelError(f"{model_dir}: scaler is for K = {scaler.K} nodes but the network for K = {cfg.K}")
     from .student import load_student
 
-    return TrajDiffuser(net, scaler, schedule, doc, student=load_student(model_dir))
+    return TrajDiffuser(net, scaler, schedule, doc, student=load_student(model_dir, scaler))
 
 
 def _check_keys(net: EnergyModel, state: dict[str, torch.Tensor]) -> None:

@@ -8,16 +8,22 @@ MODEL_DIR/distilled/ (DISTILLED_DIR)
     student.json, student.safetensors   EMA weights, network config, the teacher's weights
                                         hash, the teacher map (DDIM steps), training summary
 
-A student is bound to its teacher by the SHA-256 of the teacher's weights file: load_student
-refuses one distilled from other weights (it would draw another model's samples).
+A student is bound to its teacher by the SHA-256 of the teacher's weights file, and to the
+scaled space it draws in by the SHA-256 of the teacher's scaler (all a draw reads of the model).
+load_student takes the student of the model's own weights, or else one made in the same scaled
+space (a retrained model that kept the scaler, before its own student is distilled: the
+sampler then says `from_teacher` False and names the teacher it came from); any other is
+refused (it would draw in another space).
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -33,10 +39,11 @@ FORMAT_VERSION = 1
 class DistilledSampler:
     """The student: one forward pass from start noise to sample (scaled image space)."""
 
-    def __init__(self, net: nn.Module, meta: dict[str, Any], cfg: NetConfig) -> None:
+    def __init__(self, net: nn.Module, meta: dict[str, Any], cfg: NetConfig, from_teacher: bool = True) -> None:
         self.net = net.eval()
         self.meta = meta
         self.cfg = cfg  # its condition input may differ from a teacher's (cond_state)
+        self.from_teacher = from_teacher  # distilled from the weights it is loaded with (else: same scaler only)
 
     @property
     def teacher_steps(self) -> int:
@@ -75,9 +82,17 @@ def save_student(out: Path, net: nn.Module, cfg: NetConfig, meta: dict[str, Any]
                                            "weights_sha256": sha})
 
 
-def load_student(model_dir: Path) -> DistilledSampler | None:
-    """The distilled sampler of the model in `model_dir`, or None if it has none. One whose
-    teacher weights differ from the model's is refused: it would draw another model's samples."""
+def scaler_sha256(scaler) -> str:
+    """The identity of a scaled space: the SHA-256 of the scaler's float64 arrays, by name."""
+    digest = hashlib.sha256()
+    for name, array in sorted(scaler.to_arrays().items()):
+        digest.update(name.encode() + np.ascontiguousarray(array, dtype=np.float64).tobytes())
+    return digest.hexdigest()
+
+
+def load_student(model_dir: Path, scaler=None) -> DistilledSampler | None:
+    """The distilled sampler of the model in `model_dir` (whose scaler is `scaler`), or None if
+    it has none; see the module docstring for which it takes and which it refuses."""
     out = model_dir / DISTILLED_DIR
     path = out / STUDENT_JSON
     if not path.is_file():
@@ -89,9 +104,11 @@ def load_student(model_dir: Path) -> DistilledSampler | None:
     if not isinstance(doc, dict) or doc.get("format") != FORMAT or doc.get("format_version") != FORMAT_VERSION:
         raise ModelError(f"{path}: not a trajdiffuser distilled sampler of format version {FORMAT_VERSION}")
     teacher = doc.get("teacher") or {}
-    if teacher.get("sha256") != weights_sha256(model_dir):
-        raise ModelError(f"{out}: was distilled from other teacher weights than {model_dir / MODEL_WEIGHTS}; "
-                         f"run `trajdiffuser distill` again or remove {out}")
+    from_teacher = teacher.get("sha256") == weights_sha256(model_dir)
+    same_space = scaler is not None and doc.get("scaler_sha256") == scaler_sha256(scaler)
+    if not (from_teacher or same_space):
+        raise ModelError(f"{out}: was distilled from other teacher weights than {model_dir / MODEL_WEIGHTS}, in "
+                         f"another scaled space; run `trajdiffuser distill` again or remove {out}")
     weights = read_weights(out / STUDENT_WEIGHTS)
     check_weights(out / STUDENT_WEIGHTS, doc)
     try:
@@ -101,4 +118,4 @@ def load_student(model_dir: Path) -> DistilledSampler | None:
     except (KeyError, TypeError, ValueError, RuntimeError) as exc:
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise ModelError(f"{out}: the weights do not match the distilled sampler's description ({first})") from None
-    return DistilledSampler(net, doc, cfg)
+    return DistilledSampler(net, doc, cfg, from_teacher)
