@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import os
 import platform
 import subprocess
@@ -15,7 +16,7 @@ import numpy as np
 from . import __version__
 from .errors import UserError
 from .optimizer import Settings, solve
-from .problem import Problem, sample_problem
+from .problem import Problem, StcAoa, sample_problem
 from .threads import resolve_threads
 
 TW_TARGET = 1.05  # the convergence-rate target is over problems with T/W >= this
@@ -192,9 +193,12 @@ def _generation_rates(n: int, seed: int, solver: str, workers: tuple[int, ...], 
     return out
 
 
-def bench_warmstart(n: int = 50, seed: int = 2, model=None, samples: int | None = None, progress=None) -> dict:
+def bench_warmstart(n: int = 50, seed: int = 2, model=None, samples: int | None = None, progress=None,
+                    stc_aoa: bool = False, compose: dict | None = None) -> dict:
     """Cold SCvx vs `land` (TrajDiffuser warm start, sampling included) on problems 0..n-1 of
-    `seed`, which must not be the seed the model was trained on."""
+    `seed`, which must not be the seed the model was trained on. `stc_aoa`: every problem carries
+    the angle-of-attack STC (V_alpha 2, 10 deg); `compose`: a composition spec, with which each
+    problem is also landed (`land --compose`, the "composed" column)."""
     from .diffusion import TrajDiffuser
     from .guidance import LandSettings, land
 
@@ -207,21 +211,34 @@ def bench_warmstart(n: int = 50, seed: int = 2, model=None, samples: int | None 
     how = LandSettings() if samples is None else LandSettings(samples=samples)  # None: land's default
     solve(_warmup_problem(), settings=settings)
     land(_warmup_problem(), model, how)
+    composed_how = dataclasses.replace(how, compose=compose) if compose is not None else None
+    columns = ("cold", "warm") + (("composed",) if compose is not None else ())
     rows = []
     for i in range(n):
         problem = sample_problem(seed, i)
+        if stc_aoa:
+            problem = problem.replace(stc_aoa=StcAoa())
         cold = solve(problem, settings=settings)
-        warm = land(problem, model, how)
-        rows.append({"index": i, "tw": problem.thrust_to_weight, "cold": _run_row(cold, cold.wall_s, cold.iterations),
-                     "warm": _run_row(warm.result, warm.wall_s, warm.summary()["iterations_total"],
-                                      fallback=warm.fallback, sample_s=warm.sample_s)})
+        row = {"index": i, "tw": problem.thrust_to_weight, "cold": _run_row(cold, cold.wall_s, cold.iterations)}
+        for key, landing in (("warm", how), ("composed", composed_how)):
+            if landing is not None:
+                warm = land(problem, model, landing)
+                row[key] = _run_row(warm.result, warm.wall_s, warm.summary()["iterations_total"],
+                                    fallback=warm.fallback, sample_s=warm.sample_s)
+        rows.append(row)
         if progress is not None:
             progress(i + 1, n)
     how = how.resolved(model)
     report = {"n": n, "seed": seed, "samples": how.samples, "sampler": how.sampler, "steps": how.steps,
               "trained_on_seed": trained_seed, "version": __version__,
               "machine": machine_info(), "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-              "cold": _warm_summary(rows, "cold"), "warm": _warm_summary(rows, "warm")}
+              "stc_aoa": stc_aoa, **{key: _warm_summary(rows, key) for key in columns}}
+    if compose is not None:
+        from .compose import describe
+
+        report["compose"] = describe(compose)
+        c, k = report["cold"]["iterations_median"], report["composed"]["iterations_median"]
+        report["composed_vs_cold_iterations"] = k / c if c and k is not None else None
     both = [r for r in rows if r["cold"]["converged"] and r["warm"]["converged"]]
     if both:
         rel = np.array([(r["warm"]["t_f"] - r["cold"]["t_f"]) / r["cold"]["t_f"] for r in both])
@@ -251,7 +268,7 @@ def _warm_summary(rows: list[dict], key: str) -> dict:
            "iterations_median": float(np.median([r["iterations"] for r in conv])) if conv else None,
            "wall_median_s": float(np.median([r["wall_s"] for r in conv])) if conv else None,
            "wall_p90_s": float(np.percentile([r["wall_s"] for r in conv], 90)) if conv else None}
-    if key == "warm":
+    if key != "cold":
         out["fallbacks"] = sum(r["fallback"] for r in feasible)
         out["sample_median_s"] = float(np.median([r["sample_s"] for r in feasible])) if feasible else None
     return out
@@ -403,6 +420,24 @@ def bench_startup(seed: int = 20261216, repeats: int = 5) -> dict:
         out[name] = {"median_s": float(np.median(values)), "max_s": max(values), "runs_s": values,
                      "target_s": STARTUP_TARGETS_S[name], "met": float(np.median(values)) <= STARTUP_TARGETS_S[name]}
     return out
+
+
+def bench_compose(n: int = 50, seed: int = 20261222, model=None) -> dict:
+    """Composition at the settings a user gets (`sample --compose product:stc_aoa`, and the same
+    with `--sampler mala`; negation likewise): the percentage of the nodes of n unconditional
+    samples that violate the angle-of-attack STC (V_alpha 2, 10 deg) and their dynamics
+    violation beside the model's own samples' (evaluate/compose.stc_experiment; `report`
+    runs the same with the paper's budget)."""
+    from .compose import SamplerSettings
+    from .diffusion import TrajDiffuser
+    from .evaluate.compose import stc_experiment
+
+    model = model or TrajDiffuser.load()
+    result = stc_experiment(model, n=n, seed=seed, reverse=SamplerSettings("reverse"), mcmc=SamplerSettings("mala"))
+    result.pop("_samples")
+    result["sets"] = result.pop("rows")  # the report printer leaves out per-problem "rows"
+    return {**result, "version": __version__, "machine": machine_info(),
+            "date": datetime.now(timezone.utc).isoformat(timespec="seconds")}
 
 
 def bench_mission(n: int = 30, seed: int = 20261217, glideslope_deg: float | None = 10.0,

@@ -920,6 +920,8 @@ def _add_bench(sub, fmt) -> None:
     _add_sample_args(w, n_default=50, seed_default=2)  # the shipped model is trained on seed 1
     w.add_argument("--model", type=_nonempty, metavar="MODEL_DIR", help="model directory (default: the shipped model)")
     w.add_argument("--samples", type=_positive_int, help="warm starts drawn per problem (default: land's)")
+    w.add_argument("--stc-aoa", action="store_true", help="every problem carries the angle-of-attack STC (V_alpha 2, 10 deg)")
+    w.add_argument("--compose", metavar="SPEC", help="also land each problem with this composition (land --compose)")
     w.set_defaults(func=cmd_bench_warmstart)
     sm = kinds.add_parser("sample", formatter_class=fmt, epilog=EXIT_CODES_EPILOG,
                           help="TrajDiffuser sampling time: 1 and 100 samples (DDIM 20), 100 (DDPM 1000)",
@@ -928,6 +930,15 @@ def _add_bench(sub, fmt) -> None:
     sm.add_argument("--no-ddpm", action="store_true", help="skip the 1000-step DDPM run")
     sm.add_argument("--json", action="store_true", help="print one JSON object")
     sm.set_defaults(func=cmd_bench_sample)
+    co = kinds.add_parser("compose", formatter_class=fmt, epilog=EXIT_CODES_EPILOG,
+                          help="composition at the user's defaults: STC violation of product / negation samples",
+                          description="N unconditional samples alone, as `sample --compose product:stc_aoa` and "
+                                      "`negation:stc_aoa` draw them (reverse DDIM, and annealed MALA): the percentage "
+                                      "of nodes violating the angle-of-attack STC and the dynamics violation beside "
+                                      "the model's own samples'.")
+    _add_sample_args(co, n_default=50, seed_default=20261222)
+    co.add_argument("--model", type=_nonempty, metavar="MODEL_DIR", help="model directory (default: the shipped model)")
+    co.set_defaults(func=cmd_bench_compose)
     mi = kinds.add_parser("mission", formatter_class=fmt, epilog=EXIT_CODES_EPILOG,
                           help="glide slope, tilt and rate limits on sampled problems: convergence, t_f, warm vs cold",
                           description="Problems 0..N-1 of SEED with the mission constraints added: the paper's problem "
@@ -997,8 +1008,11 @@ def cmd_bench_warmstart(args: argparse.Namespace) -> int:
     from .bench import bench_warmstart
     from .diffusion import TrajDiffuser
 
+    from .compose import parse_spec
+
     report = bench_warmstart(n=args.n, seed=args.seed, model=TrajDiffuser.load(args.model), samples=args.samples,
-                             progress=_Progress("bench warmstart"))
+                             progress=_Progress("bench warmstart"), stc_aoa=args.stc_aoa,
+                             compose=parse_spec(args.compose) if args.compose else None)
     _print_report(report, args.json)
     return EXIT_OK
 
@@ -1017,6 +1031,14 @@ def cmd_bench_sample(args: argparse.Namespace) -> int:
 
     report = bench_sample(TrajDiffuser.load(args.model), ddpm=not args.no_ddpm)
     print(_dumps(report) if args.json else _table(list(_flatten(report))))
+    return EXIT_OK
+
+
+def cmd_bench_compose(args: argparse.Namespace) -> int:
+    from .bench import bench_compose
+    from .diffusion import TrajDiffuser
+
+    _print_report(bench_compose(n=args.n, seed=args.seed, model=TrajDiffuser.load(args.model)), args.json)
     return EXIT_OK
 
 
