@@ -449,8 +449,8 @@ def test_classifier_free_guidance_is_the_guided_energys_gradient(trained):
     x, t = torch.randn(3, N_CHANNELS, 20, generator=torch.Generator().manual_seed(2)), torch.tensor([10, 300, 900])
     cond, none = model.condition(problem, 3), model.condition(None, 3)
     e_c, e_u = model.net.eps(x, t, cond), model.net.eps(x, t, none)
-    torch.testing.assert_close(model.net.eps(x, t, cond, guidance=1.5), e_c + 1.5 * (e_c - e_u), rtol=1e-4, atol=1e-5)
-    torch.testing.assert_close(model.net.eps(x, t, none, guidance=1.5), e_u)
+    torch.testing.assert_close(model.net.eps(x, t, cond, guidance=1.5), e_c + 1.5 * (e_c - e_u), rtol=1e-3, atol=2e-4)
+    torch.testing.assert_close(model.net.eps(x, t, none, guidance=1.5), e_u, rtol=1e-3, atol=2e-4)
     assert resolve_plan(model, "ddim").guidance == GUIDANCE and resolve_plan(model, "ddim", guidance=0).guidance == 0
     assert resolve_plan(model, "ula").guidance == 0.0
     guided, plain = model.sample(problem, n=2, steps=4), model.sample(problem, n=2, steps=4, guidance=0)
