@@ -282,10 +282,10 @@ def test_optimum_weight_pulls_the_student_to_the_optimizers_solutions(small_stor
     """optimum_weight > 0: each pair whose problem converged in the store also pays its MSE to
     that solution (scaled like the model's images); a fine-tune with it moves toward them."""
     model_dir, plain = distilled
-    tuned = Distiller(_distill_config(small_store, model_dir, tmp_path / "opt", steps=40, lr=1e-3, ema_decay=0.9,
+    tuned = Distiller(_distill_config(small_store, model_dir, tmp_path / "opt", steps=80, lr=1e-3, ema_decay=0.9,
                                       optimum_weight=5.0, init_from=str(plain.out)))
     tuned.load_pairs()
-    pairs = tuned.train  # the fit: 40 steps on a 10-problem store do not generalize
+    pairs = tuned.train  # the fit: 80 steps on a 10-problem store do not generalize
     converged = small_store.read("converged", fields=["index", "z", "t_f"])
     assert pairs.has_optimum.any()
     # the optimum of a pair is its problem's solution: it holds the pair's boundary values

@@ -28,7 +28,7 @@ import numpy as np
 from .dataset.guesses import GuessedTasks
 from .dataset.records import Task, task_problem
 from .errors import UserError
-from .models import DISTILLED_DIR, MODEL_JSON, MODEL_WEIGHTS, SHIPPED_MODEL, STUDENT_JSON, STUDENT_WEIGHTS
+from .models import DISTILLED_DIR, MODEL_JSON, MODEL_WEIGHTS, SHIPPED_MODEL, STUDENT_JSON, STUDENT_WEIGHTS, student_fits
 from .sampling_plan import ModelFacts, resolve_plan
 
 
@@ -49,7 +49,7 @@ class WarmStarts:
         description = _read_json(doc)
         self.K = int(description.get("net", {}).get("K", 0))
         model_sha = _sha256(weights)
-        student = _student_sha256(self.model_dir, model_sha)
+        student = _student_sha256(self.model_dir, model_sha, description.get("scaler_sha256"))
         # the plan `land` uses (the distilled sampler where the model has it), from the model's files
         T = (description.get("schedule") or {}).get("T")
         self.plan = resolve_plan(ModelFacts(None if T is None else int(T), student is not None), for_land=True)
@@ -119,15 +119,15 @@ def _read_json(path: Path) -> dict:
     return doc if isinstance(doc, dict) else {}
 
 
-def _student_sha256(model_dir: Path, model_sha: str) -> str | None:
-    """The distilled sampler's weights hash, or None where the model has none. A student of
-    other teacher weights is refused here already (the loader refuses it too), so that the
-    store is not created for a model that then fails to load."""
+def _student_sha256(model_dir: Path, model_sha: str, scaler_sha: str | None) -> str | None:
+    """The distilled sampler's weights hash, or None where the model has none. A student that
+    does not fit the model (models.student_fits) is refused here already (the loader refuses it
+    too), so that the store is not created for a model that then fails to load."""
     doc_path = model_dir / DISTILLED_DIR / STUDENT_JSON
     if not doc_path.is_file():
         return None
-    teacher = (_read_json(doc_path).get("teacher") or {}).get("sha256")
-    if teacher != model_sha:
+    if not student_fits(_read_json(doc_path), model_sha, scaler_sha)[0]:
         raise UserError(f"--warm-start: {doc_path.parent} was distilled from other teacher weights than "
-                        f"{model_dir / MODEL_WEIGHTS}; run `trajdiffuser distill` again or remove it")
+                        f"{model_dir / MODEL_WEIGHTS}, in another scaled space; run `trajdiffuser distill` again "
+                        "or remove it")
     return _sha256(model_dir / DISTILLED_DIR / STUDENT_WEIGHTS)

@@ -3,7 +3,8 @@
 MODEL_DIR/
     model.json          format, network config, schedule, dataset fingerprint, code version,
                         training summary, the SHA-256 of model.safetensors (checked on load:
-                        a damaged weight still parses, and would sample silently)
+                        a damaged weight still parses, and would sample silently) and of the
+                        scaler (the scaled space a student is bound to, student.py)
     model.safetensors   EMA network weights ("net.*") and the scaler's arrays ("scaler.*")
     train_state.*       (training only) raw weights, EMA, Adam moments and the step, for resume
     distilled/          (optional) the one-step student of the few-step sampler (student.py)
@@ -46,7 +47,8 @@ def save_model(model_dir: str | Path, net: EnergyModel, scaler: TrajectoryScaler
     tensors = {f"net.{k}": v.detach().cpu().contiguous() for k, v in net.state_dict().items()}
     tensors.update({k: torch.as_tensor(v, dtype=torch.float64) for k, v in scaler.to_arrays().items()})
     doc = {"format": FORMAT, "format_version": FORMAT_VERSION, "code_version": __version__,
-           "net": net.cfg.to_dict(), "schedule": {"kind": "cosine", "T": 1000, "s": 0.008}, **meta}
+           "net": net.cfg.to_dict(), "schedule": {"kind": "cosine", "T": 1000, "s": 0.008}, **meta,
+           "scaler_sha256": scaler.sha256()}
     tmp = model_dir / (MODEL_WEIGHTS + ".tmp")
     save_file(tensors, str(tmp))
     doc["weights_sha256"] = file_sha256(tmp)

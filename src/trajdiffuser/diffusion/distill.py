@@ -61,7 +61,7 @@ from .loop import (LOSS_PLOT, RESUME_MAY_CHANGE, TRAIN_JSON, TRAIN_WEIGHTS, RunC
                    mean_over_chunks, read_training_state, torch_device)
 from .pairs import PAIR_SETTINGS, PairCache, Pairs, check_same_run, holds_pairs
 from .representation import N_CHANNELS, TF_ROW
-from .student import build_student, save_student, scaler_sha256, student_forward, weights_sha256
+from .student import build_student, save_student, student_forward, weights_sha256
 
 __all__ = ["DISTILLED_DIR", "DefectLoss", "DistillConfig", "Distiller", "student_forward"]
 
@@ -281,7 +281,7 @@ class Distiller(TrainingRun):
 
     def save_files(self, train_meta: dict[str, Any]) -> dict[str, Any]:
         """The EMA student (student.py), with its teacher, data and training summary."""
-        meta = {"scaler_sha256": scaler_sha256(self.teacher.scaler),
+        meta = {"scaler_sha256": self.teacher.scaler.sha256(),
                 "teacher": {"sha256": self.identity["teacher_sha256"], "sampler": "ddim",
                             "steps": self.config.teacher_steps, "path": str(self.teacher_dir)},
                 "dataset": {"path": str(self.config.data), "fingerprint": self.identity["dataset_fingerprint"],

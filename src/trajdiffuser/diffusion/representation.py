@@ -84,6 +84,16 @@ class TrajectoryScaler:
         return cls(*(np.asarray(arrays[f"scaler.{k}"], dtype=np.float64)
                      for k in ("center", "scale", "limit_center", "limit_scale", "lo", "hi")))
 
+    def sha256(self) -> str:
+        """The identity of this scaled space: the SHA-256 of the float64 arrays, by name (a
+        student is bound to it, student.py; model.json records it)."""
+        import hashlib
+
+        digest = hashlib.sha256()
+        for name, array in sorted(self.to_arrays().items()):
+            digest.update(name.encode() + np.ascontiguousarray(array, dtype=np.float64).tobytes())
+        return digest.hexdigest()
+
     def clip_x0(self):
         """The clamp samplers apply to their x0 predictions (scaled space)."""
         lo = torch.as_tensor(self.lo, dtype=torch.float32)

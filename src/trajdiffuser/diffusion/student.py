@@ -18,17 +18,15 @@ refused (it would draw in another space).
 
 from __future__ import annotations
 
-import hashlib
 import json
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 from torch import nn
 
 from .. import __version__
-from ..models import DISTILLED_DIR, MODEL_WEIGHTS, STUDENT_JSON, STUDENT_WEIGHTS
+from ..models import DISTILLED_DIR, MODEL_WEIGHTS, STUDENT_JSON, STUDENT_WEIGHTS, student_fits
 from .checkpoint import ModelError, check_weights, file_sha256, read_weights, write_json_atomic
 from .networks import BACKBONES, NetConfig, cpu_kernels_for
 
@@ -82,14 +80,6 @@ def save_student(out: Path, net: nn.Module, cfg: NetConfig, meta: dict[str, Any]
                                            "weights_sha256": sha})
 
 
-def scaler_sha256(scaler) -> str:
-    """The identity of a scaled space: the SHA-256 of the scaler's float64 arrays, by name."""
-    digest = hashlib.sha256()
-    for name, array in sorted(scaler.to_arrays().items()):
-        digest.update(name.encode() + np.ascontiguousarray(array, dtype=np.float64).tobytes())
-    return digest.hexdigest()
-
-
 def load_student(model_dir: Path, scaler=None) -> DistilledSampler | None:
     """The distilled sampler of the model in `model_dir` (whose scaler is `scaler`), or None if
     it has none; see the module docstring for which it takes and which it refuses."""
@@ -103,10 +93,8 @@ def load_student(model_dir: Path, scaler=None) -> DistilledSampler | None:
         raise ModelError(f"{path}: corrupt distilled-sampler description ({exc})") from None
     if not isinstance(doc, dict) or doc.get("format") != FORMAT or doc.get("format_version") != FORMAT_VERSION:
         raise ModelError(f"{path}: not a trajdiffuser distilled sampler of format version {FORMAT_VERSION}")
-    teacher = doc.get("teacher") or {}
-    from_teacher = teacher.get("sha256") == weights_sha256(model_dir)
-    same_space = scaler is not None and doc.get("scaler_sha256") == scaler_sha256(scaler)
-    if not (from_teacher or same_space):
+    fits, from_teacher = student_fits(doc, weights_sha256(model_dir), None if scaler is None else scaler.sha256())
+    if not fits:
         raise ModelError(f"{out}: was distilled from other teacher weights than {model_dir / MODEL_WEIGHTS}, in "
                          f"another scaled space; run `trajdiffuser distill` again or remove {out}")
     weights = read_weights(out / STUDENT_WEIGHTS)

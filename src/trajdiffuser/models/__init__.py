@@ -12,3 +12,14 @@ SHIPPED_DRAG_MODEL = Path(__file__).resolve().parent / "drag"
 MODEL_JSON, MODEL_WEIGHTS = "model.json", "model.safetensors"  # MODEL_DIR/
 DISTILLED_DIR = "distilled"  # MODEL_DIR/distilled/: the one-step student (diffusion/student.py)
 STUDENT_JSON, STUDENT_WEIGHTS = "student.json", "student.safetensors"
+
+
+def student_fits(student_doc: dict, model_weights_sha256: str, model_scaler_sha256: str | None) -> tuple[bool, bool]:
+    """(fits, from_teacher) of a student description for a model: it fits when it was distilled
+    from these weights (from_teacher), or else made in the same scaled space (the SHA-256 of
+    the scaler, all a draw reads of the model: a retrained model that kept the scaler, before
+    its own student is distilled). diffusion/student.py and warm_starts.py both ask here."""
+    teacher = (student_doc.get("teacher") or {}).get("sha256")
+    from_teacher = teacher is not None and teacher == model_weights_sha256
+    same_space = model_scaler_sha256 is not None and student_doc.get("scaler_sha256") == model_scaler_sha256
+    return from_teacher or same_space, from_teacher
