@@ -18,7 +18,9 @@ TRAIN_ARGS := --arch unet1d --batch 100 --steps 14000 --seed 0 --scaler-from src
 # and then, in three rounds of ~22 min with a growing defect weight, also their distance to
 # the optimizer's solutions of the training problems; a last round adds problems from the corner
 # of the paper's box at its widest bounds (T_max ~10, 90 deg gimbal, m_dry ~0.1, T_min ~0.01),
-# which the training set rarely reaches (the shipped student is OPT4's).
+# which the training set rarely reaches (the shipped student is OPT4's, distilled from the previous
+# energy model of 2026-12-15: it draws in the scaled space the retrained model kept, and this target
+# distills the current model's own).
 DISTILL_ARGS := --steps 20000 --batch 256 --seed 0
 PHYSICS_ARGS := --physics 0.1 --steps 6000 --batch 256 --lr 1e-4 --seed 0
 OPT1_ARGS    := --physics 1 --optimum-weight 1 --steps 6000 --batch 256 --lr 3e-4 --seed 0
