@@ -676,7 +676,7 @@ def _add_sample(sub, fmt) -> None:
     p = sub.add_parser("sample", formatter_class=fmt, epilog=EXIT_CODES_EPILOG,
                        help="sample trajectories from TrajDiffuser (conditioned on a problem, or not)",
                        description="Draw N trajectories. With --problem they satisfy its boundary conditions "
-                                   "(inpainting) and are conditioned on its vehicle limits; without, they are "
+                                   "(inpainting) and are conditioned on its vehicle limits and initial state; without, they are "
                                    "unconditional, as in the paper. SAMPLES.npz holds z (N x 17 x K) and t_f (N), "
                                    "in physical (non-dimensional problem) units.")
     p.add_argument("--model", type=_nonempty, metavar="MODEL_DIR", help="model directory (default: the shipped model)")
