@@ -105,10 +105,10 @@ class TrajDiffuser:
     def sample(self, problem: Problem | None = None, n: int = 1, steps: int | None = None,
                sampler: str = "ddim", seed: int = 0, return_scaled: bool = False,
                project: int = 0, boundary: bool = True, guidance: float | None = None) -> SampleResult:
-        """n samples for `problem` (boundary conditions inpainted, limits as condition) or,
-        with problem None, unconditional ones. Deterministic for a given seed. `project` > 0:
-        that many Gauss-Newton steps of each sample onto the nonlinear dynamics afterwards
-        (projection.py; needs a problem), weighted by this model's scales. `boundary` False:
+        """n samples for `problem` (boundary conditions inpainted, limits and initial state as
+        condition) or, with problem None, unconditional ones. Deterministic for a given seed.
+        `project` > 0: that many Gauss-Newton steps of each sample onto the nonlinear dynamics
+        afterwards (projection.py; needs a problem), weighted by this model's scales. `boundary` False:
         the problem's vehicle limits condition the samples, but their initial and final states
         are drawn too (trajectories of that vehicle from anywhere). `sampler` and `steps` are
         resolved by sampling_plan.resolve_plan (steps None: the sampler's default; guidance None:
@@ -139,9 +139,10 @@ class TrajDiffuser:
                  generator: torch.Generator) -> torch.Tensor:
         """One batch of start noise -> scaled samples."""
         n = len(x)
-        cond, inpaint = self.condition(problem, n, boundary=boundary), self.inpainter(problem if boundary else None, n)
+        reader = self.student.cfg if plan.sampler == "distilled" else None  # whose condition input
+        cond = self.condition(problem, n, reader, boundary=boundary)
+        inpaint = self.inpainter(problem if boundary else None, n)
         if plan.sampler == "distilled":
-            cond = self.condition(problem, n, self.student.cfg)
             return self.student.draw(x, cond, inpaint or (lambda v: v), self.scaler.clip_x0())
         return EPS_SAMPLERS[plan.sampler](self.eps_fn(cond, plan.guidance), x, self.schedule, timesteps(self.schedule, plan),
                                           generator=generator, inpaint=inpaint, clip_x0=self.scaler.clip_x0())
