@@ -9,8 +9,10 @@ stopped (tests/test_diffusion.py checks it bit for bit).
 Conditioning during training mirrors sampling: for a conditioned example the boundary
 entries of x_t are replaced by their clean values (inpainting) and the loss is taken over
 the other entries only; with probability `cond_dropout` an example is unconditional (no
-inpainting, limits zeroed) so the same network also samples as the paper's unconditional
-model.
+inpainting, condition zeroed) so the same network also samples as the paper's unconditional
+model, and classifier-free guidance has both terms; with probability `state_dropout` a
+conditioned example of a network that takes the initial state sees the limits only (no
+inpainting), as a vehicle-only draw does.
 
 Split: problems whose index is a multiple of `val_every_index` (default 20, i.e. 5 %) are the
 validation set; the scaler is fitted on the training split only.
