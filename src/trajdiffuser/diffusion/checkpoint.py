@@ -63,20 +63,23 @@ def file_sha256(path: Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
-def check_weights(path: Path, doc: dict[str, Any]) -> None:
-    """Refuse a weights file whose SHA-256 differs from the one its description records
-    (descriptions written before the hash was recorded have none, and are read as they are)."""
+def check_weights(path: Path, doc: dict[str, Any]) -> str:
+    """The weights file's SHA-256; a file whose hash differs from the one its description
+    records is refused (descriptions written before the hash was recorded have none, and are
+    read as they are)."""
+    sha = file_sha256(path)
     expected = doc.get("weights_sha256")
-    if expected is not None and file_sha256(path) != expected:
+    if expected is not None and sha != expected:
         raise ModelError(f"{path}: damaged weights file (its SHA-256 is not the one {path.parent.name}'s "
                          "description records)")
+    return sha
 
 
 def load_model(model_dir: str | Path | None = None) -> TrajDiffuser:
     model_dir = Path(model_dir) if model_dir is not None else SHIPPED_MODEL
     doc = read_model_json(model_dir)
     tensors = read_weights(model_dir / MODEL_WEIGHTS)
-    check_weights(model_dir / MODEL_WEIGHTS, doc)
+    weights_sha = check_weights(model_dir / MODEL_WEIGHTS, doc)
     try:
         cfg = NetConfig.from_dict(doc["net"])
         net = EnergyModel(cfg)
@@ -95,7 +98,7 @@ def load_model(model_dir: str | Path | None = None) -> TrajDiffuser:
         raise ModelError(f"{model_dir}: scaler is for K = {scaler.K} nodes but the network for K = {cfg.K}")
     from .student import load_student
 
-    return TrajDiffuser(net, scaler, schedule, doc, student=load_student(model_dir, scaler))
+    return TrajDiffuser(net, scaler, schedule, doc, student=load_student(model_dir, scaler, weights_sha))
 
 
 def _check_keys(net: EnergyModel, state: dict[str, torch.Tensor]) -> None:

@@ -80,9 +80,10 @@ def save_student(out: Path, net: nn.Module, cfg: NetConfig, meta: dict[str, Any]
                                            "weights_sha256": sha})
 
 
-def load_student(model_dir: Path, scaler=None) -> DistilledSampler | None:
-    """The distilled sampler of the model in `model_dir` (whose scaler is `scaler`), or None if
-    it has none; see the module docstring for which it takes and which it refuses."""
+def load_student(model_dir: Path, scaler=None, weights_sha: str | None = None) -> DistilledSampler | None:
+    """The distilled sampler of the model in `model_dir` (whose scaler is `scaler` and weights
+    hash `weights_sha`, computed here where not given), or None if it has none; see the module
+    docstring for which it takes and which it refuses."""
     out = model_dir / DISTILLED_DIR
     path = out / STUDENT_JSON
     if not path.is_file():
@@ -93,7 +94,8 @@ def load_student(model_dir: Path, scaler=None) -> DistilledSampler | None:
         raise ModelError(f"{path}: corrupt distilled-sampler description ({exc})") from None
     if not isinstance(doc, dict) or doc.get("format") != FORMAT or doc.get("format_version") != FORMAT_VERSION:
         raise ModelError(f"{path}: not a trajdiffuser distilled sampler of format version {FORMAT_VERSION}")
-    fits, from_teacher = student_fits(doc, weights_sha256(model_dir), None if scaler is None else scaler.sha256())
+    fits, from_teacher = student_fits(doc, weights_sha or weights_sha256(model_dir),
+                                      None if scaler is None else scaler.sha256())
     if not fits:
         raise ModelError(f"{out}: was distilled from other teacher weights than {model_dir / MODEL_WEIGHTS}, in "
                          f"another scaled space; run `trajdiffuser distill` again or remove {out}")
