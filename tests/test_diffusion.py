@@ -256,8 +256,8 @@ def test_one_rule_resolves_every_sampling_plan():
     """sampling_plan.resolve_plan: the sampler and its steps for the model's own samplers, land's
     defaults, compositions and MCMC, with every default from one place."""
     from trajdiffuser.errors import UserError
-    from trajdiffuser.sampling_plan import (DDIM_STEPS, LAND_STEPS, MCMC_LEVELS, ModelFacts, SamplerSettings,
-                                            composed_request, resolve_plan, timesteps)
+    from trajdiffuser.sampling_plan import (COMPOSED_SAMPLER, DDIM_STEPS, LAND_STEPS, MCMC_LEVELS, ModelFacts,
+                                            SamplerSettings, composed_request, resolve_plan, timesteps)
 
     plain, student = ModelFacts(1000), ModelFacts(1000, has_student=True)
     spec = {"op": "product", "terms": [{"energy": "model"}, {"energy": "stc_aoa"}]}
@@ -272,6 +272,9 @@ def test_one_rule_resolves_every_sampling_plan():
         (student, dict(compose=spec, for_land=True), ("reverse", LAND_STEPS, "ddim", True)),
         (plain, dict(sampler="ddpm", compose=spec), ("reverse", 1000, "ddpm", True)),
         (plain, dict(sampler="mala"), ("mala", MCMC_LEVELS, "ddim", True)),  # the model's energy alone
+        (plain, dict(sampler=None), ("ddim", DDIM_STEPS, "ddim", False)),  # none named: the model's DDIM
+        (student, dict(sampler=None, compose=spec), (COMPOSED_SAMPLER, MCMC_LEVELS, "ddim", True)),  # a composition's
+        (student, dict(sampler="ddim", compose=spec), ("reverse", DDIM_STEPS, "ddim", True)),  # named: reverse DDIM
         (plain, dict(sampling=SamplerSettings("hmc"), steps=7), ("hmc", 7, "ddim", True)),
         (plain, dict(sampling=SamplerSettings("reverse"), for_land=True), ("reverse", LAND_STEPS, "ddim", True)),
     ]
@@ -283,6 +286,7 @@ def test_one_rule_resolves_every_sampling_plan():
     assert timesteps(cosine_schedule(1000), resolve_plan(plain, "ddpm")) == list(range(999, -1, -1))
     assert timesteps(cosine_schedule(1000), resolve_plan(plain, "ddim", 4)) == [750, 500, 250, 0]
     assert composed_request("ddim") is None and composed_request("ula", 3).steps == 3
+    assert composed_request(None) is None and composed_request(None, compose=spec).sampler == COMPOSED_SAMPLER
     for model, kwargs, message in [(plain, dict(sampler="distilled"), "no distilled sampler"),
                                    (student, dict(sampler="distilled", steps=5), "one step"),
                                    (student, dict(sampler="distilled", compose=spec), "cannot sample a composition"),

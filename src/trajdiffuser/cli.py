@@ -18,7 +18,7 @@ import numpy as np
 from . import __version__
 from .errors import UserError
 from .jsonio import dumps as _dumps
-from .sampling_plan import (DDIM_STEPS, GUIDANCE, LAND_STEPS, LEAPFROG, MCMC_LEVELS, MCMC_STEPS, MODEL_SAMPLER_NAMES, SAMPLER_NAMES,
+from .sampling_plan import (COMPOSED_SAMPLER, DDIM_STEPS, GUIDANCE, LAND_STEPS, LEAPFROG, MCMC_LEVELS, MCMC_STEPS, MODEL_SAMPLER_NAMES, SAMPLER_NAMES,
                             STEP_SCALE, STEP_SCALES, STEP_SIZE)
 
 PROG = "trajdiffuser"
@@ -292,10 +292,10 @@ def _add_compose_args(p: argparse.ArgumentParser,
     p.add_argument("--compose", metavar="SPEC",
                    help="sample a composed energy (C-TrajDiffuser): product:stc_aoa, negation:stc_aoa, product:drag, product:dynamics, "
                         "op:term[,term] or a .json/.toml spec file (README: composition)")
-    default = "auto" if land else "ddim"
+    default = "auto" if land else None
     p.add_argument("--sampler", choices=(("auto",) if land else ()) + SAMPLER_CHOICES, default=default,
                    help=("auto (default): the model's distilled one-step sampler if it has one, else ddim; " if land
-                         else "ddim (default); ")
+                         else f"default: ddim, with --compose {COMPOSED_SAMPLER}; ")
                         + "ddim / ddpm reverse diffusion; distilled = one network pass (trajdiffuser distill; "
                           "conditioned only); reverse = ddim on the composed energy; "
                           "ula / mala / hmc = annealed MCMC (Du et al. 2023)")
@@ -551,6 +551,8 @@ def _add_train(sub, fmt) -> None:
                         "whose scaled space the new one keeps (so partial models trained for it still compose)")
     p.add_argument("--physics", type=_nonneg_float, metavar="W",
                    help="weight of the dynamics defect of the denoised estimate x0(x_t) in the loss (default 0)")
+    p.add_argument("--physics-t-max", type=_positive_int, metavar="T",
+                   help="the physics term only on examples below diffusion step T (default: every step)")
     p.add_argument("--init-from", type=_nonempty, metavar="MODEL_DIR",
                    help="start from this model's weights and scaler (a fine-tune; its architecture is kept)")
     p.add_argument("--json", action="store_true", help="print the final summary as one JSON object")
@@ -574,7 +576,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     given = {"arch": args.arch, "steps": args.steps, "batch": args.batch, "lr": args.lr, "seed": args.seed,
              "scaler_from": args.scaler_from, "net": {"dims": list(args.dims)} if args.dims else None,
-             "physics": args.physics, "init_from": args.init_from}
+             "physics": args.physics, "physics_t_max": args.physics_t_max, "init_from": args.init_from}
     # on --resume an option left out is the run's own (one given differently is refused, but --steps)
     saved = saved_settings(args.out, RESUME_TAKES) if args.resume else {}
     config = TrainConfig(data=args.data, out=args.out, device=args.device,

@@ -29,7 +29,10 @@ DDIM_STEPS = 20  # TrajDiffuser.sample, `sample`, `evaluate`: DDIM steps (ddpm: 
 # land and the warm-started generation: 8 warm starts x 5 DDIM steps need the SCvx iterations of 8 x 10
 # at half the sampling time; 3 steps cost an iteration (guidance.py, docs/journal.md)
 LAND_STEPS = 5
-MCMC_LEVELS = 50  # annealed MCMC: noise levels
+# annealed MCMC: noise levels. 10, not more: with the STC composed by product, 10 levels left
+# 0.6 % of nodes violating, 20 levels 0.9 %, 50 levels 2.1 %, at the same dynamics and 5x the
+# time (4 fresh seeds, docs/journal.md "Composition defaults")
+MCMC_LEVELS = 10
 MCMC_STEPS = 4  # annealed MCMC: MCMC steps at every intermediate level
 STEP_SIZE = 0.05  # h_t = STEP_SIZE x the step scale's base at level t (compose/mcmc.mcmc_step_sizes)
 STEP_SCALES = ("sigma2", "beta", "constant")  # base: 1 - alpha_bar_t | beta_t | 1
@@ -40,6 +43,12 @@ DDIM_ETA = 0.0  # DDIM: deterministic given x_T
 # eps_c + w (eps_c - eps_u), networks.EnergyModel.energy; measured in docs/benchmarks.md
 GUIDANCE = 1.0
 MCMC_ETA = 1.0  # annealed MCMC: its reverse steps are DDPM-like (with all T levels, DDPM itself)
+
+# a composition's sampler where none is named (sample, evaluate, compose.draw; land keeps reverse
+# DDIM over LAND_STEPS, the speed a warm start needs). Reverse diffusion on a product of energies
+# is not the product's reverse process (Du et al. 2023): measured, it leaves 2.2 % of nodes
+# violating the STC against annealed MALA's 0.6 %, and its dynamics are 1.3x worse.
+COMPOSED_SAMPLER = "mala"
 
 MODEL_SAMPLER_NAMES = ("ddim", "ddpm", "distilled")
 ENERGY_SAMPLER_NAMES = ("reverse", "ula", "mala", "hmc")
@@ -134,14 +143,16 @@ def facts_of(model) -> ModelFacts:
     return ModelFacts(None if schedule is None else int(schedule.T), getattr(model, "student", None) is not None)
 
 
-def composed_request(sampler: str, steps: int | None = None, compose: dict | None = None,
+def composed_request(sampler: str | None, steps: int | None = None, compose: dict | None = None,
                      **options) -> SamplerSettings | None:
     """The energy sampling that `sampler` asks for, with `compose` (a spec or None) and the MCMC
     `options` (SamplerSettings' fields); None: the model's own sampler (auto | ddim | ddpm |
     distilled, nothing composed). With a composition, auto / ddim / ddpm are reverse diffusion
-    by that update."""
+    by that update, and sampler None (none named) is COMPOSED_SAMPLER."""
     if compose is None and sampler not in ENERGY_SAMPLER_NAMES:
         return None
+    if sampler is None:
+        sampler = COMPOSED_SAMPLER
     if sampler == "distilled":
         raise UserError(NOT_AN_ENERGY)
     _check_name(sampler)
@@ -149,13 +160,13 @@ def composed_request(sampler: str, steps: int | None = None, compose: dict | Non
     return SamplerSettings(name, steps=steps, method="ddpm" if sampler == "ddpm" else "ddim", **options)
 
 
-def resolve_plan(model, sampler: str = "auto", steps: int | None = None, *, compose: dict | None = None,
+def resolve_plan(model, sampler: str | None = "auto", steps: int | None = None, *, compose: dict | None = None,
                  sampling: SamplerSettings | None = None, for_land: bool = False,
                  guidance: float | None = None) -> SamplingPlan:
     """The one rule for which sampler and how many steps.
 
     model: a TrajDiffuser (or ModelFacts). sampler: auto | ddim | ddpm | distilled | reverse |
-    ula | mala | hmc. steps None: the sampler's default (distilled 1; ddpm all T; DDIM
+    ula | mala | hmc, or None (none named: ddim, a composition COMPOSED_SAMPLER). steps None: the sampler's default (distilled 1; ddpm all T; DDIM
     DDIM_STEPS, in land LAND_STEPS; MCMC MCMC_LEVELS); `auto` picking the distilled sampler
     ignores `steps`. compose: a composition spec (compose/spec.py), sampled by an energy
     sampler. sampling: SamplerSettings, the energy sampling asked for, which decides the sampler
@@ -172,7 +183,7 @@ def resolve_plan(model, sampler: str = "auto", steps: int | None = None, *, comp
         options = dict(mcmc_steps=sampling.mcmc_steps, step_size=sampling.step_size,
                        step_scale=sampling.step_scale, leapfrog=sampling.leapfrog)
     else:
-        name, options = sampler, {}
+        name, options = sampler or "ddim", {}  # none named, nothing composed: the model's DDIM
         if name == "auto":
             name = "distilled" if facts.has_student else "ddim"
             steps = None if name == "distilled" else steps

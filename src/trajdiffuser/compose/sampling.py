@@ -59,12 +59,12 @@ def sample_composed(model, energy: Energy, problem: Problem | None, n: int,
 
 
 @limited()
-def draw(model, problem: Problem | None, n: int, seed: int = 0, steps: int | None = None, sampler: str = "ddim",
+def draw(model, problem: Problem | None, n: int, seed: int = 0, steps: int | None = None, sampler: str | None = None,
          compose: dict | None = None, sampling: SamplerSettings | None = None, project: int = 0,
          plan: SamplingPlan | None = None, guidance: float | None = None) -> SampleResult:
     """n samples for `problem` (None: unconditional): the model's own sampler (ddim | ddpm |
     distilled, `steps`), or, with a composition spec, an energy sampler (reverse | ula | mala |
-    hmc) or MCMC settings, the composed energy (the model's alone without a spec); `plan`, a
+    hmc; none named: sampling_plan.COMPOSED_SAMPLER) or MCMC settings, the composed energy (the model's alone without a spec); `plan`, a
     resolved SamplingPlan, in place of sampler, steps and sampling (resolve_plan decides
     otherwise). `project` Gauss-Newton steps onto the dynamics afterwards (TrajDiffuser.project).
     `guidance`: of the model's own ddim / ddpm (None: sampling_plan.GUIDANCE)."""

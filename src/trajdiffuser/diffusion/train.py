@@ -65,6 +65,10 @@ class TrainConfig(RunConfig):
     # defect (distill's DefectLoss). 0: the plain denoising loss. `init_from`: start from that model's weights
     # and scaler (a fine-tune in the same scaled space).
     physics: float = 0.0
+    # the physics term only on examples drawn below this diffusion step (None: at every step).
+    # A sampler's last x_0 estimate is taken at a low step (DDIM 20: step 50), where the estimate
+    # is close to one trajectory; at high noise it is a blur of many, not a trajectory itself.
+    physics_t_max: int | None = None
     init_from: str | None = None
 
     def net_config(self, K: int, rows: tuple[int, ...] | None = None) -> NetConfig:
@@ -219,7 +223,10 @@ class Trainer(TrainingRun):
             # at the example's own t_f: with the estimate's, the term also pulls t_f to where an
             # inconsistent estimate's defect is smallest (measured: t_f error 12.5 -> 24.5 %)
             x0_hat = torch.cat([x0_hat[:, :TF_ROW], x0[:, TF_ROW:]], dim=1)
-            loss = loss + self.config.physics * (ab.view(-1) * self.defect.per_sample(x0_hat)).mean()
+            weight = ab.view(-1)
+            if self.config.physics_t_max is not None:
+                weight = weight * (t < self.config.physics_t_max).float()
+            loss = loss + self.config.physics * (weight * self.defect.per_sample(x0_hat)).mean()
         return loss
 
     # --- the model's parts of the training loop ------------------------------------------

@@ -30,7 +30,7 @@ T_F_TARGET = 0.10
 
 @limited()
 def evaluate_samples(model, data: str | Path, out_dir: str | Path, n_problems: int = 20,
-                     samples_per_problem: int = 10, steps: int | None = None, sampler: str = "ddim",
+                     samples_per_problem: int = 10, steps: int | None = None, sampler: str | None = None,
                      seed: int = 0, progress=None, compose: dict | None = None, sampling=None,
                      project: int = 0, guidance: float | None = None) -> dict[str, Any]:
     """`compose` / `sampling`: draw composed samples instead (compose.draw), e.g. with the
