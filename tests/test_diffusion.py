@@ -81,6 +81,10 @@ def test_small_batches_run_without_onednn_to_the_same_eps():
         assert not torch.backends.mkldnn.enabled and torch.get_num_threads() == 1
     with cpu_kernels_for(x):
         assert torch.backends.mkldnn.enabled == was
+    with cpu_kernels_for(x[:1], rows=SMALL_BATCH + 1):  # what counts is the batch the network sees
+        assert torch.backends.mkldnn.enabled == was
+    assert EnergyModel.guided(1.0, c[:1]) and not EnergyModel.guided(0.0, c[:1])
+    assert not EnergyModel.guided(1.0, torch.zeros_like(c[:1]))  # unconditional rows: one evaluation
 
 
 def test_training_loss_falls(trained):

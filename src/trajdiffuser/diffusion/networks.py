@@ -214,22 +214,25 @@ class UNet2d(nn.Module):
 
 BACKBONES = {"unet1d": UNet1d, "unet2d": UNet2d}
 
-# On CPU, oneDNN's convolutions carry a fixed cost per call that dominates for the few samples
-# a warm start draws, while ATen's own kernels fall off a cliff between 12 and 16 samples, and
-# work this small gains nothing from a second thread but waits for it. Measured
-# (docs/recipes/conv_backend.md, docs/journal.md "Sampling speed"): 8 samples x 5 DDIM steps
-# 0.043 s instead of 0.069 s, 1 sample 0.026 instead of 0.043 s; 16 samples 6x slower, 100 9x.
-# So batches of up to 8 samples on the CPU run on ATen's kernels in one thread.
-SMALL_BATCH = 8
+# On CPU, which convolution kernels are faster for the few samples a warm start or a single
+# draw needs depends on the host. On 2026-12-15's host ATen's own kernels (one thread) beat
+# oneDNN up to 8 samples (8 x 5 DDIM steps 0.043 s against 0.069 s) and fell off a cliff from
+# 16; on 2026-12-17's (AMD EPYC, AVX2) ATen's were 2-4x slower from 4 samples up (8 x 5 steps
+# 0.27 s against 0.075 s; the student's 8 samples 11.9 ms against 7.5 ms) and tied at 1 and 2.
+# Both agree at 1-2 network rows, so only those run on ATen's kernels, in one thread (a second
+# thread only waits for work this small). What counts is the batch the network sees: a guided
+# draw of n samples is 2n rows. Evidence: docs/recipes/conv_backend.md, docs/journal.md.
+SMALL_BATCH = 2
 SMALL_BATCH_THREADS = 1
 
 
 @contextlib.contextmanager
-def cpu_kernels_for(x: torch.Tensor):
-    """Run the network on x with oneDNN off and SMALL_BATCH_THREADS threads for CPU batches of
-    at most SMALL_BATCH samples (the same numbers to float round-off, faster); every other
-    setting is left alone, and both are restored on exit."""
-    if x.device.type != "cpu" or x.shape[0] > SMALL_BATCH:
+def cpu_kernels_for(x: torch.Tensor, rows: int | None = None):
+    """Run the network on x (`rows`: the batch the network sees, if not x's) with oneDNN off
+    and SMALL_BATCH_THREADS threads for CPU batches of at most SMALL_BATCH rows (the same
+    numbers to float round-off); every other setting is left alone, and both are restored on
+    exit."""
+    if x.device.type != "cpu" or (x.shape[0] if rows is None else rows) > SMALL_BATCH:
         yield
         return
     mkldnn, threads = torch.backends.mkldnn, torch.get_num_threads()
@@ -273,11 +276,16 @@ class EnergyModel(nn.Module):
         training's condition dropout taught the network both. Rows with c = 0 are unchanged."""
         if self.rows is not None:
             x = x[:, self.rows]
-        if guidance and bool(c.any()):
+        if self.guided(guidance, c):
             n = x.shape[0]
             both = self._plain_energy(torch.cat([x, x]), torch.cat([t, t]), torch.cat([c, torch.zeros_like(c)]))
             return (1 + guidance) * both[:n] - guidance * both[n:]
         return self._plain_energy(x, t, c)
+
+    @staticmethod
+    def guided(guidance: float, c: torch.Tensor) -> bool:
+        """Whether energy(guidance, c) evaluates the network twice (conditioned and not)."""
+        return bool(guidance) and bool(c.any())
 
     def _plain_energy(self, x: torch.Tensor, t: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
         return 0.5 * self.backbone(x, t, c).pow(2).flatten(1).sum(1)
@@ -286,7 +294,7 @@ class EnergyModel(nn.Module):
             guidance: float = 0.0) -> torch.Tensor:
         """grad_x E / sigma_t: the predicted noise (guidance: see energy). create_graph=True for
         training (double backprop)."""
-        with torch.enable_grad(), cpu_kernels_for(x):
+        with torch.enable_grad(), cpu_kernels_for(x, rows=x.shape[0] * (2 if self.guided(guidance, c) else 1)):
             x = x if x.requires_grad else x.detach().requires_grad_(True)
             energy = self.energy(x, t, c, guidance).sum()
             (grad,) = torch.autograd.grad(energy, x, create_graph=create_graph)

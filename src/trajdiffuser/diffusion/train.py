@@ -20,6 +20,8 @@ validation set; the scaler is fitted on the training split only.
 
 from __future__ import annotations
 
+import math
+import numbers
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -70,6 +72,14 @@ class TrainConfig(RunConfig):
     # is close to one trajectory; at high noise it is a blur of many, not a trajectory itself.
     physics_t_max: int | None = None
     init_from: str | None = None
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        w, t_max = self.physics, self.physics_t_max
+        if isinstance(w, bool) or not isinstance(w, numbers.Real) or not math.isfinite(w) or w < 0:
+            raise UserError(f"physics must be a finite number >= 0, got {str(w)[:40]}")
+        if t_max is not None and (isinstance(t_max, bool) or not isinstance(t_max, numbers.Integral) or t_max < 1):
+            raise UserError(f"physics_t_max must be an integer >= 1 or None, got {str(t_max)[:40]}")
 
     def net_config(self, K: int, rows: tuple[int, ...] | None = None) -> NetConfig:
         if self.arch not in ARCH_DEFAULTS:
