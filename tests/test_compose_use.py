@@ -467,18 +467,19 @@ def test_evaluate_compose_writes_its_report_and_figures(compose_report):
 
 @pytest.mark.slow
 def test_the_composition_benchmarks_measure_the_users_defaults(capsys):
-    """`bench compose` samples at the defaults of `sample --compose` (MALA) and with --sampler
-    reverse (DDIM), and counts STC-violating nodes; `bench warmstart --stc-aoa --compose` lands STC problems plain
+    """`bench compose` samples as `sample --compose` does by reverse DDIM and by MALA (naming
+    which one is the default for product and negation), and counts STC-violating nodes; `bench warmstart --stc-aoa --compose` lands STC problems plain
     and composed beside the cold start."""
     from trajdiffuser.cli import main
-    from trajdiffuser.sampling_plan import COMPOSED_SAMPLER, DDIM_STEPS, MCMC_LEVELS
+    from trajdiffuser.sampling_plan import COMPOSED_SAMPLER, DDIM_STEPS, MCMC_LEVELS, NEGATION_SAMPLER
 
     assert main(["bench", "compose", "--n", "3", "--seed", "5", "--json"]) == 0
     report = json.loads(capsys.readouterr().out)
     sets = report["sets"]
     assert set(sets) == {"alone", "product", "negation", "product_mcmc", "negation_mcmc"}
     assert sets["product"]["sampling"]["steps"] == DDIM_STEPS and sets["product_mcmc"]["sampling"]["steps"] == MCMC_LEVELS
-    assert sets["product_mcmc"]["sampling"]["sampler"] == report["default_sampler"] == COMPOSED_SAMPLER
+    assert sets["product_mcmc"]["sampling"]["sampler"] == report["default_sampler"]["product"] == COMPOSED_SAMPLER
+    assert sets["negation"]["sampling"]["sampler"] == report["default_sampler"]["negation"] == NEGATION_SAMPLER
     for row in sets.values():
         assert row["nodes"] == 3 * 20 and 0 <= row["violation_percent"] <= 100
     assert main(["bench", "warmstart", "--n", "2", "--seed", "3", "--stc-aoa", "--compose", "negation:stc_aoa",

@@ -260,8 +260,8 @@ def test_one_rule_resolves_every_sampling_plan():
     """sampling_plan.resolve_plan: the sampler and its steps for the model's own samplers, land's
     defaults, compositions and MCMC, with every default from one place."""
     from trajdiffuser.errors import UserError
-    from trajdiffuser.sampling_plan import (COMPOSED_SAMPLER, DDIM_STEPS, LAND_STEPS, MCMC_LEVELS, ModelFacts,
-                                            SamplerSettings, composed_request, resolve_plan, timesteps)
+    from trajdiffuser.sampling_plan import (COMPOSED_SAMPLER, DDIM_STEPS, LAND_STEPS, MCMC_LEVELS, NEGATION_SAMPLER,
+                                            ModelFacts, SamplerSettings, composed_request, resolve_plan, timesteps)
 
     plain, student = ModelFacts(1000), ModelFacts(1000, has_student=True)
     spec = {"op": "product", "terms": [{"energy": "model"}, {"energy": "stc_aoa"}]}
@@ -291,6 +291,8 @@ def test_one_rule_resolves_every_sampling_plan():
     assert timesteps(cosine_schedule(1000), resolve_plan(plain, "ddim", 4)) == [750, 500, 250, 0]
     assert composed_request("ddim") is None and composed_request("ula", 3).steps == 3
     assert composed_request(None) is None and composed_request(None, compose=spec).sampler == COMPOSED_SAMPLER
+    negation = {"op": "product", "terms": [{"op": "negation", "terms": [{"energy": "model"}, {"energy": "stc_aoa"}]}]}
+    assert composed_request(None, compose=negation).sampler == NEGATION_SAMPLER != COMPOSED_SAMPLER
     for model, kwargs, message in [(plain, dict(sampler="distilled"), "no distilled sampler"),
                                    (student, dict(sampler="distilled", steps=5), "one step"),
                                    (student, dict(sampler="distilled", compose=spec), "cannot sample a composition"),

@@ -423,23 +423,24 @@ def bench_startup(seed: int = 20261216, repeats: int = 5) -> dict:
 
 
 def bench_compose(n: int = 50, seed: int = 20261222, model=None) -> dict:
-    """Composition at the settings a user gets: `sample --compose product:stc_aoa` (its default
-    sampler, sampling_plan.COMPOSED_SAMPLER: the *_mcmc rows) and with `--sampler reverse`
-    (reverse DDIM: the product and negation rows); negation likewise. The percentage of the
-    nodes of n unconditional samples that violate the angle-of-attack STC (V_alpha 2, 10 deg)
-    and their dynamics violation beside the model's own samples' (evaluate/compose.stc_experiment;
-    `report` runs the same with the paper's budget)."""
+    """Composition at the settings a user gets: `sample --compose product:stc_aoa` and
+    `negation:stc_aoa` by reverse DDIM (`--sampler reverse`: the product and negation rows) and
+    by annealed MALA (`--sampler mala`: the *_mcmc rows), each at its default steps;
+    `default_sampler` says which row is what `sample --compose` draws without --sampler. The
+    percentage of the nodes of n unconditional samples that violate the angle-of-attack STC
+    (V_alpha 2, 10 deg) and their dynamics violation beside the model's own samples'
+    (evaluate/compose.stc_experiment; `report` runs the same with the paper's budget)."""
     from .compose import SamplerSettings
     from .diffusion import TrajDiffuser
-    from .evaluate.compose import stc_experiment
-    from .sampling_plan import COMPOSED_SAMPLER, composed_request
+    from .evaluate.compose import stc_experiment, stc_specs
+    from .sampling_plan import composed_request
 
     model = model or TrajDiffuser.load()
-    default = composed_request(None, compose={"energy": "model"})  # what `sample --compose` draws with
-    result = stc_experiment(model, n=n, seed=seed, reverse=SamplerSettings("reverse"), mcmc=default)
+    result = stc_experiment(model, n=n, seed=seed, reverse=SamplerSettings("reverse"), mcmc=SamplerSettings("mala"))
     result.pop("_samples")
     result["sets"] = result.pop("rows")  # the report printer leaves out per-problem "rows"
-    return {**result, "default_sampler": COMPOSED_SAMPLER, "version": __version__, "machine": machine_info(),
+    defaults = {op: composed_request(None, compose=spec).sampler for op, spec in stc_specs().items()}
+    return {**result, "default_sampler": defaults, "version": __version__, "machine": machine_info(),
             "date": datetime.now(timezone.utc).isoformat(timespec="seconds")}
 
 

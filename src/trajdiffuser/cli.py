@@ -18,8 +18,8 @@ import numpy as np
 from . import __version__
 from .errors import UserError
 from .jsonio import dumps as _dumps
-from .sampling_plan import (COMPOSED_SAMPLER, DDIM_STEPS, GUIDANCE, LAND_STEPS, LEAPFROG, MCMC_LEVELS, MCMC_STEPS, MODEL_SAMPLER_NAMES, SAMPLER_NAMES,
-                            STEP_SCALE, STEP_SCALES, STEP_SIZE)
+from .sampling_plan import (COMPOSED_SAMPLER, DDIM_STEPS, GUIDANCE, LAND_STEPS, LEAPFROG, MCMC_LEVELS, MCMC_STEPS, MODEL_SAMPLER_NAMES,
+                            NEGATION_SAMPLER, SAMPLER_NAMES, STEP_SCALE, STEP_SCALES, STEP_SIZE)
 
 PROG = "trajdiffuser"
 EXIT_OK, EXIT_NOT_CONVERGED, EXIT_USER_ERROR = 0, 1, 2
@@ -295,7 +295,7 @@ def _add_compose_args(p: argparse.ArgumentParser,
     default = "auto" if land else None
     p.add_argument("--sampler", choices=(("auto",) if land else ()) + SAMPLER_CHOICES, default=default,
                    help=("auto (default): the model's distilled one-step sampler if it has one, else ddim; " if land
-                         else f"default: ddim, with --compose {COMPOSED_SAMPLER}; ")
+                         else f"default: ddim; with --compose {COMPOSED_SAMPLER}, or {NEGATION_SAMPLER} for a negation; ")
                         + "ddim / ddpm reverse diffusion; distilled = one network pass (trajdiffuser distill; "
                           "conditioned only); reverse = ddim on the composed energy; "
                           "ula / mala / hmc = annealed MCMC (Du et al. 2023)")

@@ -45,10 +45,13 @@ GUIDANCE = 1.0
 MCMC_ETA = 1.0  # annealed MCMC: its reverse steps are DDPM-like (with all T levels, DDPM itself)
 
 # a composition's sampler where none is named (sample, evaluate, compose.draw; land keeps reverse
-# DDIM over LAND_STEPS, the speed a warm start needs). Reverse diffusion on a product of energies
-# is not the product's reverse process (Du et al. 2023): measured, it leaves 2.2 % of nodes
-# violating the STC against annealed MALA's 0.6 %, and its dynamics are 1.3x worse.
+# DDIM over LAND_STEPS, the speed a warm start needs): annealed MALA, but reverse DDIM for a
+# spec with a negation. Measured on 4 fresh seeds (50 unconditional samples, STC V_alpha 2,
+# 10 deg; docs/journal.md "Composition defaults"): the product by reverse DDIM leaves 2.2 % of
+# nodes violating against MALA's 0.6 % (at 0.8x the dynamics); the negation by reverse 0.1 %
+# at 0.54x the plain samples' dynamics, by MALA over 10 levels 0.2 % at 2.0x.
 COMPOSED_SAMPLER = "mala"
+NEGATION_SAMPLER = "reverse"
 
 MODEL_SAMPLER_NAMES = ("ddim", "ddpm", "distilled")
 ENERGY_SAMPLER_NAMES = ("reverse", "ula", "mala", "hmc")
@@ -148,16 +151,24 @@ def composed_request(sampler: str | None, steps: int | None = None, compose: dic
     """The energy sampling that `sampler` asks for, with `compose` (a spec or None) and the MCMC
     `options` (SamplerSettings' fields); None: the model's own sampler (auto | ddim | ddpm |
     distilled, nothing composed). With a composition, auto / ddim / ddpm are reverse diffusion
-    by that update, and sampler None (none named) is COMPOSED_SAMPLER."""
+    by that update, and sampler None (none named) is COMPOSED_SAMPLER (NEGATION_SAMPLER for a
+    spec with a negation)."""
     if compose is None and sampler not in ENERGY_SAMPLER_NAMES:
         return None
     if sampler is None:
-        sampler = COMPOSED_SAMPLER
+        sampler = NEGATION_SAMPLER if _has_negation(compose) else COMPOSED_SAMPLER
     if sampler == "distilled":
         raise UserError(NOT_AN_ENERGY)
     _check_name(sampler)
     name = sampler if sampler in MCMC_SAMPLER_NAMES else "reverse"
     return SamplerSettings(name, steps=steps, method="ddpm" if sampler == "ddpm" else "ddim", **options)
+
+
+def _has_negation(spec) -> bool:
+    """Whether a composition spec (compose/spec.py's dict form) holds a negation anywhere."""
+    if isinstance(spec, dict):
+        return spec.get("op") == "negation" or any(_has_negation(t) for t in spec.get("terms", ()))
+    return False
 
 
 def resolve_plan(model, sampler: str | None = "auto", steps: int | None = None, *, compose: dict | None = None,
@@ -166,7 +177,7 @@ def resolve_plan(model, sampler: str | None = "auto", steps: int | None = None, 
     """The one rule for which sampler and how many steps.
 
     model: a TrajDiffuser (or ModelFacts). sampler: auto | ddim | ddpm | distilled | reverse |
-    ula | mala | hmc, or None (none named: ddim, a composition COMPOSED_SAMPLER). steps None: the sampler's default (distilled 1; ddpm all T; DDIM
+    ula | mala | hmc, or None (none named: ddim; a composition: composed_request's). steps None: the sampler's default (distilled 1; ddpm all T; DDIM
     DDIM_STEPS, in land LAND_STEPS; MCMC MCMC_LEVELS); `auto` picking the distilled sampler
     ignores `steps`. compose: a composition spec (compose/spec.py), sampled by an energy
     sampler. sampling: SamplerSettings, the energy sampling asked for, which decides the sampler
