@@ -425,6 +425,37 @@ def test_robust_scaling_is_median_and_interquartile_range():
     np.testing.assert_allclose(scale, [4.0 - 2.0, 1.0, 4.0 - 2.0])
 
 
+def test_the_physics_term_is_confined_to_low_noise_and_weights_the_first_interval(small_store, tmp_path):
+    """`--physics-t-max T`: only examples drawn below step T pay the defect (here none of the
+    batch is, so the loss is the plain one to the bit); `--physics-first-interval W`: the first
+    interval's squared defect counts W times in the mean; both are refused out of range."""
+    from trajdiffuser.errors import UserError
+
+    base = tmp_path / "base"
+    Trainer(TrainConfig(data=str(small_store.path), out=str(base), steps=2, batch=4, net=TINY_NET)).run()
+    common = dict(data=str(small_store.path), steps=1, batch=4, lr=1e-9, init_from=str(base))
+    plain = Trainer(TrainConfig(out=str(tmp_path / "plain"), **common))
+    idx, seed = torch.arange(4), 1
+    t = torch.randint(0, 1000, (4,), generator=torch.Generator().manual_seed(seed))  # loss_on's first draw
+    assert int(t.min()) >= 1
+    confined = Trainer(TrainConfig(out=str(tmp_path / "low"), physics=1.0, physics_t_max=int(t.min()), **common))
+    everywhere = Trainer(TrainConfig(out=str(tmp_path / "all"), physics=1.0, **common))
+    losses = [float(r.batch_loss(idx, torch.Generator().manual_seed(seed)).detach()) for r in (plain, confined, everywhere)]
+    assert losses[0] == losses[1] < losses[2]
+
+    x = everywhere.train.x[:3] + 0.1 * torch.randn(everywhere.train.x[:3].shape, generator=torch.Generator().manual_seed(0))
+    K1 = x.shape[-1] - 1  # intervals
+    total = everywhere.defect.per_sample(x) * K1  # sum of the per-interval squared defects
+    first = (everywhere.defect.per_sample(x, first_interval_weight=4.0) * (K1 + 3) - total) / 3
+    assert torch.all(first > 0)
+    torch.testing.assert_close(everywhere.defect.per_sample(x, first_interval_weight=0.0) * (K1 - 1), total - first)
+    assert torch.equal(everywhere.defect.per_sample(x, first_interval_weight=1.0), everywhere.defect.per_sample(x))
+    for bad in (dict(physics=-1.0), dict(physics_t_max=0), dict(physics_t_max=2.5), dict(physics_first_interval=-1.0),
+                dict(physics_first_interval=float("nan"))):
+        with pytest.raises(UserError, match=next(iter(bad))):
+            TrainConfig(data=str(small_store.path), out=str(tmp_path / "x"), **bad)
+
+
 def test_a_physics_fine_tune_starts_from_the_model_and_pays_the_defect(small_store, tmp_path):
     """`train --init-from DIR --physics W`: the run starts from DIR's weights and scaler (so at
     a tiny learning rate it stays next to them), and its training loss carries the dynamics

@@ -140,13 +140,19 @@ class DefectLoss:
         self._scaler = scaler
         self._dynamics = Dynamics6DoF(reference[0])  # the constants (g, J, r_T, alpha) of the store
 
-    def per_sample(self, x: torch.Tensor) -> torch.Tensor:
-        """(N,) mean squared normalized defect of each sample."""
+    def per_sample(self, x: torch.Tensor, first_interval_weight: float = 1.0) -> torch.Tensor:
+        """(N,) mean squared normalized defect of each sample; the first interval (from the
+        inpainted initial state) weighted by `first_interval_weight` (a weighted mean)."""
         from ..compose.dynamics import interval_defects
 
         z, t_f = self._scaler.decode_differentiable(x)
         d = interval_defects(z, t_f.clamp(min=self.T_F_FLOOR), self._dynamics, substeps=self.SUBSTEPS) / self._row_scale
-        return (d ** 2).flatten(1).mean(dim=1)
+        per_interval = (d ** 2).mean(dim=1)  # (N, K-1)
+        if first_interval_weight == 1.0:
+            return per_interval.mean(dim=1)
+        w = torch.ones(per_interval.shape[1], dtype=per_interval.dtype, device=per_interval.device)
+        w[0] = first_interval_weight
+        return (per_interval * w).sum(dim=1) / w.sum()
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
         from ..compose.dynamics import interval_defects

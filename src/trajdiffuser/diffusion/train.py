@@ -71,6 +71,9 @@ class TrainConfig(RunConfig):
     # A sampler's last x_0 estimate is taken at a low step (DDIM 20: step 50), where the estimate
     # is close to one trajectory; at high noise it is a blur of many, not a trajectory itself.
     physics_t_max: int | None = None
+    # weight of the first interval (the inpainted initial state to node 1) in that term: the
+    # interval the network's output must join to a state it did not draw
+    physics_first_interval: float = 1.0
     init_from: str | None = None
 
     def __post_init__(self) -> None:
@@ -80,6 +83,9 @@ class TrainConfig(RunConfig):
             raise UserError(f"physics must be a finite number >= 0, got {str(w)[:40]}")
         if t_max is not None and (isinstance(t_max, bool) or not isinstance(t_max, numbers.Integral) or t_max < 1):
             raise UserError(f"physics_t_max must be an integer >= 1 or None, got {str(t_max)[:40]}")
+        w0 = self.physics_first_interval
+        if isinstance(w0, bool) or not isinstance(w0, numbers.Real) or not math.isfinite(w0) or w0 < 0:
+            raise UserError(f"physics_first_interval must be a finite number >= 0, got {str(w0)[:40]}")
 
     def net_config(self, K: int, rows: tuple[int, ...] | None = None) -> NetConfig:
         if self.arch not in ARCH_DEFAULTS:
@@ -236,7 +242,8 @@ class Trainer(TrainingRun):
             weight = ab.view(-1)
             if self.config.physics_t_max is not None:
                 weight = weight * (t < self.config.physics_t_max).float()
-            loss = loss + self.config.physics * (weight * self.defect.per_sample(x0_hat)).mean()
+            defect = self.defect.per_sample(x0_hat, self.config.physics_first_interval)
+            loss = loss + self.config.physics * (weight * defect).mean()
         return loss
 
     # --- the model's parts of the training loop ------------------------------------------
