@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from .checks import is_int
 from .errors import UserError
 from .jsonio import finite_or_none as _num
 from .layout import Trajectory
@@ -67,7 +68,7 @@ class LandSettings:
         for name, value, high in (("samples", self.samples, MAX_LAND_SAMPLES), ("tries", self.tries, MAX_LAND_SAMPLES),
                                   ("project", self.project, 100)):
             low = 0 if name == "project" else 1
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not low <= value <= high:
+            if not is_int(value, low, high):
                 raise UserError(f"land {name} must be an integer in [{low}, {high}], got {str(value)[:40]}")
 
     def plan(self, model) -> SamplingPlan:

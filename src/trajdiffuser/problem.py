@@ -26,6 +26,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from .checks import is_int
 from .errors import ProblemError, UserError, excerpt
 
 Vec3 = tuple[float, float, float]
@@ -287,7 +288,7 @@ PAPER_DISTRIBUTION = Distribution()
 def check_root_seed(root_seed: Any) -> int:
     """A root seed as an int, refused unless an integer >= 0 (numpy's SeedSequence takes no
     negative entropy: a negative seed used to fail in every worker, each record `crashed`)."""
-    if isinstance(root_seed, bool) or not isinstance(root_seed, (int, np.integer)) or root_seed < 0:
+    if not is_int(root_seed, 0):
         raise UserError(f"seed {excerpt(root_seed)}: a root seed must be an integer >= 0")
     return int(root_seed)
 

@@ -18,11 +18,9 @@ CLI's parser) import it.
 
 from __future__ import annotations
 
-import math
-
-import numbers
 from dataclasses import dataclass
 
+from .checks import is_finite, is_int
 from .errors import UserError
 
 DDIM_STEPS = 20  # TrajDiffuser.sample, `sample`, `evaluate`: DDIM steps (ddpm: all T of the model's schedule)
@@ -85,10 +83,9 @@ class SamplerSettings:
             value = getattr(self, name)
             if value is None and name == "steps":
                 continue
-            if isinstance(value, bool) or not isinstance(value, int) or value < low:
+            if not is_int(value, low):
                 raise UserError(f"{name} must be an integer >= {low}, got {str(value)[:40]}")
-        if (isinstance(self.step_size, bool) or not isinstance(self.step_size, (int, float))
-                or not math.isfinite(self.step_size) or not self.step_size > 0):
+        if not is_finite(self.step_size, 0, above=True):
             raise UserError(f"step_size must be a finite number > 0, got {str(self.step_size)[:40]}")
         if self.step_scale not in STEP_SCALES:
             raise UserError(f"--step-scale must be one of {', '.join(STEP_SCALES)}, got {self.step_scale!r}")
@@ -206,7 +203,7 @@ def resolve_plan(model, sampler: str | None = "auto", steps: int | None = None, 
 
 
 def _check_guidance(w) -> float:
-    if isinstance(w, bool) or not isinstance(w, numbers.Real) or not math.isfinite(w) or not 0 <= w <= 20:
+    if not is_finite(w, 0, 20):
         raise UserError(f"guidance must be a number in [0, 20], got {str(w)[:40]}")
     return float(w)
 
@@ -252,6 +249,6 @@ def _steps(name: str, method: str, steps: int | None, facts: ModelFacts, for_lan
         return T
     if steps is None:
         steps = MCMC_LEVELS if name in MCMC_SAMPLER_NAMES else LAND_STEPS if for_land else DDIM_STEPS
-    if isinstance(steps, bool) or not isinstance(steps, numbers.Integral) or steps < 1 or (T is not None and steps > T):
+    if not is_int(steps, 1, T):
         raise UserError(f"steps must be in [1, {T if T is not None else 'T'}], got {str(steps)[:40]}")
     return int(steps)

@@ -20,6 +20,8 @@ import sys
 import threading
 from typing import Iterator
 
+from .checks import is_int
+
 ENV_VAR = "TRAJDIFFUSER_THREADS"
 DEFAULT_THREADS = 1
 MAX_THREADS = 256
@@ -41,7 +43,7 @@ def resolve_threads(threads: int | None = None) -> int:
             threads = int(text)
         except ValueError:
             raise UserError(f"{ENV_VAR} must be an integer in [1, {MAX_THREADS}], got {text[:40]!r}") from None
-    if isinstance(threads, bool) or not isinstance(threads, int) or not 1 <= threads <= MAX_THREADS:
+    if not is_int(threads, 1, MAX_THREADS):
         raise UserError(f"threads must be an integer in [1, {MAX_THREADS}], got {str(threads)[:40]}")
     return threads
 

@@ -37,6 +37,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from ..checks import is_int
 from ..errors import UserError, excerpt
 from ..problem import Problem
 from .constraints import gimbal, glideslope, max_time, stc_aoa, thrust_bounds
@@ -258,7 +259,7 @@ class _Builder:
         from .dynamics import dynamics_defect
 
         substeps = spec.get("substeps", 2)
-        if isinstance(substeps, bool) or not isinstance(substeps, int) or not 1 <= substeps <= 20:
+        if not is_int(substeps, 1, 20):
             raise ComposeError(f"{where}.substeps: must be an integer in [1, 20], got {excerpt(substeps)}")
         constants = self.problem if self.problem is not None else _PAPER_CONSTANTS
         return dynamics_defect(constants, _number(spec, "tol", where, 0.0, minimum=0.0), substeps)

@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import json
 import math
-import numbers
 import os
 import time
 from dataclasses import KW_ONLY, MISSING, asdict, dataclass, fields
@@ -45,6 +44,7 @@ from torch import nn
 from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
 from .. import __version__
+from ..checks import is_finite, is_int
 from ..errors import UserError
 from ..signals import stop_signals_as_interrupt
 from .checkpoint import ModelError, read_weights, write_json_atomic
@@ -262,11 +262,11 @@ def mean_over_chunks(n: int, size: int, loss_of: Callable[[slice], torch.Tensor]
 def check_run_settings(config: Any) -> None:
     """The optimizer settings a run's config must have, checked when it is made."""
     lr = config.lr
-    if not (isinstance(lr, numbers.Real) and not isinstance(lr, bool) and math.isfinite(lr) and lr > 0):
+    if not is_finite(lr, 0, above=True):
         raise UserError(f"lr must be a finite number > 0, got {lr!r}")
     for name in ("steps", "batch"):
         value = getattr(config, name)
-        if not (isinstance(value, numbers.Integral) and not isinstance(value, bool) and value >= 1):
+        if not is_int(value, 1):
             raise UserError(f"{name} must be an integer >= 1, got {value!r}")
 
 

@@ -16,6 +16,7 @@ from typing import Callable
 import numpy as np
 import torch
 
+from ..checks import is_int
 from ..errors import UserError
 from ..problem import Problem
 from ..threads import limited
@@ -187,7 +188,7 @@ MAX_SAMPLES = 100_000
 
 
 def check_sample_count(n: int) -> None:
-    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not 1 <= n <= MAX_SAMPLES:
+    if not is_int(n, 1, MAX_SAMPLES):
         raise UserError(f"number of samples must be an integer in [1, {MAX_SAMPLES}], got {str(n)[:40]}")
 
 

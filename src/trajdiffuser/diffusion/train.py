@@ -20,8 +20,6 @@ validation set; the scaler is fitted on the training split only.
 
 from __future__ import annotations
 
-import math
-import numbers
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -29,6 +27,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from ..checks import is_finite, is_int
 from ..errors import UserError
 from ..layout import GROUPS, N_STATE
 from ..models import MODEL_JSON, MODEL_WEIGHTS
@@ -79,12 +78,12 @@ class TrainConfig(RunConfig):
     def __post_init__(self) -> None:
         super().__post_init__()
         w, t_max = self.physics, self.physics_t_max
-        if isinstance(w, bool) or not isinstance(w, numbers.Real) or not math.isfinite(w) or w < 0:
+        if not is_finite(w, 0):
             raise UserError(f"physics must be a finite number >= 0, got {str(w)[:40]}")
-        if t_max is not None and (isinstance(t_max, bool) or not isinstance(t_max, numbers.Integral) or t_max < 1):
+        if t_max is not None and not is_int(t_max, 1):
             raise UserError(f"physics_t_max must be an integer >= 1 or None, got {str(t_max)[:40]}")
         w0 = self.physics_first_interval
-        if isinstance(w0, bool) or not isinstance(w0, numbers.Real) or not math.isfinite(w0) or w0 < 0:
+        if not is_finite(w0, 0):
             raise UserError(f"physics_first_interval must be a finite number >= 0, got {str(w0)[:40]}")
 
     def net_config(self, K: int, rows: tuple[int, ...] | None = None) -> NetConfig:
