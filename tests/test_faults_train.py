@@ -115,6 +115,19 @@ def test_an_out_that_is_a_file_is_refused_before_training(small_store, teacher, 
     assert path.read_text() == "keep me"
 
 
+def test_an_out_inside_the_dataset_is_refused_before_training(small_store, teacher, capsys, no_training):
+    """train / distill --out naming the store they read, or a folder inside it, would write the
+    model's files among the store's: refused, the store untouched."""
+    store = small_store.path
+    before = sorted(p.relative_to(store) for p in store.rglob("*"))
+    for out in (store, store / "model"):
+        assert main(_train(small_store, out)) == 2
+        assert "inside the dataset" in _error(capsys)
+        assert main(_distill(small_store, teacher, out)) == 2
+        assert "inside the dataset" in _error(capsys)
+    assert sorted(p.relative_to(store) for p in store.rglob("*")) == before
+
+
 def test_distill_refuses_to_overwrite_a_student_unless_asked(small_store, teacher, tmp_path, capsys):
     out = tmp_path / "student"
     out.mkdir()

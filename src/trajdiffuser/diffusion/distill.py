@@ -178,7 +178,8 @@ class Distiller(TrainingRun):
 
         out = config.out_dir()
         self._open_output(config, out, resume=resume, overwrite=overwrite,
-                          resumable=(out / TRAIN_JSON).is_file() or holds_pairs(out))
+                          resumable=(out / TRAIN_JSON).is_file() or holds_pairs(out),
+                          inputs=(config.data, *config.extra_data))
         self.teacher_dir = Path(config.teacher) if config.teacher is not None else SHIPPED_MODEL
         self.teacher = load_model(self.teacher_dir)
         self.store = TrajectoryStore.open(config.data)

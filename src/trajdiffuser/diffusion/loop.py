@@ -113,9 +113,12 @@ class TrainingRun:
     config: RunConfig
 
     # --- set-up (called by the subclass's __init__) --------------------------------------
-    def _open_output(self, config: RunConfig, out: Path, *, resume: bool, overwrite: bool, resumable: bool) -> None:
+    def _open_output(self, config: RunConfig, out: Path, *, resume: bool, overwrite: bool, resumable: bool,
+                     inputs: tuple[str, ...] = ()) -> None:
+        """`inputs`: the stores the run reads, which `out` must not be or lie in."""
         self.config = config
         self.out = out
+        check_apart(out, inputs)
         self._replace = check_output_dir(out, self.OUTPUTS, resume=resume, overwrite=overwrite,
                                          resumable=resumable, what=self.WHAT)
         self.steps_changes: list[dict[str, int]] = []
@@ -268,6 +271,16 @@ def check_run_settings(config: Any) -> None:
         value = getattr(config, name)
         if not is_int(value, 1):
             raise UserError(f"{name} must be an integer >= 1, got {value!r}")
+
+
+def check_apart(out: Path, inputs: tuple[str, ...]) -> None:
+    """Refuse an `out` that is one of the run's input stores or lies inside one: the run would
+    write its model files among the store's."""
+    where = out.resolve()
+    for data in inputs:
+        store = Path(data).resolve()
+        if where == store or store in where.parents:
+            raise UserError(f"{out}: is inside the dataset {data} the run reads; choose an --out outside it")
 
 
 def check_output_dir(out: Path, outputs: tuple[str, ...], *, resume: bool, overwrite: bool, resumable: bool,

@@ -167,7 +167,8 @@ class Trainer(TrainingRun):
         """`resume`: continue the run in config.out; `overwrite`: replace the model or run there
         (at the first checkpoint). Without either, an out holding one is refused."""
         out = Path(config.out)
-        self._open_output(config, out, resume=resume, overwrite=overwrite, resumable=(out / TRAIN_JSON).is_file())
+        self._open_output(config, out, resume=resume, overwrite=overwrite, resumable=(out / TRAIN_JSON).is_file(),
+                          inputs=(config.data,))
         train, val, self.store_identity = load_split(config.data, config.val_every_index)
         self.fingerprint = self.store_identity["fingerprint"]
         K = train["z"].shape[2]
