@@ -29,7 +29,7 @@ DDIM_STEPS = 20  # TrajDiffuser.sample, `sample`, `evaluate`: DDIM steps (ddpm: 
 LAND_STEPS = 5
 # annealed MCMC: noise levels. 10, not more: with the STC composed by product, 10 levels left
 # 0.6 % of nodes violating, 20 levels 0.9 %, 50 levels 2.1 %, at the same dynamics and 5x the
-# time (4 fresh seeds, docs/journal.md "Composition defaults")
+# time (4 fresh seeds; docs/journal.md, session 14, "composition defaults")
 MCMC_LEVELS = 10
 MCMC_STEPS = 4  # annealed MCMC: MCMC steps at every intermediate level
 STEP_SIZE = 0.05  # h_t = STEP_SIZE x the step scale's base at level t (compose/mcmc.mcmc_step_sizes)
@@ -45,7 +45,7 @@ MCMC_ETA = 1.0  # annealed MCMC: its reverse steps are DDPM-like (with all T lev
 # a composition's sampler where none is named (sample, evaluate, compose.draw; land keeps reverse
 # DDIM over LAND_STEPS, the speed a warm start needs): annealed MALA, but reverse DDIM for a
 # spec with a negation. Measured on 4 fresh seeds (50 unconditional samples, STC V_alpha 2,
-# 10 deg; docs/journal.md "Composition defaults"): the product by reverse DDIM leaves 2.2 % of
+# 10 deg; docs/journal.md, session 14, "composition defaults"): the product by reverse DDIM leaves 2.2 % of
 # nodes violating against MALA's 0.6 % (at 0.8x the dynamics); the negation by reverse 0.1 %
 # at 0.54x the plain samples' dynamics, by MALA over 10 levels 0.2 % at 2.0x.
 COMPOSED_SAMPLER = "mala"
@@ -174,7 +174,8 @@ def resolve_plan(model, sampler: str | None = "auto", steps: int | None = None, 
     """The one rule for which sampler and how many steps.
 
     model: a TrajDiffuser (or ModelFacts). sampler: auto | ddim | ddpm | distilled | reverse |
-    ula | mala | hmc, or None (none named: ddim; a composition: composed_request's). steps None: the sampler's default (distilled 1; ddpm all T; DDIM
+    ula | mala | hmc, or None (none named: ddim; with a composition, composed_request's).
+    steps None: the sampler's default (distilled 1; ddpm all T; DDIM
     DDIM_STEPS, in land LAND_STEPS; MCMC MCMC_LEVELS); `auto` picking the distilled sampler
     ignores `steps`. compose: a composition spec (compose/spec.py), sampled by an energy
     sampler. sampling: SamplerSettings, the energy sampling asked for, which decides the sampler
