@@ -252,16 +252,25 @@ def test_inpainting_is_exact(trained):
 def test_ddim_timesteps():
     assert ddim_timesteps(1000, 20)[0] == 950 and ddim_timesteps(1000, 20)[-1] == 0
     assert len(ddim_timesteps(1000, 20)) == 20 and ddim_timesteps(1000, 1000) == list(range(999, -1, -1))
-    with pytest.raises(ValueError):
-        ddim_timesteps(1000, 0)
+    # power spacing: t_i = T (i / steps)^p, denser at low noise
+    assert ddim_timesteps(1000, 4, 2.0) == [562, 250, 62, 0]
+    assert ddim_timesteps(1000, 10, 1.5)[:3] == [854, 716, 586] and ddim_timesteps(1000, 10, 1.5)[-2:] == [32, 0]
+    for steps in (2, 10, 50, 300, 999, 1000):  # strictly decreasing, as many as asked, within the schedule
+        ts = ddim_timesteps(1000, steps, 3.0)
+        assert len(ts) == steps and all(a > b for a, b in zip(ts, ts[1:])) and ts[0] <= 999 and ts[-1] == 0
+    assert ddim_timesteps(1000, 1000, 3.0) == list(range(999, -1, -1))
+    for bad in (dict(steps=0), dict(steps=1001), dict(steps=10, spacing=0.5), dict(steps=10, spacing=float("nan"))):
+        with pytest.raises(ValueError):
+            ddim_timesteps(1000, **bad)
 
 
 def test_one_rule_resolves_every_sampling_plan():
     """sampling_plan.resolve_plan: the sampler and its steps for the model's own samplers, land's
     defaults, compositions and MCMC, with every default from one place."""
     from trajdiffuser.errors import UserError
-    from trajdiffuser.sampling_plan import (COMPOSED_SAMPLER, DDIM_STEPS, LAND_STEPS, MCMC_LEVELS, NEGATION_SAMPLER,
-                                            ModelFacts, SamplerSettings, composed_request, resolve_plan, timesteps)
+    from trajdiffuser.sampling_plan import (COMPOSED_SAMPLER, DDIM_SPACING, DDIM_STEPS, LAND_STEPS, MCMC_LEVELS,
+                                            NEGATION_SAMPLER, REVERSE_STEPS, ModelFacts, SamplerSettings,
+                                            composed_request, resolve_plan, timesteps)
 
     plain, student = ModelFacts(1000), ModelFacts(1000, has_student=True)
     spec = {"op": "product", "terms": [{"energy": "model"}, {"energy": "stc_aoa"}]}
@@ -278,7 +287,7 @@ def test_one_rule_resolves_every_sampling_plan():
         (plain, dict(sampler="mala"), ("mala", MCMC_LEVELS, "ddim", True)),  # the model's energy alone
         (plain, dict(sampler=None), ("ddim", DDIM_STEPS, "ddim", False)),  # none named: the model's DDIM
         (student, dict(sampler=None, compose=spec), (COMPOSED_SAMPLER, MCMC_LEVELS, "ddim", True)),  # a composition's
-        (student, dict(sampler="ddim", compose=spec), ("reverse", DDIM_STEPS, "ddim", True)),  # named: reverse DDIM
+        (student, dict(sampler="ddim", compose=spec), ("reverse", REVERSE_STEPS, "ddim", True)),  # named: reverse DDIM
         (plain, dict(sampling=SamplerSettings("hmc"), steps=7), ("hmc", 7, "ddim", True)),
         (plain, dict(sampling=SamplerSettings("reverse"), for_land=True), ("reverse", LAND_STEPS, "ddim", True)),
     ]
@@ -288,7 +297,13 @@ def test_one_rule_resolves_every_sampling_plan():
     plan = resolve_plan(plain, sampling=SamplerSettings("mala"))
     assert plan == resolve_plan(plain, "mala") and (plan.mcmc_steps, plan.step_size, plan.step_scale) == (4, 0.05, "sigma2")
     assert timesteps(cosine_schedule(1000), resolve_plan(plain, "ddpm")) == list(range(999, -1, -1))
-    assert timesteps(cosine_schedule(1000), resolve_plan(plain, "ddim", 4)) == [750, 500, 250, 0]
+    # the model's own DDIM is spaced by DDIM_SPACING (or as asked); a composition's reverse steps evenly
+    assert resolve_plan(plain, "ddim").spacing == DDIM_SPACING > 1
+    assert timesteps(cosine_schedule(1000), resolve_plan(plain, "ddim", 4, spacing=2)) == [562, 250, 62, 0]
+    assert timesteps(cosine_schedule(1000), resolve_plan(plain, "ddim", 4, spacing=1)) == [750, 500, 250, 0]
+    assert timesteps(cosine_schedule(1000), resolve_plan(plain, "reverse", 4)) == [750, 500, 250, 0]
+    with pytest.raises(UserError):
+        resolve_plan(plain, "ddim", spacing=0.9)
     assert composed_request("ddim") is None and composed_request("ula", 3).steps == 3
     assert composed_request(None) is None and composed_request(None, compose=spec).sampler == COMPOSED_SAMPLER
     negation = {"op": "product", "terms": [{"op": "negation", "terms": [{"energy": "model"}, {"energy": "stc_aoa"}]}]}

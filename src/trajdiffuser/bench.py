@@ -275,28 +275,31 @@ def _warm_summary(rows: list[dict], key: str) -> dict:
 
 
 def bench_sample(model=None, repeats: int = 9, ddpm: bool = True, seed: int = 0) -> dict:
-    """Sampling wall time of conditioned samples: 1 and 100 with DDIM (20 steps), 100 with
-    DDPM (1000 steps); the median of `repeats` runs (DDPM: one run), after a warm-up of each
-    batch size. The first few calls of a process are slower (allocator, kernels, caches:
-    ~0.10-0.12 s instead of ~0.07 s for one sample here); `ddim20_n1_first_s` is the first
-    20-step call after a one-step warm-up, as `land` makes it. With a distilled sampler
+    """Sampling wall time of conditioned samples: 1 and 100 with the model's default DDIM
+    (sampling_plan.DDIM_STEPS steps, DDIM_SPACING, GUIDANCE), 100 with DDPM (1000 steps); the
+    median of `repeats` runs (DDPM: one run), after a warm-up of each batch size. The first few
+    calls of a process are slower (allocator, kernels, caches); `ddim_n1_first_s` is the first
+    default call after a one-step warm-up, as `land` makes it. With a distilled sampler
     (MODEL_DIR/distilled) also 1, 16 and 100 of its one-pass samples."""
     from .diffusion import TrajDiffuser
+    from .sampling_plan import resolve_plan
 
     model = model or TrajDiffuser.load()
     problem = _warmup_problem()
+    plan = resolve_plan(model, "ddim")
     model.sample(problem, n=1, steps=1)
-    first = model.sample(problem, n=1, steps=20, seed=seed).wall_s
+    first = model.sample(problem, n=1, seed=seed).wall_s
     for n, warm_up_steps in ((1, 40), (100, 2)):
         model.sample(problem, n=n, steps=warm_up_steps)
     out = {"model": {"arch": model.config.arch, "dims": list(model.config.dims),
                      "parameters": model.net.n_parameters()},
            "torch_threads": __import__("torch").get_num_threads(), "machine": machine_info(),
-           "date": datetime.now(timezone.utc).isoformat(timespec="seconds"), "version": __version__}
+           "date": datetime.now(timezone.utc).isoformat(timespec="seconds"), "version": __version__,
+           "ddim": {"steps": plan.steps, "spacing": plan.spacing, "guidance": plan.guidance}}
     for n in (1, 100):
-        times = [model.sample(problem, n=n, steps=20, seed=seed + r).wall_s for r in range(repeats)]
-        out[f"ddim20_n{n}_s"] = float(np.median(times))
-    out["ddim20_n1_first_s"] = first
+        times = [model.sample(problem, n=n, seed=seed + r).wall_s for r in range(repeats)]
+        out[f"ddim_n{n}_s"] = float(np.median(times))
+    out["ddim_n1_first_s"] = first
     if model.student is not None:  # the one-step sampler land uses: 16 warm starts, and the same sizes
         for n in (1, 16, 100):
             model.sample(problem, n=n, sampler="distilled")

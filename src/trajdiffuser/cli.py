@@ -18,8 +18,9 @@ import numpy as np
 from . import __version__
 from .errors import UserError
 from .jsonio import dumps as _dumps
-from .sampling_plan import (COMPOSED_SAMPLER, DDIM_STEPS, GUIDANCE, LAND_STEPS, LEAPFROG, MCMC_LEVELS, MCMC_STEPS, MODEL_SAMPLER_NAMES,
-                            NEGATION_SAMPLER, SAMPLER_NAMES, STEP_SCALE, STEP_SCALES, STEP_SIZE)
+from .sampling_plan import (COMPOSED_SAMPLER, DDIM_SPACING, DDIM_STEPS, GUIDANCE, LAND_STEPS, LEAPFROG, MCMC_LEVELS,
+                            MCMC_STEPS, MODEL_SAMPLER_NAMES, NEGATION_SAMPLER, REVERSE_STEPS, SAMPLER_NAMES,
+                            STEP_SCALE, STEP_SCALES, STEP_SIZE)
 
 PROG = "trajdiffuser"
 EXIT_OK, EXIT_NOT_CONVERGED, EXIT_USER_ERROR = 0, 1, 2
@@ -287,7 +288,8 @@ SAMPLER_CHOICES = SAMPLER_NAMES
 
 
 def _add_compose_args(p: argparse.ArgumentParser,
-                      steps_default: str = f"ddim {DDIM_STEPS}, ddpm all T (1000), MCMC {MCMC_LEVELS} levels",
+                      steps_default: str = f"ddim {DDIM_STEPS}, reverse {REVERSE_STEPS}, ddpm all T (1000), "
+                                          f"MCMC {MCMC_LEVELS} levels",
                       land: bool = False) -> None:
     p.add_argument("--compose", metavar="SPEC",
                    help="sample a composed energy (C-TrajDiffuser): product:stc_aoa, negation:stc_aoa, product:drag, product:dynamics, "
@@ -309,6 +311,9 @@ def _add_compose_args(p: argparse.ArgumentParser,
         p.add_argument("--guidance", type=float, metavar="W",
                        help=f"classifier-free guidance of ddim / ddpm on a conditioned draw, eps_c + W (eps_c - eps_u) "
                             f"(default {GUIDANCE}; 0: none)")
+        p.add_argument("--spacing", type=float, metavar="P",
+                       help=f"the model's own ddim: step t_i = T (i / steps)^P, denser at low noise for P > 1 "
+                            f"(default {DDIM_SPACING}; 1: evenly spaced)")
 
 
 def _compose_from_args(args: argparse.Namespace):
@@ -706,7 +711,8 @@ def cmd_sample(args: argparse.Namespace) -> int:
 
     compose, sampling = _compose_from_args(args)
     result = draw(model, problem, args.n, seed=args.seed, steps=args.steps, sampler=args.sampler,
-                  compose=compose, sampling=sampling, project=args.project, guidance=args.guidance)
+                  compose=compose, sampling=sampling, project=args.project, guidance=args.guidance,
+                  spacing=args.spacing)
     extra = {}
     if sampling is not None:  # composed or MCMC sampling (a composition always comes with its settings)
         extra = {"compose": describe(compose) if compose else None, "sampling": sampling.to_dict(model),
@@ -854,7 +860,8 @@ def cmd_evaluate_samples(args: argparse.Namespace) -> int:
         report = evaluate_samples(model, args.data, args.out, n_problems=args.problems,
                                   samples_per_problem=args.samples, steps=args.steps, sampler=args.sampler,
                                   project=args.project, seed=args.seed, progress=_Progress("evaluate"),
-                                  compose=compose, sampling=sampling, guidance=args.guidance)
+                                  compose=compose, sampling=sampling, guidance=args.guidance,
+                                  spacing=args.spacing)
     except ValueError as exc:
         raise UserError(str(exc)) from None
     report.pop("model", None)
@@ -930,7 +937,7 @@ def _add_bench(sub, fmt) -> None:
     w.add_argument("--compose", metavar="SPEC", help="also land each problem with this composition (land --compose)")
     w.set_defaults(func=cmd_bench_warmstart)
     sm = kinds.add_parser("sample", formatter_class=fmt, epilog=EXIT_CODES_EPILOG,
-                          help="TrajDiffuser sampling time: 1 and 100 samples (DDIM 20), 100 (DDPM 1000)",
+                          help="TrajDiffuser sampling time: 1 and 100 samples (the default DDIM), 100 (DDPM 1000)",
                           description="Median wall time of conditioned sampling on the demo problem.")
     sm.add_argument("--model", type=_nonempty, metavar="MODEL_DIR", help="model directory (default: the shipped model)")
     sm.add_argument("--no-ddpm", action="store_true", help="skip the 1000-step DDPM run")

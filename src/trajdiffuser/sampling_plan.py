@@ -23,7 +23,15 @@ from dataclasses import dataclass
 from .checks import is_finite, is_int
 from .errors import UserError
 
-DDIM_STEPS = 20  # TrajDiffuser.sample, `sample`, `evaluate`: DDIM steps (ddpm: all T of the model's schedule)
+# the model's own DDIM (TrajDiffuser.sample, `sample`, `evaluate`): 10 steps spaced by the power
+# DDIM_SPACING (t_i = T (i / steps)^1.5, denser at low noise, where the last x_0 estimates are
+# taken): on 4 held-out seeds every state group's dynamics defect and t_f at least as good as
+# 20 evenly spaced steps, at half the network evaluations (docs/journal.md, session 15)
+DDIM_STEPS = 10
+DDIM_SPACING = 1.5
+# reverse diffusion of an energy (a composition): 20 evenly spaced steps, where the composition
+# defaults were measured (session 14)
+REVERSE_STEPS = 20
 # land and the warm-started generation: 8 warm starts x 5 DDIM steps need the SCvx iterations of 8 x 10
 # at half the sampling time; 3 steps cost an iteration (guidance.py, docs/journal.md)
 LAND_STEPS = 5
@@ -107,6 +115,7 @@ class SamplingPlan:
     step_scale: str = STEP_SCALE
     leapfrog: int = LEAPFROG
     guidance: float = 0.0  # classifier-free guidance weight (the model's own ddim / ddpm only)
+    spacing: float = 1.0  # the power of the steps' spacing on the schedule (ddim_timesteps; 1: even)
 
     @property
     def composed(self) -> bool:
@@ -122,7 +131,7 @@ class SamplingPlan:
     def to_dict(self) -> dict:
         return {"sampler": self.sampler, "steps": self.steps, "method": self.method, "mcmc_steps": self.mcmc_steps,
                 "step_size": self.step_size, "step_scale": self.step_scale, "leapfrog": self.leapfrog,
-                "guidance": self.guidance}
+                "guidance": self.guidance, "spacing": self.spacing}
 
 
 @dataclass(frozen=True)
@@ -170,7 +179,7 @@ def _has_negation(spec) -> bool:
 
 def resolve_plan(model, sampler: str | None = "auto", steps: int | None = None, *, compose: dict | None = None,
                  sampling: SamplerSettings | None = None, for_land: bool = False,
-                 guidance: float | None = None) -> SamplingPlan:
+                 guidance: float | None = None, spacing: float | None = None) -> SamplingPlan:
     """The one rule for which sampler and how many steps.
 
     model: a TrajDiffuser (or ModelFacts). sampler: auto | ddim | ddpm | distilled | reverse |
@@ -181,7 +190,8 @@ def resolve_plan(model, sampler: str | None = "auto", steps: int | None = None, 
     sampler. sampling: SamplerSettings, the energy sampling asked for, which decides the sampler
     and its options (its steps, else `steps`). for_land: land's defaults (few DDIM steps).
     guidance None: GUIDANCE for the model's own ddim / ddpm, none for the others (the distilled
-    student makes one pass; a composition is sampled as composed)."""
+    student makes one pass; a composition is sampled as composed). spacing None: DDIM_SPACING
+    for the model's own ddim (ddim_timesteps' power; the other samplers' steps are even)."""
     facts = facts_of(model)
     if sampling is None:
         sampling = composed_request(sampler, steps, compose)
@@ -200,7 +210,15 @@ def resolve_plan(model, sampler: str | None = "auto", steps: int | None = None, 
         method = "ddpm" if name == "ddpm" else "ddim"
         if name in ("ddim", "ddpm"):
             options["guidance"] = GUIDANCE if guidance is None else _check_guidance(guidance)
+        if name == "ddim":
+            options["spacing"] = DDIM_SPACING if spacing is None else _check_spacing(spacing)
     return SamplingPlan(name, _steps(name, method, steps, facts, for_land), method, **options)
+
+
+def _check_spacing(p) -> float:
+    if not is_finite(p, 1, 4):
+        raise UserError(f"spacing must be a number in [1, 4], got {str(p)[:40]}")
+    return float(p)
 
 
 def _check_guidance(w) -> float:
@@ -214,17 +232,25 @@ def timesteps(schedule, plan: SamplingPlan) -> list[int]:
     diffusion/samplers.py or compose/mcmc.py takes as `timesteps`."""
     if plan.sampler == "distilled":
         raise ValueError("the distilled sampler makes one network pass: it visits no diffusion steps")
-    return ddim_timesteps(schedule.T, plan.steps)
+    return ddim_timesteps(schedule.T, plan.steps, plan.spacing)
 
 
-def ddim_timesteps(T: int, steps: int) -> list[int]:
-    """`steps` 0-based step indices, evenly spaced and leading (0, T/steps, ..., T - T/steps;
-    Song et al.'s DDIM): the first step is at 950 of 1000, not 999, because the cosine
-    schedule's last level (alpha_bar ~ 2e-9) would amplify the noise-prediction error of the
-    first x_0 estimate ~2e4-fold. Returned from high to low; steps = T is every step (DDPM's)."""
+def ddim_timesteps(T: int, steps: int, spacing: float = 1.0) -> list[int]:
+    """`steps` 0-based step indices, leading (Song et al.'s DDIM): t_i = T (i / steps)^spacing
+    for i = 0 .. steps - 1, each at least one above the one before. spacing 1 is even (0,
+    T/steps, ..., T - T/steps); a larger power puts more steps at low noise (t_i ~ i^spacing, as
+    Karras et al.'s rho spaces sigmas). The first step is below T - 1 (950 of 1000 for 20 even
+    steps) because the cosine schedule's last level (alpha_bar ~ 2e-9) would amplify the
+    noise-prediction error of the first x_0 estimate ~2e4-fold. Returned from high to low;
+    steps = T is every step (DDPM's)."""
     if not 1 <= steps <= T:
         raise UserError(f"steps must be in [1, {T}], got {steps}")
-    return sorted({round(i * T / steps) for i in range(steps)}, reverse=True)
+    if _check_spacing(spacing) == 1:
+        return sorted({round(i * T / steps) for i in range(steps)}, reverse=True)
+    out: list[int] = []
+    for i in range(steps):  # T (i/steps)^p <= T - 1 for i < steps <= T, so the +1 floor stays below T
+        out.append(max(round(T * (i / steps) ** spacing), out[-1] + 1 if out else 0))
+    return out[::-1]
 
 
 def _check_name(name: str) -> None:
@@ -249,7 +275,8 @@ def _steps(name: str, method: str, steps: int | None, facts: ModelFacts, for_lan
             raise UserError(f"DDPM runs all T = {T} steps; use DDIM for fewer (got steps={steps})")
         return T
     if steps is None:
-        steps = MCMC_LEVELS if name in MCMC_SAMPLER_NAMES else LAND_STEPS if for_land else DDIM_STEPS
+        steps = (MCMC_LEVELS if name in MCMC_SAMPLER_NAMES else LAND_STEPS if for_land
+                 else DDIM_STEPS if name == "ddim" else REVERSE_STEPS)
     if not is_int(steps, 1, T):
         raise UserError(f"steps must be in [1, {T if T is not None else 'T'}], got {str(steps)[:40]}")
     return int(steps)

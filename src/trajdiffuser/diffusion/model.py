@@ -40,6 +40,7 @@ class SampleResult:
     conditional: bool
     stats: dict = field(default_factory=dict)  # composed MCMC sampling: accept rates per level and sample
     guidance: float = 0.0  # the classifier-free guidance weight the draw used (ddim / ddpm, conditioned)
+    spacing: float = 1.0  # the power of its steps' spacing (sampling_plan.ddim_timesteps; ddim only)
 
 
 class TrajDiffuser:
@@ -105,7 +106,8 @@ class TrajDiffuser:
     @limited()  # small network passes: one torch thread unless asked (threads.py)
     def sample(self, problem: Problem | None = None, n: int = 1, steps: int | None = None,
                sampler: str = "ddim", seed: int = 0, return_scaled: bool = False,
-               project: int = 0, boundary: bool = True, guidance: float | None = None) -> SampleResult:
+               project: int = 0, boundary: bool = True, guidance: float | None = None,
+               spacing: float | None = None) -> SampleResult:
         """n samples for `problem` (boundary conditions inpainted, limits and initial state as
         condition) or, with problem None, unconditional ones. Deterministic for a given seed.
         `project` > 0: that many Gauss-Newton steps of each sample onto the nonlinear dynamics
@@ -113,12 +115,13 @@ class TrajDiffuser:
         the problem's vehicle limits condition the samples, but their initial and final states
         are drawn too (trajectories of that vehicle from anywhere). `sampler` and `steps` are
         resolved by sampling_plan.resolve_plan (steps None: the sampler's default; guidance None:
-        GUIDANCE, classifier-free guidance of ddim / ddpm on a conditioned draw)."""
+        GUIDANCE, classifier-free guidance of ddim / ddpm on a conditioned draw; spacing None:
+        DDIM_SPACING, the power of the ddim steps' spacing)."""
         if not boundary and (problem is None or project or sampler == "distilled"):
             raise UserError("boundary=False conditions on a problem's vehicle limits: it needs a problem, and "
                             "neither projection nor the distilled sampler (both need the boundary values)")
         check_projectable(problem, project)
-        plan = self._plan(sampler, problem, steps, guidance)
+        plan = self._plan(sampler, problem, steps, guidance, spacing)
         check_sample_count(n)
         check_problem_shape(self, problem)
         steps = plan.steps
@@ -134,7 +137,7 @@ class TrajDiffuser:
         if project:
             stats["projection_defects"] = self.project(problem, z, t_f, project)
         return SampleResult(z, t_f, time.perf_counter() - t0, sampler, steps, problem is not None, stats,
-                            plan.guidance if problem is not None else 0.0)
+                            plan.guidance if problem is not None else 0.0, plan.spacing)
 
     def _reverse(self, x: torch.Tensor, problem: Problem | None, boundary: bool, plan: SamplingPlan,
                  generator: torch.Generator) -> torch.Tensor:
@@ -168,12 +171,13 @@ class TrajDiffuser:
         self.project(problem, zs, t_fs, iterations)
         return zs[0], float(t_fs[0])
 
-    def _plan(self, sampler: str, problem: Problem | None, steps: int | None, guidance: float | None = None) -> SamplingPlan:
+    def _plan(self, sampler: str, problem: Problem | None, steps: int | None, guidance: float | None = None,
+              spacing: float | None = None) -> SamplingPlan:
         """The plan of this model's own sampler `sampler` (ddim | ddpm | distilled)."""
         if sampler not in EPS_SAMPLERS and sampler != "distilled":
             raise UserError(f"sampler '{sampler}' is not known (allowed: {', '.join([*EPS_SAMPLERS, 'distilled'])}; "
                             "reverse / ula / mala / hmc sample an energy: compose.draw)")
-        plan = resolve_plan(self, sampler, steps, guidance=guidance)
+        plan = resolve_plan(self, sampler, steps, guidance=guidance, spacing=spacing)
         if plan.sampler == "distilled" and problem is None:
             raise UserError("sampler 'distilled' draws conditioned samples only (it was distilled for warm "
                              "starts); give a problem, or use ddim / ddpm")
@@ -183,7 +187,7 @@ class TrajDiffuser:
 # Samples per batch: the energy's gradient keeps ~0.2 MB of activations per sample, so a batch of
 # 1024 peaks near 0.5 GB (measured: 1000 samples 0.46 GB, 3000 0.88 GB in one batch).
 SAMPLE_CHUNK = 1024
-# Samples per call: 100,000 are ~0.3 GB of float64 output and ~10 CPU-minutes of DDIM 20.
+# Samples per call: 100,000 are ~0.3 GB of float64 output and ~5 CPU-minutes of the default DDIM.
 MAX_SAMPLES = 100_000
 
 
