@@ -268,8 +268,8 @@ def test_one_rule_resolves_every_sampling_plan():
     """sampling_plan.resolve_plan: the sampler and its steps for the model's own samplers, land's
     defaults, compositions and MCMC, with every default from one place."""
     from trajdiffuser.errors import UserError
-    from trajdiffuser.sampling_plan import (COMPOSED_SAMPLER, DDIM_SPACING, DDIM_STEPS, LAND_STEPS, MCMC_LEVELS,
-                                            NEGATION_SAMPLER, REVERSE_STEPS, ModelFacts, SamplerSettings,
+    from trajdiffuser.sampling_plan import (COMPOSED_SAMPLER, DDIM_SPACING, DDIM_STEPS, DDIM_STEPS_UNGUIDED,
+                                            LAND_STEPS, MCMC_LEVELS, NEGATION_SAMPLER, REVERSE_STEPS, ModelFacts, SamplerSettings,
                                             composed_request, resolve_plan, timesteps)
 
     plain, student = ModelFacts(1000), ModelFacts(1000, has_student=True)
@@ -286,6 +286,10 @@ def test_one_rule_resolves_every_sampling_plan():
         (plain, dict(sampler="ddpm", compose=spec), ("reverse", 1000, "ddpm", True)),
         (plain, dict(sampler="mala"), ("mala", MCMC_LEVELS, "ddim", True)),  # the model's energy alone
         (plain, dict(sampler=None), ("ddim", DDIM_STEPS, "ddim", False)),  # none named: the model's DDIM
+        # the same network evaluations: unguided DDIM takes twice the steps
+        (plain, dict(sampler="ddim", conditioned=False), ("ddim", DDIM_STEPS_UNGUIDED, "ddim", False)),
+        (plain, dict(sampler="ddim", guidance=0), ("ddim", DDIM_STEPS_UNGUIDED, "ddim", False)),
+        (plain, dict(sampler="ddim", guidance=0, steps=7), ("ddim", 7, "ddim", False)),
         (student, dict(sampler=None, compose=spec), (COMPOSED_SAMPLER, MCMC_LEVELS, "ddim", True)),  # a composition's
         (student, dict(sampler="ddim", compose=spec), ("reverse", REVERSE_STEPS, "ddim", True)),  # named: reverse DDIM
         (plain, dict(sampling=SamplerSettings("hmc"), steps=7), ("hmc", 7, "ddim", True)),
@@ -299,6 +303,8 @@ def test_one_rule_resolves_every_sampling_plan():
     assert timesteps(cosine_schedule(1000), resolve_plan(plain, "ddpm")) == list(range(999, -1, -1))
     # the model's own DDIM is spaced by DDIM_SPACING (or as asked); a composition's reverse steps evenly
     assert resolve_plan(plain, "ddim").spacing == DDIM_SPACING > 1
+    assert resolve_plan(plain, "ddim").guidance > 0 == resolve_plan(plain, "ddim", conditioned=False).guidance
+    assert DDIM_STEPS_UNGUIDED == 2 * DDIM_STEPS  # one evaluation a step against guidance's two
     assert timesteps(cosine_schedule(1000), resolve_plan(plain, "ddim", 4, spacing=2)) == [562, 250, 62, 0]
     assert timesteps(cosine_schedule(1000), resolve_plan(plain, "ddim", 4, spacing=1)) == [750, 500, 250, 0]
     assert timesteps(cosine_schedule(1000), resolve_plan(plain, "reverse", 4)) == [750, 500, 250, 0]

@@ -23,11 +23,15 @@ from dataclasses import dataclass
 from .checks import is_finite, is_int
 from .errors import UserError
 
-# the model's own DDIM (TrajDiffuser.sample, `sample`, `evaluate`): 10 steps spaced by the power
-# DDIM_SPACING (t_i = T (i / steps)^1.5, denser at low noise, where the last x_0 estimates are
-# taken): on 4 held-out seeds every state group's dynamics defect and t_f at least as good as
-# 20 evenly spaced steps, at half the network evaluations (docs/journal.md, session 15)
+# the model's own DDIM (TrajDiffuser.sample, `sample`, `evaluate`): 20 network evaluations a
+# draw, so 10 steps with guidance (two evaluations a step) and 20 without (an unconditioned
+# draw, or guidance 0), spaced by the power DDIM_SPACING (t_i = T (i / steps)^1.5, denser at
+# low noise, where the last x_0 estimates are taken). Conditioned, on 6 held-out seeds every
+# state group's dynamics defect at least as good as 20 evenly spaced guided steps at half the
+# cost; unconditioned, 10 steps were worse (the paper protocol's thrust rows), 20 as good as
+# before (docs/journal.md, session 15)
 DDIM_STEPS = 10
+DDIM_STEPS_UNGUIDED = 20
 DDIM_SPACING = 1.5
 # reverse diffusion of an energy (a composition): 20 evenly spaced steps, where the composition
 # defaults were measured (session 14)
@@ -179,7 +183,8 @@ def _has_negation(spec) -> bool:
 
 def resolve_plan(model, sampler: str | None = "auto", steps: int | None = None, *, compose: dict | None = None,
                  sampling: SamplerSettings | None = None, for_land: bool = False,
-                 guidance: float | None = None, spacing: float | None = None) -> SamplingPlan:
+                 guidance: float | None = None, spacing: float | None = None,
+                 conditioned: bool = True) -> SamplingPlan:
     """The one rule for which sampler and how many steps.
 
     model: a TrajDiffuser (or ModelFacts). sampler: auto | ddim | ddpm | distilled | reverse |
@@ -190,8 +195,9 @@ def resolve_plan(model, sampler: str | None = "auto", steps: int | None = None, 
     sampler. sampling: SamplerSettings, the energy sampling asked for, which decides the sampler
     and its options (its steps, else `steps`). for_land: land's defaults (few DDIM steps).
     guidance None: GUIDANCE for the model's own ddim / ddpm, none for the others (the distilled
-    student makes one pass; a composition is sampled as composed). spacing None: DDIM_SPACING
-    for the model's own ddim (ddim_timesteps' power; the other samplers' steps are even)."""
+    student makes one pass; a composition is sampled as composed); an unconditioned draw
+    (`conditioned` False) has none. spacing None: DDIM_SPACING for the model's own ddim
+    (ddim_timesteps' power; the other samplers' steps are even)."""
     facts = facts_of(model)
     if sampling is None:
         sampling = composed_request(sampler, steps, compose)
@@ -209,10 +215,12 @@ def resolve_plan(model, sampler: str | None = "auto", steps: int | None = None, 
         _check_name(name)
         method = "ddpm" if name == "ddpm" else "ddim"
         if name in ("ddim", "ddpm"):
-            options["guidance"] = GUIDANCE if guidance is None else _check_guidance(guidance)
+            w = GUIDANCE if guidance is None else _check_guidance(guidance)
+            options["guidance"] = w if conditioned else 0.0
         if name == "ddim":
             options["spacing"] = DDIM_SPACING if spacing is None else _check_spacing(spacing)
-    return SamplingPlan(name, _steps(name, method, steps, facts, for_land), method, **options)
+    guided = bool(options.get("guidance"))
+    return SamplingPlan(name, _steps(name, method, steps, facts, for_land, guided), method, **options)
 
 
 def _check_spacing(p) -> float:
@@ -258,7 +266,7 @@ def _check_name(name: str) -> None:
         raise UserError(f"sampler '{name}' is not known (allowed: auto, {', '.join(SAMPLER_NAMES)})")
 
 
-def _steps(name: str, method: str, steps: int | None, facts: ModelFacts, for_land: bool) -> int:
+def _steps(name: str, method: str, steps: int | None, facts: ModelFacts, for_land: bool, guided: bool) -> int:
     """The number of steps `name` runs: `steps` checked, or the sampler's default."""
     T = facts.T
     if name == "distilled":
@@ -276,7 +284,7 @@ def _steps(name: str, method: str, steps: int | None, facts: ModelFacts, for_lan
         return T
     if steps is None:
         steps = (MCMC_LEVELS if name in MCMC_SAMPLER_NAMES else LAND_STEPS if for_land
-                 else DDIM_STEPS if name == "ddim" else REVERSE_STEPS)
+                 else (DDIM_STEPS if guided else DDIM_STEPS_UNGUIDED) if name == "ddim" else REVERSE_STEPS)
     if not is_int(steps, 1, T):
         raise UserError(f"steps must be in [1, {T if T is not None else 'T'}], got {str(steps)[:40]}")
     return int(steps)

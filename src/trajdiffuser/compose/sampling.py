@@ -71,7 +71,7 @@ def draw(model, problem: Problem | None, n: int, seed: int = 0, steps: int | Non
     `guidance`: of the model's own ddim / ddpm (None: sampling_plan.GUIDANCE); `spacing`: of the
     model's own ddim steps (None: sampling_plan.DDIM_SPACING)."""
     plan = plan or resolve_plan(model, sampler, steps, compose=compose, sampling=sampling, guidance=guidance,
-                                spacing=spacing)
+                                spacing=spacing, conditioned=problem is not None)
     if not plan.composed:
         return model.sample(problem, n=n, steps=plan.steps, sampler=plan.sampler, seed=seed, project=project,
                             guidance=plan.guidance, spacing=plan.spacing)

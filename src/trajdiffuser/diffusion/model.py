@@ -137,7 +137,7 @@ class TrajDiffuser:
         if project:
             stats["projection_defects"] = self.project(problem, z, t_f, project)
         return SampleResult(z, t_f, time.perf_counter() - t0, sampler, steps, problem is not None, stats,
-                            plan.guidance if problem is not None else 0.0, plan.spacing)
+                            plan.guidance, plan.spacing)
 
     def _reverse(self, x: torch.Tensor, problem: Problem | None, boundary: bool, plan: SamplingPlan,
                  generator: torch.Generator) -> torch.Tensor:
@@ -177,7 +177,7 @@ class TrajDiffuser:
         if sampler not in EPS_SAMPLERS and sampler != "distilled":
             raise UserError(f"sampler '{sampler}' is not known (allowed: {', '.join([*EPS_SAMPLERS, 'distilled'])}; "
                             "reverse / ula / mala / hmc sample an energy: compose.draw)")
-        plan = resolve_plan(self, sampler, steps, guidance=guidance, spacing=spacing)
+        plan = resolve_plan(self, sampler, steps, guidance=guidance, spacing=spacing, conditioned=problem is not None)
         if plan.sampler == "distilled" and problem is None:
             raise UserError("sampler 'distilled' draws conditioned samples only (it was distilled for warm "
                              "starts); give a problem, or use ddim / ddpm")
