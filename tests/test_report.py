@@ -131,7 +131,8 @@ def test_report_landing(small_report):
 @pytest.mark.slow
 def test_report_sample_quality(small_report):
     from trajdiffuser.evaluate.metrics import STATE_GROUPS
-    from trajdiffuser.evaluate.samples import T_F_TARGET, VIOLATION_RATIO_TARGET
+    from trajdiffuser.sampling_plan import DDIM_SPACING, DDIM_STEPS, GUIDANCE
+    from trajdiffuser.evaluate.samples import FIRST_INTERVAL_TARGET, T_F_TARGET, VIOLATION_RATIO_TARGET
 
     out, r, _ = small_report
     q = r["samples"]
@@ -144,8 +145,11 @@ def test_report_sample_quality(small_report):
         assert v["meets_target"] == (v["ratio"] <= VIOLATION_RATIO_TARGET)
     assert q["dynamics_target_met"] == all(v["meets_target"] for v in q["dynamics_violation"].values())
     t = q["t_f_relative_error"]
-    assert 0 <= t["median"] < 0.5 and 0 <= t["mean"] and _is_rate(t["fraction_within_10pct"])  # t_f near the optimum's
+    assert 0 <= t["median"] < 0.5 and 0 <= t["mean"] and _is_rate(t["fraction_within_target"])  # t_f near the optimum's
     assert q["t_f_target_met"] == (t["median"] <= T_F_TARGET)
+    first = q["first_interval"]
+    assert 0 < first["median"] <= first["max"] and first["meets_target"] == (first["median"] <= FIRST_INTERVAL_TARGET)
+    assert (q["steps"], q["spacing"], q["guidance"]) == (DDIM_STEPS, DDIM_SPACING, GUIDANCE)  # the default plan
     assert 0 <= q["quaternion_norm_error"]["mean"] <= q["quaternion_norm_error"]["max"] < 0.1  # near unit norm
     assert _is_rate(q["mass_increase_fraction"]) and _is_rate(q["invalid_t_f_fraction"])
     saved = json.loads((out / "samples" / "evaluation.json").read_text())

@@ -610,10 +610,18 @@ def _quality_section(r: dict[str, Any], out: Path) -> Section:
     t = q["t_f_relative_error"]
     n = q["n_problems"] * q["samples_per_problem"]
     how = f"{q['sampler'].upper()}, {q['steps']} steps" if q.get("steps") else str(q["sampler"])
+    if q.get("sampler") == "ddim":
+        how += f" spaced by the power {_num(q.get('spacing'))}, guidance {_num(q.get('guidance'))}: the model's default"
+    first, spread = q["first_interval"], q["spread"]
     text = (f"<p>{q['n_problems']} held-out problems × {q['samples_per_problem']} conditioned samples ({how}). "
             f"Median relative error of the sampled t<sub>f</sub> against the optimizer's: {_pct(t['median'])} "
-            f"(target ≤ 10 %: {_cell(q['t_f_target_met'])}; within 10 % for {_pct(t['fraction_within_10pct'])} of "
-            f"the problems); quaternion-norm error |‖q‖ − 1|, mean {_num(q['quaternion_norm_error']['mean'])}; "
+            f"(target ≤ {_pct(t['target'])}: {_cell(q['t_f_target_met'])}; within it for "
+            f"{_pct(t['fraction_within_target'])} of the problems); the first interval (from the inpainted initial "
+            f"state) violates the dynamics {_num(first['median'])}× as much as the others, median over the problems "
+            f"(target ≤ {_num(first['target'])}×: {_cell(first['meets_target'])}); one problem's draws spread "
+            f"{_num(spread['draws_per_problem'])} (per-entry std, scaled units) against "
+            f"{_num(spread['optima_across_problems'])} for the optima of different problems; quaternion-norm error "
+            f"|‖q‖ − 1|, mean {_num(q['quaternion_norm_error']['mean'])}; "
             f"samples whose mass increases somewhere: {_pct(q['mass_increase_fraction'])}.</p>")
     variants = [["DDIM (the model alone)", *(v["ratio"] for v in q["dynamics_violation"].values()),
                  _H(_pct(t["median"]))]]

@@ -24,8 +24,10 @@ from ..threads import limited
 from .metrics import (STATE_GROUPS, group_violations, mass_increase, node_defects, quaternion_norm_error,
                       straight_line_guess)
 
-VIOLATION_RATIO_TARGET = 0.25
-T_F_TARGET = 0.10
+# the targets of the issue "generative model" for the energy model's own samples
+VIOLATION_RATIO_TARGET = 0.25  # every state group's defect <= 0.25x the straight line's
+T_F_TARGET = 0.05  # median t_f within 5 % of the optimizer's
+FIRST_INTERVAL_TARGET = 2.0  # the first interval's defect <= 2x the mean of the others
 
 
 @limited()
@@ -90,7 +92,8 @@ def evaluate_samples(model, data: str | Path, out_dir: str | Path, n_problems: i
         "dynamics_violation": groups,
         "dynamics_target_met": all(v["meets_target"] for v in groups.values()),
         "t_f_relative_error": {"median": float(np.median(tf_errors_a)), "mean": float(np.mean(tf_errors_a)),
-                               "fraction_within_10pct": float(np.mean(tf_errors_a <= T_F_TARGET))},
+                               "target": T_F_TARGET,
+                               "fraction_within_target": float(np.mean(tf_errors_a <= T_F_TARGET))},
         "t_f_target_met": bool(np.median(tf_errors_a) <= T_F_TARGET),
         "first_interval": first_interval_ratio(sample_defects, G),
         # per-entry std in the model's scaled units: of one problem's draws (mean over problems)
@@ -131,7 +134,9 @@ def first_interval_ratio(sample_defects: list[np.ndarray], guess_defects: np.nda
             continue
         per_interval = (np.abs(valid) / scale).mean(axis=(0, 2))
         ratios.append(per_interval[0] / max(per_interval[1:].mean(), 1e-12))
-    return {"median": float(np.median(ratios)) if ratios else None, "max": float(np.max(ratios)) if ratios else None}
+    median = float(np.median(ratios)) if ratios else None
+    return {"median": median, "max": float(np.max(ratios)) if ratios else None, "target": FIRST_INTERVAL_TARGET,
+            "meets_target": bool(median is not None and median <= FIRST_INTERVAL_TARGET)}
 
 
 def _nanmean(values: np.ndarray) -> float | None:
