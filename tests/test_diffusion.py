@@ -12,7 +12,7 @@ import torch
 from trajdiffuser.cli import main
 from trajdiffuser.diffusion import ModelError, TrajDiffuser
 from trajdiffuser.diffusion.networks import SMALL_BATCH, EnergyModel, NetConfig, cpu_kernels_for
-from trajdiffuser.diffusion.representation import N_CHANNELS, TrajectoryScaler, boundary_mask
+from trajdiffuser.diffusion.representation import N_CHANNELS, TF_ROW, TrajectoryScaler, boundary_mask
 from trajdiffuser.sampling_plan import ddim_timesteps
 from trajdiffuser.diffusion.schedule import cosine_schedule
 from trajdiffuser.diffusion.train import TrainConfig, Trainer
@@ -498,6 +498,40 @@ def test_a_physics_fine_tune_starts_from_the_model_and_pays_the_defect(small_sto
     assert np.array_equal(start.scaler.center, tuned.scaler.center)
     for a, b in zip(start.net.parameters(), tuned.net.parameters()):
         assert torch.allclose(a, b, atol=1e-6)
+
+
+def test_the_chain_physics_term_is_the_defect_of_the_samplers_last_steps(small_store, tmp_path):
+    """`--physics-chain W`: the term is the dynamics defect of what the default DDIM's last
+    CHAIN_STEPS steps draw (samplers.sample_ddim, inpainted, clipped) from the noised examples,
+    at their own t_f; it reaches the weights through every step and is refused out of range."""
+    from trajdiffuser.diffusion.samplers import sample_ddim
+    from trajdiffuser.diffusion.train import CHAIN_STEPS
+    from trajdiffuser.errors import UserError
+    from trajdiffuser.sampling_plan import DDIM_SPACING, DDIM_STEPS
+
+    base = tmp_path / "base"
+    Trainer(TrainConfig(data=str(small_store.path), out=str(base), steps=2, batch=4, net=TINY_NET)).run()
+    run = Trainer(TrainConfig(data=str(small_store.path), out=str(tmp_path / "chain"), steps=1, batch=4, lr=1e-9,
+                              init_from=str(base), physics_chain=1.0))
+    x0, cond = run.train.x[:4], run.train.cond[:4]
+    noise = torch.randn(x0.shape, generator=torch.Generator().manual_seed(3))
+    known = run.mask[None].expand(4, -1, -1)
+    inpainted = torch.tensor([True, False, True, True])
+    term = run._chain_defect(run.net, x0, cond, noise, known, inpainted)
+    chosen = [0]  # CHAIN_FRACTION of 4 examples: the first inpainted one
+    steps = ddim_timesteps(1000, DDIM_STEPS, DDIM_SPACING)[-CHAIN_STEPS:]
+    ab = run.schedule.alpha_bar[steps[0]]
+    start = ab.sqrt() * x0[chosen] + (1 - ab).sqrt() * noise[chosen]
+    mask, values = known[chosen], x0[chosen]
+    drawn = sample_ddim(lambda x, t: run.net.eps(x, t, cond[chosen]), start, run.schedule, steps,
+                        inpaint=lambda x: torch.where(mask, values, x), clip_x0=run.clip)
+    drawn = torch.cat([drawn[:, :TF_ROW], x0[chosen][:, TF_ROW:]], dim=1)
+    torch.testing.assert_close(term, run.defect.per_sample(drawn.detach()).mean())
+    grads = torch.autograd.grad(term, [p for p in run.net.parameters()], allow_unused=True)
+    assert any(g is not None and float(g.abs().sum()) > 0 for g in grads)
+    for bad in (-1.0, float("inf")):
+        with pytest.raises(UserError, match="physics_chain"):
+            TrainConfig(data=str(small_store.path), out=str(tmp_path / "x"), physics_chain=bad)
 
 
 def test_classifier_free_guidance_is_the_guided_energys_gradient(trained):

@@ -73,6 +73,12 @@ class TrainConfig(RunConfig):
     # weight of the first interval (the inpainted initial state to node 1) in that term: the
     # interval the network's output must join to a state it did not draw
     physics_first_interval: float = 1.0
+    # Physics on the sampler's own output: weight of the dynamics defect of the sample that the
+    # default DDIM's last CHAIN_STEPS steps make from a noised training example (unguided,
+    # differentiated through every step), on CHAIN_FRACTION of the batch. The x0 term above
+    # sees estimates of forward-noised data; the sampler's last steps start from its own
+    # earlier steps, which is what a draw keeps.
+    physics_chain: float = 0.0
     init_from: str | None = None
 
     def __post_init__(self) -> None:
@@ -85,6 +91,8 @@ class TrainConfig(RunConfig):
         w0 = self.physics_first_interval
         if not is_finite(w0, 0):
             raise UserError(f"physics_first_interval must be a finite number >= 0, got {str(w0)[:40]}")
+        if not is_finite(self.physics_chain, 0):
+            raise UserError(f"physics_chain must be a finite number >= 0, got {str(self.physics_chain)[:40]}")
 
     def net_config(self, K: int, rows: tuple[int, ...] | None = None) -> NetConfig:
         if self.arch not in ARCH_DEFAULTS:
@@ -101,6 +109,9 @@ class TrainConfig(RunConfig):
             raise UserError(f"network: at most {MAX_CHANNELS} channels per level, got {max(cfg.dims)}")
         return cfg
 
+
+CHAIN_STEPS = 3  # the default DDIM's last steps (89, 32, 0 of 1000) that physics_chain runs
+CHAIN_FRACTION = 0.25  # of a batch's examples (the term costs CHAIN_STEPS network passes each)
 
 # what a resumed run takes from the saved run where it is not told otherwise (loop.saved_settings)
 RESUME_TAKES = tuple(f.name for f in fields(TrainConfig) if f.name not in ("data", "out", "device"))
@@ -198,7 +209,7 @@ class Trainer(TrainingRun):
             self.net.load_state_dict(initial.net.state_dict())
             self.ema.module.load_state_dict(initial.net.state_dict())
         self.defect = None
-        if config.physics > 0:
+        if config.physics > 0 or config.physics_chain > 0:
             from ..dataset import TrajectoryStore
             from .distill import DefectLoss
 
@@ -244,7 +255,31 @@ class Trainer(TrainingRun):
                 weight = weight * (t < self.config.physics_t_max).float()
             defect = self.defect.per_sample(x0_hat, self.config.physics_first_interval)
             loss = loss + self.config.physics * (weight * defect).mean()
+        if self.config.physics_chain > 0 and create_graph:
+            loss = loss + self.config.physics_chain * self._chain_defect(net, x0, c, noise, known, inpainted)
         return loss
+
+    def _chain_defect(self, net: EnergyModel, x0: torch.Tensor, c: torch.Tensor, noise: torch.Tensor,
+                      known: torch.Tensor, inpainted: torch.Tensor) -> torch.Tensor:
+        """Mean dynamics defect of the samples the default DDIM's last CHAIN_STEPS steps draw
+        from the first CHAIN_FRACTION of the batch's inpainted examples, noised to the first of
+        those steps (at each example's own t_f, as the x0 term)."""
+        from ..sampling_plan import DDIM_SPACING, DDIM_STEPS, ddim_timesteps
+        from .samplers import ddim_step, steps_of
+
+        chosen = torch.nonzero(inpainted).view(-1)[: max(1, int(CHAIN_FRACTION * len(x0)))]
+        if not len(chosen):
+            return x0.new_zeros(())
+        steps = ddim_timesteps(self.schedule.T, DDIM_STEPS, DDIM_SPACING)[-CHAIN_STEPS:]
+        x0c, cc, kc = x0[chosen], c[chosen], known[chosen]
+        ab = self.schedule.alpha_bar.to(self.device)[steps[0]]
+        x = torch.where(kc, x0c, ab.sqrt() * x0c + (1 - ab).sqrt() * noise[chosen])
+        for j, i in enumerate(steps):
+            eps = net.eps(x, steps_of(x, i), cc, create_graph=True)
+            x = ddim_step(x, eps, self.schedule, i, steps[j + 1] if j + 1 < len(steps) else None, clip_x0=self.clip)
+            x = torch.where(kc, x0c, x)
+        x = torch.cat([x[:, :TF_ROW], x0c[:, TF_ROW:]], dim=1)
+        return self.defect.per_sample(x, self.config.physics_first_interval).mean()
 
     # --- the model's parts of the training loop ------------------------------------------
     def _probe_step(self, n: int) -> None:
