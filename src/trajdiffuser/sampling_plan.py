@@ -75,8 +75,8 @@ NOT_AN_ENERGY = ("sampler 'distilled' is not an energy and cannot sample a compo
 @dataclass(frozen=True)
 class SamplerSettings:
     """How to sample an energy, as asked (`--sampler` and its options on the CLI); resolve_plan
-    makes it concrete. steps None: the sampler's default (reverse ddim: DDIM_STEPS, LAND_STEPS
-    in land; reverse ddpm: T; MCMC: MCMC_LEVELS)."""
+    makes it concrete. steps None: the sampler's default (reverse ddim: REVERSE_STEPS,
+    LAND_STEPS in land; reverse ddpm: T; MCMC: MCMC_LEVELS)."""
 
     sampler: str = "reverse"  # reverse | ula | mala | hmc
     steps: int | None = None  # reverse steps or MCMC noise levels
@@ -189,8 +189,9 @@ def resolve_plan(model, sampler: str | None = "auto", steps: int | None = None, 
 
     model: a TrajDiffuser (or ModelFacts). sampler: auto | ddim | ddpm | distilled | reverse |
     ula | mala | hmc, or None (none named: ddim; with a composition, composed_request's).
-    steps None: the sampler's default (distilled 1; ddpm all T; DDIM
-    DDIM_STEPS, in land LAND_STEPS; MCMC MCMC_LEVELS); `auto` picking the distilled sampler
+    steps None: the sampler's default (distilled 1; ddpm all T; the model's DDIM DDIM_STEPS
+    guided, DDIM_STEPS_UNGUIDED unguided, in land LAND_STEPS; reverse REVERSE_STEPS; MCMC
+    MCMC_LEVELS); `auto` picking the distilled sampler
     ignores `steps`. compose: a composition spec (compose/spec.py), sampled by an energy
     sampler. sampling: SamplerSettings, the energy sampling asked for, which decides the sampler
     and its options (its steps, else `steps`). for_land: land's defaults (few DDIM steps).
