@@ -276,7 +276,7 @@ def test_one_rule_resolves_every_sampling_plan():
     spec = {"op": "product", "terms": [{"energy": "model"}, {"energy": "stc_aoa"}]}
     cases = [  # (model, kwargs) -> (sampler, steps, method, composed)
         (plain, {}, ("ddim", DDIM_STEPS, "ddim", False)),
-        (plain, dict(for_land=True), ("ddim", LAND_STEPS, "ddim", False)),
+        (plain, dict(for_land=True), ("ddim", LAND_STEPS, "ddim", False)),  # even steps (below)
         (student, dict(for_land=True), ("distilled", 1, "ddim", False)),
         (student, dict(steps=9), ("distilled", 1, "ddim", False)),  # auto's distilled pass has no steps
         (student, dict(sampler="ddim", steps=9), ("ddim", 9, "ddim", False)),
@@ -303,6 +303,9 @@ def test_one_rule_resolves_every_sampling_plan():
     assert timesteps(cosine_schedule(1000), resolve_plan(plain, "ddpm")) == list(range(999, -1, -1))
     # the model's own DDIM is spaced by DDIM_SPACING (or as asked); a composition's reverse steps evenly
     assert resolve_plan(plain, "ddim").spacing == DDIM_SPACING > 1
+    assert resolve_plan(plain, "ddim", for_land=True).spacing == 1  # land's warm starts were measured even
+    with pytest.raises(UserError, match="spacing"):  # checked whatever the sampler
+        resolve_plan(plain, "mala", spacing=0)
     assert resolve_plan(plain, "ddim").guidance > 0 == resolve_plan(plain, "ddim", conditioned=False).guidance
     assert DDIM_STEPS_UNGUIDED == 2 * DDIM_STEPS  # one evaluation a step against guidance's two
     assert timesteps(cosine_schedule(1000), resolve_plan(plain, "ddim", 4, spacing=2)) == [562, 250, 62, 0]
@@ -516,9 +519,9 @@ def test_the_chain_physics_term_is_the_defect_of_the_samplers_last_steps(small_s
     x0, cond = run.train.x[:4], run.train.cond[:4]
     noise = torch.randn(x0.shape, generator=torch.Generator().manual_seed(3))
     known = run.mask[None].expand(4, -1, -1)
-    inpainted = torch.tensor([True, False, True, True])
+    inpainted = torch.tensor([False, True, True, True])
     term = run._chain_defect(run.net, x0, cond, noise, known, inpainted)
-    chosen = [0]  # CHAIN_FRACTION of 4 examples: the first inpainted one
+    chosen = [1]  # CHAIN_FRACTION of 4 examples: the first inpainted one
     steps = ddim_timesteps(1000, DDIM_STEPS, DDIM_SPACING)[-CHAIN_STEPS:]
     ab = run.schedule.alpha_bar[steps[0]]
     start = ab.sqrt() * x0[chosen] + (1 - ab).sqrt() * noise[chosen]

@@ -18,7 +18,7 @@ import numpy as np
 from . import __version__
 from .errors import UserError
 from .jsonio import dumps as _dumps
-from .sampling_plan import (COMPOSED_SAMPLER, DDIM_SPACING, DDIM_STEPS, GUIDANCE, LAND_STEPS, LEAPFROG, MCMC_LEVELS,
+from .sampling_plan import (COMPOSED_SAMPLER, DDIM_SPACING, DDIM_STEPS, DDIM_STEPS_UNGUIDED, GUIDANCE, LAND_STEPS, LEAPFROG, MCMC_LEVELS,
                             MCMC_STEPS, MODEL_SAMPLER_NAMES, NEGATION_SAMPLER, REVERSE_STEPS, SAMPLER_NAMES,
                             STEP_SCALE, STEP_SCALES, STEP_SIZE)
 
@@ -288,8 +288,8 @@ SAMPLER_CHOICES = SAMPLER_NAMES
 
 
 def _add_compose_args(p: argparse.ArgumentParser,
-                      steps_default: str = f"ddim {DDIM_STEPS}, reverse {REVERSE_STEPS}, ddpm all T (1000), "
-                                          f"MCMC {MCMC_LEVELS} levels",
+                      steps_default: str = f"ddim {DDIM_STEPS} guided, {DDIM_STEPS_UNGUIDED} unguided; reverse "
+                                          f"{REVERSE_STEPS}; ddpm all T (1000); MCMC {MCMC_LEVELS} levels",
                       land: bool = False) -> None:
     p.add_argument("--compose", metavar="SPEC",
                    help="sample a composed energy (C-TrajDiffuser): product:stc_aoa, negation:stc_aoa, product:drag, product:dynamics, "
@@ -312,8 +312,8 @@ def _add_compose_args(p: argparse.ArgumentParser,
                        help=f"classifier-free guidance of ddim / ddpm on a conditioned draw, eps_c + W (eps_c - eps_u) "
                             f"(default {GUIDANCE}; 0: none)")
         p.add_argument("--spacing", type=float, metavar="P",
-                       help=f"the model's own ddim: step t_i = T (i / steps)^P, denser at low noise for P > 1 "
-                            f"(default {DDIM_SPACING}; 1: evenly spaced)")
+                       help=f"the model's own ddim: step t_i = T (i / steps)^P, P in [1, 4], denser at low noise "
+                            f"for P > 1 (default {DDIM_SPACING}; 1: evenly spaced)")
 
 
 def _compose_from_args(args: argparse.Namespace):
@@ -562,8 +562,8 @@ def _add_train(sub, fmt) -> None:
                    help="weight of the first interval (from the inpainted initial state) in the physics term "
                         "(default 1)")
     p.add_argument("--physics-chain", type=_nonneg_float, metavar="W",
-                   help="weight of the dynamics defect of the samples the default DDIM's last 3 steps draw from "
-                        "noised examples, differentiated through the steps (default 0)")
+                   help="weight of the dynamics defect of the samples the default DDIM's last steps draw "
+                        "(unguided) from noised examples, differentiated through the steps (default 0)")
     p.add_argument("--init-from", type=_nonempty, metavar="MODEL_DIR",
                    help="start from this model's weights and scaler (a fine-tune; its architecture is kept)")
     p.add_argument("--json", action="store_true", help="print the final summary as one JSON object")

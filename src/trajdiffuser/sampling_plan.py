@@ -198,7 +198,7 @@ def resolve_plan(model, sampler: str | None = "auto", steps: int | None = None, 
     guidance None: GUIDANCE for the model's own ddim / ddpm, none for the others (the distilled
     student makes one pass; a composition is sampled as composed); an unconditioned draw
     (`conditioned` False) has none. spacing None: DDIM_SPACING for the model's own ddim
-    (ddim_timesteps' power; the other samplers' steps are even)."""
+    (ddim_timesteps' power; in land, and for the other samplers, even steps)."""
     facts = facts_of(model)
     if sampling is None:
         sampling = composed_request(sampler, steps, compose)
@@ -218,8 +218,10 @@ def resolve_plan(model, sampler: str | None = "auto", steps: int | None = None, 
         if name in ("ddim", "ddpm"):
             w = GUIDANCE if guidance is None else _check_guidance(guidance)
             options["guidance"] = w if conditioned else 0.0
-        if name == "ddim":
-            options["spacing"] = DDIM_SPACING if spacing is None else _check_spacing(spacing)
+        if name == "ddim":  # land's few steps stay even: its warm starts were measured so
+            options["spacing"] = _check_spacing(spacing) if spacing is not None else 1.0 if for_land else DDIM_SPACING
+    if spacing is not None:
+        _check_spacing(spacing)  # asked of another sampler: checked, and ignored as guidance is
     guided = bool(options.get("guidance"))
     return SamplingPlan(name, _steps(name, method, steps, facts, for_land, guided), method, **options)
 

@@ -77,7 +77,7 @@ class DistillConfig(RunConfig):
 
     teacher: str | None = None  # MODEL_DIR of the energy model (None: the shipped one)
     out: str | None = None  # None: TEACHER/distilled, where TrajDiffuser.load finds it
-    teacher_steps: int = LAND_STEPS  # DDIM steps of the teacher map (land's default)
+    teacher_steps: int = LAND_STEPS  # DDIM steps of the teacher map (evenly spaced, unguided; land's count)
     noises: int = 8  # start noises per problem
     problems: int | None = None  # the store's first N feasible problems (None: all)
     chunk: int = 64  # problems per pair file

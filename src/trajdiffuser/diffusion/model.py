@@ -1,7 +1,8 @@
 """TrajDiffuser: a trained energy model with its scaler and schedule, and how to sample it.
 
     model = TrajDiffuser.load()                     # the shipped checkpoint (or a MODEL_DIR)
-    z, t_f = model.sample(problem, n=16, steps=20)  # physical units: (16, 17, K), (16,)
+    z, t_f = model.sample(problem, n=16)            # physical units: (16, 17, K), (16,); DDIM
+    z, t_f = model.sample(problem, n=16, steps=20, spacing=1)  # 20 evenly spaced steps
     z, t_f = model.sample(None, n=16)               # unconditional, as in the paper
     z, t_f = model.sample(problem, n=16, sampler="distilled")  # one network pass (distill.py)
 """

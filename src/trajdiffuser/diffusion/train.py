@@ -67,15 +67,16 @@ class TrainConfig(RunConfig):
     # and scaler (a fine-tune in the same scaled space).
     physics: float = 0.0
     # the physics term only on examples drawn below this diffusion step (None: at every step).
-    # A sampler's last x_0 estimate is taken at a low step (DDIM 20: step 50), where the estimate
+    # A sampler's last x_0 estimates are taken at low steps (the default DDIM: 32 and 0), where the estimate
     # is close to one trajectory; at high noise it is a blur of many, not a trajectory itself.
     physics_t_max: int | None = None
     # weight of the first interval (the inpainted initial state to node 1) in that term: the
     # interval the network's output must join to a state it did not draw
     physics_first_interval: float = 1.0
     # Physics on the sampler's own output: weight of the dynamics defect of the sample that the
-    # default DDIM's last CHAIN_STEPS steps make from a noised training example (unguided,
-    # differentiated through every step), on CHAIN_FRACTION of the batch. The x0 term above
+    # default DDIM's last CHAIN_STEPS steps make, unguided, from a noised training example
+    # (differentiated through every step), on up to CHAIN_FRACTION of the batch: its first
+    # inpainted examples. The x0 term above
     # sees estimates of forward-noised data; the sampler's last steps start from its own
     # earlier steps, which is what a draw keeps.
     physics_chain: float = 0.0
@@ -208,6 +209,8 @@ class Trainer(TrainingRun):
         if initial is not None:  # the EMA starts from the same weights
             self.net.load_state_dict(initial.net.state_dict())
             self.ema.module.load_state_dict(initial.net.state_dict())
+        if self.rows is not None and config.physics_chain > 0:
+            raise UserError("--physics-chain draws conditioned samples; a partial model has no condition")
         self.defect = None
         if config.physics > 0 or config.physics_chain > 0:
             from ..dataset import TrajectoryStore
@@ -261,9 +264,10 @@ class Trainer(TrainingRun):
 
     def _chain_defect(self, net: EnergyModel, x0: torch.Tensor, c: torch.Tensor, noise: torch.Tensor,
                       known: torch.Tensor, inpainted: torch.Tensor) -> torch.Tensor:
-        """Mean dynamics defect of the samples the default DDIM's last CHAIN_STEPS steps draw
-        from the first CHAIN_FRACTION of the batch's inpainted examples, noised to the first of
-        those steps (at each example's own t_f, as the x0 term)."""
+        """Mean dynamics defect of the samples the default DDIM's last CHAIN_STEPS steps draw,
+        unguided (a guided step would cost two passes), from the batch's first inpainted
+        examples, at most CHAIN_FRACTION of the batch, noised to the first of those steps (at
+        each example's own t_f, as the x0 term)."""
         from ..sampling_plan import DDIM_SPACING, DDIM_STEPS, ddim_timesteps
         from .samplers import ddim_step, steps_of
 

@@ -26,6 +26,7 @@ import torch
 from ..layout import Trajectory
 from ..optimizer import solve
 from ..problem import StcAoa, sample_problem
+from ..sampling_plan import REVERSE_STEPS
 from ..threads import limited
 from .metrics import node_defects
 from .paper import problem_from_sample
@@ -155,7 +156,7 @@ def stc_warm_start(model, n_problems: int = 20, seed: int = HELDOUT_SEED, sample
     from ..compose import SamplerSettings, build, parse_spec, sample_composed
     from ..guidance import warm_start_score
 
-    sampling = sampling or SamplerSettings("reverse", steps=20)
+    sampling = sampling or SamplerSettings("reverse", steps=REVERSE_STEPS)
     problems = [p.replace(stc_aoa=stc) for p in (sample_problem(seed, i) for i in range(n_problems))
                 if p.infeasibility_reason() is None]
     kinds = {"cold": None, "uncomposed": {"energy": "model"}, **{s: parse_spec(s) for s in specs}}

@@ -120,7 +120,9 @@ def degree_of_optimality(model, n: int = 50, seed: int = 0, steps: int | None = 
         protocol += f"; trajectories redrawn by the {sampler} sampler for the problem each DDIM sample poses"
     first = draws[0] if draws else None
     return {"protocol": protocol, "sampler": sampler,
-            "plan": None if first is None else {"sampler": first.sampler, "steps": first.steps,
+            # the plan of the first draw: in the paper protocols the DDIM draw whose samples pose
+            # the problems (redrawn by `sampler` where it is another)
+            "sample_plan": None if first is None else {"sampler": first.sampler, "steps": first.steps,
                                                 "spacing": first.spacing, "guidance": first.guidance},
             "n_samples": len(cases), "n_converged": n_used, "statuses": statuses, "table": table,
             "project_iterations": project,

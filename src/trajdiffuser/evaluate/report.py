@@ -611,7 +611,11 @@ def _quality_section(r: dict[str, Any], out: Path) -> Section:
     n = q["n_problems"] * q["samples_per_problem"]
     how = f"{q['sampler'].upper()}, {q['steps']} steps" if q.get("steps") else str(q["sampler"])
     if q.get("sampler") == "ddim":
-        how += f" spaced by the power {_num(q.get('spacing'))}, guidance {_num(q.get('guidance'))}: the model's default"
+        from ..sampling_plan import DDIM_SPACING, DDIM_STEPS, GUIDANCE
+
+        default = (q.get("steps"), q.get("spacing"), q.get("guidance")) == (DDIM_STEPS, DDIM_SPACING, GUIDANCE)
+        how += (f" spaced by the power {_num(q.get('spacing'))}, guidance {_num(q.get('guidance'))}"
+                + (": the model's default" if default else ""))
     first, spread = q["first_interval"], q["spread"]
     text = (f"<p>{q['n_problems']} held-out problems × {q['samples_per_problem']} conditioned samples ({how}). "
             f"Median relative error of the sampled t<sub>f</sub> against the optimizer's: {_pct(t['median'])} "
@@ -628,12 +632,16 @@ def _quality_section(r: dict[str, Any], out: Path) -> Section:
     for name, v in r.get("sample_variants", {}).items():
         variants.append([_variant_name(name), *(g["ratio"] for g in v["dynamics_violation"].values()),
                          _H(_pct(v["t_f_relative_error"]["median"]))])
-    table1 = _table(["state group", "TrajDiffuser sample", "straight-line guess", "ratio", "ratio ≤ 0.25"], rows,
+    from .samples import VIOLATION_RATIO_TARGET
+
+    table1 = _table(["state group", "TrajDiffuser sample", "straight-line guess", "ratio",
+                     f"ratio ≤ {_num(VIOLATION_RATIO_TARGET)}"], rows,
                     ident="violation", short="Dynamics violation per state group",
                     caption="Dynamics violation of TrajDiffuser's samples per state group: mean of "
                             "|x<sub>k+1</sub> − F(x<sub>k</sub>, u; t<sub>f</sub>)| over samples and intervals "
                             "(each sample propagated with its problem's constants), against the straight-line "
-                            "guess of the same problems; the target is a ratio ≤ 0.25 in every group.")
+                            f"guess of the same problems; the target is a ratio ≤ {_num(VIOLATION_RATIO_TARGET)} "
+                            "in every group.")
     table2 = _table(["sampling", *(GROUP_NAMES.get(g, g) for g in groups), _H("median t<sub>f</sub> error")], variants,
                     ident="variants", short="Violation ratio by sampler",
                     caption="Violation ratio (sample / straight-line guess) per state group, and the median "

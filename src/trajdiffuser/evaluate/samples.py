@@ -121,7 +121,7 @@ def first_interval_ratio(sample_defects: list[np.ndarray], guess_defects: np.nda
     """How much more the first interval (from the inpainted initial state to node 1) violates
     the dynamics than the others: per problem, |d_k| averaged over samples and over each state
     group's rows in units of the straight line's mean for that group, then interval 0 over
-    the mean of intervals 1..K-2; the median (and max) over problems. Target <= 2."""
+    the mean of intervals 1..K-2; the median (and max) over problems, against FIRST_INTERVAL_TARGET."""
     from ..layout import GROUPS
 
     scale = np.ones(guess_defects.shape[-1])
