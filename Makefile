@@ -10,13 +10,17 @@ PIP_FLAGS := --disable-pip-version-check -q
 # The shipped model, reproduced from scratch (hours on this 2-core CPU; both steps resume).
 DATA       := data/paper-seed1
 BASE_DIR   := data/models/unet1d-seed1
-MODEL_DIR  := data/models/unet1d-seed1-lownoise
+LOWNOISE_DIR := data/models/unet1d-seed1-lownoise
+MODEL_DIR  := data/models/unet1d-seed1-chain
 # --scaler-from keeps the scaled space the shipped drag model was trained in (fitted on the first
 # seed-1 dataset), so a retrained default still composes with it.
 TRAIN_ARGS := --arch unet1d --batch 100 --steps 14000 --seed 0 --scaler-from src/trajdiffuser/models/default
 # then a fine-tune in which the denoised estimate below step 200 (where DDIM takes its last
 # ones) also pays its dynamics defect, the first interval 5-fold (~26 min; docs/journal.md)
 FINETUNE_ARGS := --physics 0.3 --physics-t-max 200 --physics-first-interval 5 --steps 8000 --lr 2e-4 --batch 100 --seed 3
+# then one more in which the samples of the default DDIM's last 3 steps, run from noised examples
+# and differentiated through, pay their defect too (~30-35 min; docs/journal.md, session 15)
+CHAIN_ARGS := --physics 0.3 --physics-t-max 200 --physics-first-interval 5 --physics-chain 1 --steps 4000 --lr 2e-4 --batch 100 --seed 4
 # Its one-step distilled sampler (land's warm starts): teacher pairs ~8 min, training ~1 h;
 # then fine-tunes in which the student's samples also pay their dynamics defects (~20 min),
 # and then, in three rounds of ~22 min with a growing defect weight, also their distance to
@@ -72,7 +76,9 @@ dataset: install
 model: dataset
 	$(VENV)/bin/trajdiffuser train --data $(DATA) --out $(BASE_DIR) $(TRAIN_ARGS) \
 		$$(test -f $(BASE_DIR)/train_state.json && echo --resume)
-	$(VENV)/bin/trajdiffuser train --data $(DATA) --out $(MODEL_DIR) --init-from $(BASE_DIR) $(FINETUNE_ARGS) \
+	$(VENV)/bin/trajdiffuser train --data $(DATA) --out $(LOWNOISE_DIR) --init-from $(BASE_DIR) $(FINETUNE_ARGS) \
+		$$(test -f $(LOWNOISE_DIR)/train_state.json && echo --resume)
+	$(VENV)/bin/trajdiffuser train --data $(DATA) --out $(MODEL_DIR) --init-from $(LOWNOISE_DIR) $(CHAIN_ARGS) \
 		$$(test -f $(MODEL_DIR)/train_state.json && echo --resume)
 	cp $(MODEL_DIR)/model.json $(MODEL_DIR)/model.safetensors src/trajdiffuser/models/default/
 	$(VENV)/bin/trajdiffuser distill --data $(DATA) --model $(MODEL_DIR) $(DISTILL_ARGS) \
