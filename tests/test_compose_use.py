@@ -471,13 +471,13 @@ def test_the_composition_benchmarks_measure_the_users_defaults(capsys):
     which one is the default for product and negation), and counts STC-violating nodes; `bench warmstart --stc-aoa --compose` lands STC problems plain
     and composed beside the cold start."""
     from trajdiffuser.cli import main
-    from trajdiffuser.sampling_plan import COMPOSED_SAMPLER, DDIM_STEPS, MCMC_LEVELS, NEGATION_SAMPLER
+    from trajdiffuser.sampling_plan import COMPOSED_SAMPLER, MCMC_LEVELS, NEGATION_SAMPLER, REVERSE_STEPS
 
     assert main(["bench", "compose", "--n", "3", "--seed", "5", "--json"]) == 0
     report = json.loads(capsys.readouterr().out)
     sets = report["sets"]
     assert set(sets) == {"alone", "product", "negation", "product_mcmc", "negation_mcmc"}
-    assert sets["product"]["sampling"]["steps"] == DDIM_STEPS and sets["product_mcmc"]["sampling"]["steps"] == MCMC_LEVELS
+    assert sets["product"]["sampling"]["steps"] == REVERSE_STEPS and sets["product_mcmc"]["sampling"]["steps"] == MCMC_LEVELS
     assert sets["product_mcmc"]["sampling"]["sampler"] == report["default_sampler"]["product"] == COMPOSED_SAMPLER
     assert sets["negation"]["sampling"]["sampler"] == report["default_sampler"]["negation"] == NEGATION_SAMPLER
     for row in sets.values():
