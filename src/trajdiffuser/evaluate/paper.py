@@ -75,11 +75,11 @@ def degree_of_optimality(model, n: int = 50, seed: int = 0, steps: int | None = 
         raise ValueError("vehicle=True is a variant of the paper protocol: no conditional_seed, no projection")
     per_var: dict[str, list[float]] = {k: [] for k in PAPER_ROWS}
     statuses: dict[str, int] = {}
-    draws: list = []  # the SampleResults, for the plan they ran
+    first = None  # the first SampleResult, for the plan it ran
     if conditional_seed is None:
         sample = model.sample(widest_bound_vehicle() if vehicle else None, n=n, steps=steps, seed=seed,
                               boundary=not vehicle)
-        draws.append(sample)
+        first = sample
         cases = [(None, z, t) for z, t in zip(sample.z, sample.t_f)]
         if sampler != "ddim":
             cases = _redrawn(model, cases, sampler, steps, seed)
@@ -89,7 +89,7 @@ def degree_of_optimality(model, n: int = 50, seed: int = 0, steps: int | None = 
             problem = sample_problem(conditional_seed, i)
             if problem.infeasibility_reason() is None:
                 s = model.sample(problem, n=1, steps=steps, seed=seed + i, sampler=sampler)
-                draws.append(s)
+                first = first or s
                 cases.append((problem, s.z[0], s.t_f[0]))
     for problem, z, t_f in cases:
         if not (np.all(np.isfinite(z)) and math.isfinite(t_f) and t_f > 0 and z[13, 0] > WIDEST_BOUNDS["m_dry"]):
@@ -118,7 +118,6 @@ def degree_of_optimality(model, n: int = 50, seed: int = 0, steps: int | None = 
                 else "paper (unconditional, widest bounds)")
     if sampler != "ddim" and conditional_seed is None:
         protocol += f"; trajectories redrawn by the {sampler} sampler for the problem each DDIM sample poses"
-    first = draws[0] if draws else None
     return {"protocol": protocol, "sampler": sampler,
             # the plan of the first draw: in the paper protocols the DDIM draw whose samples pose
             # the problems (redrawn by `sampler` where it is another)
