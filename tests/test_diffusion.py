@@ -503,10 +503,12 @@ def test_a_physics_fine_tune_starts_from_the_model_and_pays_the_defect(small_sto
         assert torch.allclose(a, b, atol=1e-6)
 
 
-def test_the_chain_physics_term_is_the_defect_of_the_samplers_last_steps(small_store, tmp_path):
+@pytest.mark.parametrize("guidance", [0.0, 1.0])
+def test_the_chain_physics_term_is_the_defect_of_the_samplers_last_steps(small_store, tmp_path, guidance):
     """`--physics-chain W`: the term is the dynamics defect of what the default DDIM's last
-    CHAIN_STEPS steps draw (samplers.sample_ddim, inpainted, clipped) from the noised examples,
-    at their own t_f; it reaches the weights through every step and is refused out of range."""
+    CHAIN_STEPS steps draw (samplers.sample_ddim, inpainted, clipped, with the run's
+    `--physics-chain-guidance`) from the noised examples, at their own t_f; it reaches the
+    weights through every step and is refused out of range."""
     from trajdiffuser.diffusion.samplers import sample_ddim
     from trajdiffuser.diffusion.train import CHAIN_STEPS
     from trajdiffuser.errors import UserError
@@ -515,7 +517,7 @@ def test_the_chain_physics_term_is_the_defect_of_the_samplers_last_steps(small_s
     base = tmp_path / "base"
     Trainer(TrainConfig(data=str(small_store.path), out=str(base), steps=2, batch=4, net=TINY_NET)).run()
     run = Trainer(TrainConfig(data=str(small_store.path), out=str(tmp_path / "chain"), steps=1, batch=4, lr=1e-9,
-                              init_from=str(base), physics_chain=1.0))
+                              init_from=str(base), physics_chain=1.0, physics_chain_guidance=guidance))
     x0, cond = run.train.x[:4], run.train.cond[:4]
     noise = torch.randn(x0.shape, generator=torch.Generator().manual_seed(3))
     known = run.mask[None].expand(4, -1, -1)
@@ -526,7 +528,7 @@ def test_the_chain_physics_term_is_the_defect_of_the_samplers_last_steps(small_s
     ab = run.schedule.alpha_bar[steps[0]]
     start = ab.sqrt() * x0[chosen] + (1 - ab).sqrt() * noise[chosen]
     mask, values = known[chosen], x0[chosen]
-    drawn = sample_ddim(lambda x, t: run.net.eps(x, t, cond[chosen]), start, run.schedule, steps,
+    drawn = sample_ddim(lambda x, t: run.net.eps(x, t, cond[chosen], guidance=guidance), start, run.schedule, steps,
                         inpaint=lambda x: torch.where(mask, values, x), clip_x0=run.clip)
     drawn = torch.cat([drawn[:, :TF_ROW], x0[chosen][:, TF_ROW:]], dim=1)
     torch.testing.assert_close(term, run.defect.per_sample(drawn.detach()).mean())
@@ -535,6 +537,8 @@ def test_the_chain_physics_term_is_the_defect_of_the_samplers_last_steps(small_s
     for bad in (-1.0, float("inf")):
         with pytest.raises(UserError, match="physics_chain"):
             TrainConfig(data=str(small_store.path), out=str(tmp_path / "x"), physics_chain=bad)
+        with pytest.raises(UserError, match="physics_chain_guidance"):
+            TrainConfig(data=str(small_store.path), out=str(tmp_path / "x"), physics_chain_guidance=bad)
 
 
 def test_classifier_free_guidance_is_the_guided_energys_gradient(trained):

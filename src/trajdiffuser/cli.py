@@ -563,7 +563,10 @@ def _add_train(sub, fmt) -> None:
                         "(default 1)")
     p.add_argument("--physics-chain", type=_nonneg_float, metavar="W",
                    help="weight of the dynamics defect of the samples the default DDIM's last steps draw "
-                        "(unguided) from noised examples, differentiated through the steps (default 0)")
+                        "from noised examples, differentiated through the steps (default 0)")
+    p.add_argument("--physics-chain-guidance", type=_nonneg_float, metavar="W",
+                   help="classifier-free guidance of those steps (default 0: unguided; the draws' default "
+                        "is 1, at twice the steps' cost)")
     p.add_argument("--init-from", type=_nonempty, metavar="MODEL_DIR",
                    help="start from this model's weights and scaler (a fine-tune; its architecture is kept)")
     p.add_argument("--json", action="store_true", help="print the final summary as one JSON object")
@@ -589,7 +592,7 @@ def cmd_train(args: argparse.Namespace) -> int:
              "scaler_from": args.scaler_from, "net": {"dims": list(args.dims)} if args.dims else None,
              "physics": args.physics, "physics_t_max": args.physics_t_max,
              "physics_first_interval": args.physics_first_interval, "physics_chain": args.physics_chain,
-             "init_from": args.init_from}
+             "physics_chain_guidance": args.physics_chain_guidance, "init_from": args.init_from}
     # on --resume an option left out is the run's own (one given differently is refused, but --steps)
     saved = saved_settings(args.out, RESUME_TAKES) if args.resume else {}
     config = TrainConfig(data=args.data, out=args.out, device=args.device,

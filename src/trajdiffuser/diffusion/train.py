@@ -80,6 +80,9 @@ class TrainConfig(RunConfig):
     # sees estimates of forward-noised data; the sampler's last steps start from its own
     # earlier steps, which is what a draw keeps.
     physics_chain: float = 0.0
+    # the guidance of those steps: 0 unguided (one network pass a step); the draws' default
+    # (sampling_plan.GUIDANCE) makes the term see what a draw keeps, at two passes a step
+    physics_chain_guidance: float = 0.0
     init_from: str | None = None
 
     def __post_init__(self) -> None:
@@ -94,6 +97,9 @@ class TrainConfig(RunConfig):
             raise UserError(f"physics_first_interval must be a finite number >= 0, got {str(w0)[:40]}")
         if not is_finite(self.physics_chain, 0):
             raise UserError(f"physics_chain must be a finite number >= 0, got {str(self.physics_chain)[:40]}")
+        if not is_finite(self.physics_chain_guidance, 0):
+            raise UserError("physics_chain_guidance must be a finite number >= 0, "
+                            f"got {str(self.physics_chain_guidance)[:40]}")
 
     def net_config(self, K: int, rows: tuple[int, ...] | None = None) -> NetConfig:
         if self.arch not in ARCH_DEFAULTS:
@@ -264,8 +270,8 @@ class Trainer(TrainingRun):
 
     def _chain_defect(self, net: EnergyModel, x0: torch.Tensor, c: torch.Tensor, noise: torch.Tensor,
                       known: torch.Tensor, inpainted: torch.Tensor) -> torch.Tensor:
-        """Mean dynamics defect of the samples the default DDIM's last CHAIN_STEPS steps draw,
-        unguided (a guided step would cost two passes), from the batch's first inpainted
+        """Mean dynamics defect of the samples the default DDIM's last CHAIN_STEPS steps draw
+        (with the guidance physics_chain_guidance), from the batch's first inpainted
         examples, at most CHAIN_FRACTION of the batch, noised to the first of those steps (at
         each example's own t_f, as the x0 term)."""
         from ..sampling_plan import DDIM_SPACING, DDIM_STEPS, ddim_timesteps
@@ -279,7 +285,7 @@ class Trainer(TrainingRun):
         ab = self.schedule.alpha_bar.to(self.device)[steps[0]]
         x = torch.where(kc, x0c, ab.sqrt() * x0c + (1 - ab).sqrt() * noise[chosen])
         for j, i in enumerate(steps):
-            eps = net.eps(x, steps_of(x, i), cc, create_graph=True)
+            eps = net.eps(x, steps_of(x, i), cc, create_graph=True, guidance=self.config.physics_chain_guidance)
             x = ddim_step(x, eps, self.schedule, i, steps[j + 1] if j + 1 < len(steps) else None, clip_x0=self.clip)
             x = torch.where(kc, x0c, x)
         x = torch.cat([x[:, :TF_ROW], x0c[:, TF_ROW:]], dim=1)
