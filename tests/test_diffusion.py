@@ -543,7 +543,9 @@ def test_the_chain_physics_term_is_the_defect_of_the_samplers_last_steps(small_s
 
 def test_classifier_free_guidance_is_the_guided_energys_gradient(trained):
     """guidance w: eps = eps_c + w (eps_c - eps_u), the gradient of (1 + w) E_c - w E_u; an
-    unconditional draw is unchanged; the plan carries GUIDANCE for ddim / ddpm only."""
+    unconditional draw is unchanged; the plan carries GUIDANCE for a conditioned draw of the
+    energy (its own ddim / ddpm, and the model's term of a composition: compose.ModelEnergy,
+    whose gradient is the guided eps), none for the distilled student or an unconditioned one."""
     from trajdiffuser.errors import UserError
     from trajdiffuser.sampling_plan import GUIDANCE, resolve_plan
 
@@ -555,7 +557,13 @@ def test_classifier_free_guidance_is_the_guided_energys_gradient(trained):
     torch.testing.assert_close(model.net.eps(x, t, cond, guidance=1.5), e_c + 1.5 * (e_c - e_u), rtol=1e-3, atol=2e-4)
     torch.testing.assert_close(model.net.eps(x, t, none, guidance=1.5), e_u, rtol=1e-3, atol=2e-4)
     assert resolve_plan(model, "ddim").guidance == GUIDANCE and resolve_plan(model, "ddim", guidance=0).guidance == 0
-    assert resolve_plan(model, "ula").guidance == 0.0
+    assert resolve_plan(model, "ula").guidance == GUIDANCE and resolve_plan(model, "ula", conditioned=False).guidance == 0
+    from trajdiffuser.compose import ModelEnergy, build
+
+    guided_energy = ModelEnergy(model, cond, guidance=1.5)
+    torch.testing.assert_close(guided_energy.eps(x, t), e_c + 1.5 * (e_c - e_u), rtol=1e-3, atol=2e-4)
+    built = build({"energy": "model"}, model, problem, 3, guidance=1.5).energy
+    torch.testing.assert_close(built.eps(x, t), guided_energy.eps(x, t))
     guided, plain = model.sample(problem, n=2, steps=4), model.sample(problem, n=2, steps=4, guidance=0)
     assert guided.guidance == GUIDANCE and plain.guidance == 0 and not np.array_equal(guided.z, plain.z)
     np.testing.assert_array_equal(model.sample(None, n=2, steps=4).z, model.sample(None, n=2, steps=4, guidance=0).z)

@@ -49,8 +49,9 @@ STEP_SCALES = ("sigma2", "beta", "constant")  # base: 1 - alpha_bar_t | beta_t |
 STEP_SCALE = "sigma2"
 LEAPFROG = 3  # HMC: leapfrog steps per move
 DDIM_ETA = 0.0  # DDIM: deterministic given x_T
-# classifier-free guidance of the model's own samplers (ddim / ddpm) on a conditioned draw:
-# eps_c + w (eps_c - eps_u), networks.EnergyModel.energy; measured in docs/benchmarks.md
+# classifier-free guidance of the model's energy on a conditioned draw, by its own samplers
+# (ddim / ddpm) and composed: eps_c + w (eps_c - eps_u), networks.EnergyModel.energy; measured
+# in docs/benchmarks.md (composed: land --compose on STC problems, docs/journal.md session 16)
 GUIDANCE = 1.0
 MCMC_ETA = 1.0  # annealed MCMC: its reverse steps are DDPM-like (with all T levels, DDPM itself)
 
@@ -118,7 +119,7 @@ class SamplingPlan:
     step_size: float = STEP_SIZE
     step_scale: str = STEP_SCALE
     leapfrog: int = LEAPFROG
-    guidance: float = 0.0  # classifier-free guidance weight (the model's own ddim / ddpm only)
+    guidance: float = 0.0  # classifier-free guidance weight (of the model's energy, alone or composed)
     spacing: float = 1.0  # the power of the steps' spacing on the schedule (ddim_timesteps; 1: even)
 
     @property
@@ -195,9 +196,9 @@ def resolve_plan(model, sampler: str | None = "auto", steps: int | None = None, 
     ignores `steps`. compose: a composition spec (compose/spec.py), sampled by an energy
     sampler. sampling: SamplerSettings, the energy sampling asked for, which decides the sampler
     and its options (its steps, else `steps`). for_land: land's defaults (few DDIM steps).
-    guidance None: GUIDANCE for the model's own ddim / ddpm, none for the others (the distilled
-    student makes one pass; a composition is sampled as composed); an unconditioned draw
-    (`conditioned` False) has none. spacing None: DDIM_SPACING for the model's own ddim
+    guidance None: GUIDANCE, for the model's own ddim / ddpm and for the model's term of a
+    composition (compose.ModelEnergy), none for the distilled student (one pass); an
+    unconditioned draw (`conditioned` False) has none. spacing None: DDIM_SPACING for the model's own ddim
     (ddim_timesteps' power; in land, and for the other samplers, even steps)."""
     facts = facts_of(model)
     if sampling is None:
@@ -215,13 +216,15 @@ def resolve_plan(model, sampler: str | None = "auto", steps: int | None = None, 
             steps = None if name == "distilled" else steps
         _check_name(name)
         method = "ddpm" if name == "ddpm" else "ddim"
-        if name in ("ddim", "ddpm"):
-            w = GUIDANCE if guidance is None else _check_guidance(guidance)
-            options["guidance"] = w if conditioned else 0.0
         if name == "ddim":  # land's few steps stay even: its warm starts were measured so
             options["spacing"] = _check_spacing(spacing) if spacing is not None else 1.0 if for_land else DDIM_SPACING
+    if name != "distilled":  # every sampler of the energy; the student makes one unguided pass
+        w = GUIDANCE if guidance is None else _check_guidance(guidance)
+        options["guidance"] = w if conditioned else 0.0
+    elif guidance is not None:
+        _check_guidance(guidance)  # asked of the student: checked, and ignored
     if spacing is not None:
-        _check_spacing(spacing)  # asked of another sampler: checked, and ignored as guidance is
+        _check_spacing(spacing)  # asked of another sampler: checked, and ignored
     guided = bool(options.get("guidance"))
     return SamplingPlan(name, _steps(name, method, steps, facts, for_land, guided), method, **options)
 

@@ -92,21 +92,24 @@ class ModelEnergy(Energy):
     `cond` is (N, n_cond) or (1, n_cond) (broadcast over the batch; n_cond = model.config.n_cond),
     from model.condition(problem_or_None, n).
     `model` is a TrajDiffuser (its .net is used) or a bare EnergyModel.
+    `guidance` w: the classifier-free guided energy (1 + w) E(x, t, c) - w E(x, t, 0)
+    (EnergyModel.energy; rows with c = 0 unchanged), itself an energy, so it composes as any.
     """
 
-    def __init__(self, model, cond: torch.Tensor) -> None:
+    def __init__(self, model, cond: torch.Tensor, guidance: float = 0.0) -> None:
         self.net = getattr(model, "net", model)
         self.cond = cond
+        self.guidance = float(guidance)
 
     @classmethod
-    def for_problem(cls, model, problem, n: int) -> ModelEnergy:
-        return cls(model, model.condition(problem, n))
+    def for_problem(cls, model, problem, n: int, guidance: float = 0.0) -> ModelEnergy:
+        return cls(model, model.condition(problem, n), guidance)
 
     def energy(self, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         cond = self.cond.to(dtype=x.dtype, device=x.device)
         if cond.shape[0] == 1 and x.shape[0] != 1:
             cond = cond.expand(x.shape[0], -1)
-        return self.net.energy(x, t, cond) / self.net.sigma.to(x)[t]
+        return self.net.energy(x, t, cond, self.guidance) / self.net.sigma.to(x)[t]
 
 
 def _weights(weights: Sequence[float] | None, n: int, what: str) -> torch.Tensor:

@@ -36,7 +36,8 @@ def sample_composed(model, energy: Energy, problem: Problem | None, n: int,
     inpainted as in TrajDiffuser.sample; deterministic for a seed."""
     if n < 1:
         raise UserError(f"n must be >= 1, got {n}")
-    plan = settings if isinstance(settings, SamplingPlan) else resolve_plan(model, sampling=settings)
+    plan = settings if isinstance(settings, SamplingPlan) else resolve_plan(model, sampling=settings,
+                                                                             conditioned=problem is not None)
     if not plan.composed:
         raise UserError(f"sampler '{plan.sampler}' is the model's own, not an energy's: use model.sample or draw")
     t0 = time.perf_counter()
@@ -85,7 +86,7 @@ def draw(model, problem: Problem | None, n: int, seed: int = 0, steps: int | Non
     parts = []
     for b, start in enumerate(range(0, n, SAMPLE_CHUNK)):
         size = min(SAMPLE_CHUNK, n - start)
-        energy = build(compose or {"energy": "model"}, model, problem, size).energy
+        energy = build(compose or {"energy": "model"}, model, problem, size, guidance=plan.guidance).energy
         parts.append(sample_composed(model, energy, problem, size, plan, seed=seed + b))
     result = parts[0] if len(parts) == 1 else dataclasses.replace(
         parts[0], z=np.concatenate([p.z for p in parts]), t_f=np.concatenate([p.t_f for p in parts]),

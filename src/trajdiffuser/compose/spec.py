@@ -129,12 +129,14 @@ def load_spec_file(path: Path) -> dict[str, Any]:
     return doc
 
 
-def build(spec: dict[str, Any], model, problem: Problem | None, n: int, drag_model=None) -> Composition:
+def build(spec: dict[str, Any], model, problem: Problem | None, n: int, drag_model=None,
+          guidance: float = 0.0) -> Composition:
     """The Energy of a spec tree for sampling `n` trajectories (of `problem`, or unconditional).
 
     `drag_model` is a loaded drag TrajDiffuser to use for "drag" leaves without a "model" path
-    (loaded from the shipped one if None)."""
-    builder = _Builder(model, problem, n, drag_model)
+    (loaded from the shipped one if None). `guidance`: of the "model" leaves (ModelEnergy; a
+    draw's plan decides it, sampling_plan.resolve_plan)."""
+    builder = _Builder(model, problem, n, drag_model, guidance)
     energy = builder.node(spec, "compose", second_of_negation=False)
     return Composition(energy, spec, builder.uses_drag)
 
@@ -153,8 +155,8 @@ def describe(spec: dict[str, Any]) -> str:
 
 
 class _Builder:
-    def __init__(self, model, problem: Problem | None, n: int, drag_model) -> None:
-        self.model, self.problem, self.n = model, problem, n
+    def __init__(self, model, problem: Problem | None, n: int, drag_model, guidance: float = 0.0) -> None:
+        self.model, self.problem, self.n, self.guidance = model, problem, n, guidance
         self.drag_model = drag_model
         self.uses_drag = False
 
@@ -208,7 +210,7 @@ class _Builder:
             raise ComposeError(f"{where}.energy: {excerpt(name)} is not known (allowed: {', '.join(LEAVES)})")
         _check_keys(spec, _COMMON | _LEAF_KEYS[name], where)
         if name == "model":
-            return ModelEnergy(self.model, self.model.condition(self.problem, self.n))
+            return ModelEnergy(self.model, self.model.condition(self.problem, self.n), self.guidance)
         if name == "drag":
             return self.drag(spec, where)
         g = self.constraint(name, spec, where)

@@ -26,7 +26,7 @@ import torch
 from ..layout import Trajectory
 from ..optimizer import solve
 from ..problem import StcAoa, sample_problem
-from ..sampling_plan import REVERSE_STEPS
+from ..sampling_plan import REVERSE_STEPS, resolve_plan
 from ..threads import limited
 from .metrics import node_defects
 from .paper import problem_from_sample
@@ -157,6 +157,7 @@ def stc_warm_start(model, n_problems: int = 20, seed: int = HELDOUT_SEED, sample
     from ..guidance import warm_start_score
 
     sampling = sampling or SamplerSettings("reverse", steps=REVERSE_STEPS)
+    plan = resolve_plan(model, sampling=sampling)  # conditioned: the model's term guided as a draw's
     problems = [p.replace(stc_aoa=stc) for p in (sample_problem(seed, i) for i in range(n_problems))
                 if p.infeasibility_reason() is None]
     kinds = {"cold": None, "uncomposed": {"energy": "model"}, **{s: parse_spec(s) for s in specs}}
@@ -166,8 +167,8 @@ def stc_warm_start(model, n_problems: int = 20, seed: int = HELDOUT_SEED, sample
             t0 = time.perf_counter()
             guess = None
             if spec is not None:
-                energy = build(spec, model, problem, samples).energy
-                out = sample_composed(model, energy, problem, samples, sampling, seed=i)
+                energy = build(spec, model, problem, samples, guidance=plan.guidance).energy
+                out = sample_composed(model, energy, problem, samples, plan, seed=i)
                 scores = [warm_start_score(problem, z, t) for z, t in zip(out.z, out.t_f)]
                 best = int(np.argmin(scores))
                 guess = Trajectory(out.z[best], float(out.t_f[best]))
