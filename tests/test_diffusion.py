@@ -269,8 +269,8 @@ def test_one_rule_resolves_every_sampling_plan():
     defaults, compositions and MCMC, with every default from one place."""
     from trajdiffuser.errors import UserError
     from trajdiffuser.sampling_plan import (COMPOSED_SAMPLER, DDIM_SPACING, DDIM_STEPS, DDIM_STEPS_UNGUIDED,
-                                            LAND_STEPS, MCMC_LEVELS, NEGATION_SAMPLER, REVERSE_STEPS, ModelFacts, SamplerSettings,
-                                            composed_request, resolve_plan, timesteps)
+                                            LAND_COMPOSED_STEPS, LAND_STEPS, MCMC_LEVELS, NEGATION_SAMPLER, REVERSE_STEPS,
+                                            ModelFacts, SamplerSettings, composed_request, resolve_plan, timesteps)
 
     plain, student = ModelFacts(1000), ModelFacts(1000, has_student=True)
     spec = {"op": "product", "terms": [{"energy": "model"}, {"energy": "stc_aoa"}]}
@@ -282,7 +282,7 @@ def test_one_rule_resolves_every_sampling_plan():
         (student, dict(sampler="ddim", steps=9), ("ddim", 9, "ddim", False)),
         (plain, dict(sampler="ddpm"), ("ddpm", 1000, "ddpm", False)),
         (ModelFacts(200), dict(sampler="ddpm"), ("ddpm", 200, "ddpm", False)),  # DDPM's T is the schedule's
-        (student, dict(compose=spec, for_land=True), ("reverse", LAND_STEPS, "ddim", True)),
+        (student, dict(compose=spec, for_land=True), ("reverse", LAND_COMPOSED_STEPS, "ddim", True)),
         (plain, dict(sampler="ddpm", compose=spec), ("reverse", 1000, "ddpm", True)),
         (plain, dict(sampler="mala"), ("mala", MCMC_LEVELS, "ddim", True)),  # the model's energy alone
         (plain, dict(sampler=None), ("ddim", DDIM_STEPS, "ddim", False)),  # none named: the model's DDIM
@@ -293,7 +293,7 @@ def test_one_rule_resolves_every_sampling_plan():
         (student, dict(sampler=None, compose=spec), (COMPOSED_SAMPLER, MCMC_LEVELS, "ddim", True)),  # a composition's
         (student, dict(sampler="ddim", compose=spec), ("reverse", REVERSE_STEPS, "ddim", True)),  # named: reverse DDIM
         (plain, dict(sampling=SamplerSettings("hmc"), steps=7), ("hmc", 7, "ddim", True)),
-        (plain, dict(sampling=SamplerSettings("reverse"), for_land=True), ("reverse", LAND_STEPS, "ddim", True)),
+        (plain, dict(sampling=SamplerSettings("reverse"), for_land=True), ("reverse", LAND_COMPOSED_STEPS, "ddim", True)),
     ]
     for model, kwargs, expected in cases:
         plan = resolve_plan(model, **{"sampler": "auto", **kwargs})

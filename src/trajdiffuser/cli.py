@@ -18,9 +18,9 @@ import numpy as np
 from . import __version__
 from .errors import UserError
 from .jsonio import dumps as _dumps
-from .sampling_plan import (COMPOSED_SAMPLER, DDIM_SPACING, DDIM_STEPS, DDIM_STEPS_UNGUIDED, GUIDANCE, LAND_STEPS, LEAPFROG, MCMC_LEVELS,
-                            MCMC_STEPS, MODEL_SAMPLER_NAMES, NEGATION_SAMPLER, REVERSE_STEPS, SAMPLER_NAMES,
-                            STEP_SCALE, STEP_SCALES, STEP_SIZE)
+from .sampling_plan import (COMPOSED_SAMPLER, DDIM_SPACING, DDIM_STEPS, DDIM_STEPS_UNGUIDED, GUIDANCE,
+                            LAND_COMPOSED_STEPS, LAND_STEPS, LEAPFROG, MCMC_LEVELS, MCMC_STEPS, MODEL_SAMPLER_NAMES,
+                            NEGATION_SAMPLER, REVERSE_STEPS, SAMPLER_NAMES, STEP_SCALE, STEP_SCALES, STEP_SIZE)
 
 PROG = "trajdiffuser"
 EXIT_OK, EXIT_NOT_CONVERGED, EXIT_USER_ERROR = 0, 1, 2
@@ -274,7 +274,8 @@ def _add_land(sub, fmt) -> None:
     p.add_argument("--compare", action="store_true", help="also solve from a cold start and report both")
     p.add_argument("--plot", action="store_true", help="also draw DIR/trajectory.png (~1 s: matplotlib)")
     _add_project_arg(p, "each tried sample before its solve (default: land's, guidance.DEFAULT_PROJECT)", None)
-    _add_compose_args(p, steps_default=f"{LAND_STEPS} DDIM steps", land=True)
+    _add_compose_args(p, steps_default=f"{LAND_STEPS} DDIM steps; composed, {LAND_COMPOSED_STEPS} reverse steps",
+                      land=True)
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_land)
 

@@ -39,6 +39,10 @@ REVERSE_STEPS = 20
 # land and the warm-started generation: 8 warm starts x 5 DDIM steps need the SCvx iterations of 8 x 10
 # at half the sampling time; 3 steps cost an iteration (guidance.py, docs/journal.md)
 LAND_STEPS = 5
+# land --compose: reverse DDIM over 10 even steps, the model's term guided. On STC problems
+# (V_alpha 2, 10 deg; 30 problems of seed 20261245) the product needed 8 SCvx iterations (median)
+# and the negation 7 against 9 and 9 over 5 steps (cold 20; docs/journal.md, session 16)
+LAND_COMPOSED_STEPS = 10
 # annealed MCMC: noise levels. 10, not more: with the STC composed by product, 10 levels left
 # 0.6 % of nodes violating, 20 levels 0.9 %, 50 levels 2.1 %, at the same dynamics and 5x the
 # time (4 fresh seeds; docs/journal.md, session 14, "composition defaults")
@@ -56,7 +60,7 @@ GUIDANCE = 1.0
 MCMC_ETA = 1.0  # annealed MCMC: its reverse steps are DDPM-like (with all T levels, DDPM itself)
 
 # a composition's sampler where none is named (sample, evaluate, compose.draw; land keeps reverse
-# DDIM over LAND_STEPS, the speed a warm start needs): annealed MALA, but reverse DDIM for a
+# DDIM, over LAND_COMPOSED_STEPS): annealed MALA, but reverse DDIM for a
 # spec with a negation. Measured on 4 fresh seeds (50 unconditional samples, STC V_alpha 2,
 # 10 deg; docs/journal.md, session 14, "composition defaults"): the product by reverse DDIM leaves 2.2 % of
 # nodes violating against MALA's 0.6 % (at 0.8x the dynamics); the negation by reverse 0.1 %
@@ -77,7 +81,7 @@ NOT_AN_ENERGY = ("sampler 'distilled' is not an energy and cannot sample a compo
 class SamplerSettings:
     """How to sample an energy, as asked (`--sampler` and its options on the CLI); resolve_plan
     makes it concrete. steps None: the sampler's default (reverse ddim: REVERSE_STEPS,
-    LAND_STEPS in land; reverse ddpm: T; MCMC: MCMC_LEVELS)."""
+    LAND_COMPOSED_STEPS in land; reverse ddpm: T; MCMC: MCMC_LEVELS)."""
 
     sampler: str = "reverse"  # reverse | ula | mala | hmc
     steps: int | None = None  # reverse steps or MCMC noise levels
@@ -191,7 +195,8 @@ def resolve_plan(model, sampler: str | None = "auto", steps: int | None = None, 
     model: a TrajDiffuser (or ModelFacts). sampler: auto | ddim | ddpm | distilled | reverse |
     ula | mala | hmc, or None (none named: ddim; with a composition, composed_request's).
     steps None: the sampler's default (distilled 1; ddpm all T; the model's DDIM DDIM_STEPS
-    guided, DDIM_STEPS_UNGUIDED unguided, in land LAND_STEPS; reverse REVERSE_STEPS; MCMC
+    guided, DDIM_STEPS_UNGUIDED unguided, in land LAND_STEPS; reverse REVERSE_STEPS, in land
+    LAND_COMPOSED_STEPS; MCMC
     MCMC_LEVELS); `auto` picking the distilled sampler
     ignores `steps`. compose: a composition spec (compose/spec.py), sampled by an energy
     sampler. sampling: SamplerSettings, the energy sampling asked for, which decides the sampler
@@ -289,7 +294,8 @@ def _steps(name: str, method: str, steps: int | None, facts: ModelFacts, for_lan
             raise UserError(f"DDPM runs all T = {T} steps; use DDIM for fewer (got steps={steps})")
         return T
     if steps is None:
-        steps = (MCMC_LEVELS if name in MCMC_SAMPLER_NAMES else LAND_STEPS if for_land
+        steps = (MCMC_LEVELS if name in MCMC_SAMPLER_NAMES else LAND_COMPOSED_STEPS if for_land and name == "reverse"
+                 else LAND_STEPS if for_land
                  else (DDIM_STEPS if guided else DDIM_STEPS_UNGUIDED) if name == "ddim" else REVERSE_STEPS)
     if not is_int(steps, 1, T):
         raise UserError(f"steps must be in [1, {T if T is not None else 'T'}], got {str(steps)[:40]}")
