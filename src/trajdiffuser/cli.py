@@ -310,8 +310,8 @@ def _add_compose_args(p: argparse.ArgumentParser,
     p.add_argument("--leapfrog", type=_int_in(1, 1000), default=LEAPFROG, help=f"HMC leapfrog steps (default {LEAPFROG})")
     if not land:
         p.add_argument("--guidance", type=float, metavar="W",
-                       help=f"classifier-free guidance of ddim / ddpm on a conditioned draw, eps_c + W (eps_c - eps_u) "
-                            f"(default {GUIDANCE}; 0: none)")
+                       help=f"classifier-free guidance of the model's energy on a conditioned draw, eps_c + W (eps_c - "
+                            f"eps_u), by ddim / ddpm or as a composition's term (default {GUIDANCE}; 0: none)")
         p.add_argument("--spacing", type=float, metavar="P",
                        help=f"the model's own ddim: step t_i = T (i / steps)^P, P in [1, 4], denser at low noise "
                             f"for P > 1 (default {DDIM_SPACING}; 1: evenly spaced)")
