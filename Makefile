@@ -14,7 +14,8 @@ LOWNOISE_DIR := data/models/unet1d-seed1-lownoise
 CHAIN_DIR  := data/models/unet1d-seed1-chain
 GUIDED_DIR := data/models/unet1d-seed1-guided
 GUIDED2_DIR := data/models/unet1d-seed1-guided2
-MODEL_DIR  := data/models/unet1d-seed1-guided3
+GUIDED3_DIR := data/models/unet1d-seed1-guided3
+MODEL_DIR  := data/models/unet1d-seed1-guided4
 # --scaler-from keeps the scaled space the shipped drag model was trained in (fitted on the first
 # seed-1 dataset), so a retrained default still composes with it.
 TRAIN_ARGS := --arch unet1d --batch 100 --steps 14000 --seed 0 --scaler-from src/trajdiffuser/models/default
@@ -24,15 +25,17 @@ FINETUNE_ARGS := --physics 0.3 --physics-t-max 200 --physics-first-interval 5 --
 # then one more in which the samples of the default DDIM's last 3 steps, run from noised examples
 # and differentiated through, pay their defect too (~30-35 min; docs/journal.md, session 15)
 CHAIN_ARGS := --physics 0.3 --physics-t-max 200 --physics-first-interval 5 --physics-chain 1 --steps 4000 --lr 2e-4 --batch 100 --seed 4
-# then three more with those steps guided as the draws are (--physics-chain-guidance 1), the
-# second and third at a quarter of the learning rate, the third with the first interval 10-fold
-# (~25 min each; docs/journal.md, session 16)
+# then four more with those steps guided as the draws are (--physics-chain-guidance 1), the
+# second to fourth at a quarter of the learning rate, the third and fourth with the first
+# interval 10- and 20-fold (~25 min each; docs/journal.md, session 16)
 GUIDED_ARGS := --physics 0.3 --physics-t-max 200 --physics-first-interval 5 --physics-chain 1 \
 	--physics-chain-guidance 1 --steps 1500 --lr 2e-4 --batch 100 --seed 6
 GUIDED2_ARGS := --physics 0.3 --physics-t-max 200 --physics-first-interval 5 --physics-chain 1 \
 	--physics-chain-guidance 1 --steps 1500 --lr 5e-5 --batch 100 --seed 8
 GUIDED3_ARGS := --physics 0.3 --physics-t-max 200 --physics-first-interval 10 --physics-chain 1 \
 	--physics-chain-guidance 1 --steps 1500 --lr 5e-5 --batch 100 --seed 10
+GUIDED4_ARGS := --physics 0.3 --physics-t-max 200 --physics-first-interval 20 --physics-chain 1 \
+	--physics-chain-guidance 1 --steps 1500 --lr 5e-5 --batch 100 --seed 11
 # Its one-step distilled sampler (land's warm starts): teacher pairs ~8 min, training ~1 h;
 # then fine-tunes in which the student's samples also pay their dynamics defects (~20 min),
 # and then, in three rounds of ~22 min with a growing defect weight, also their distance to
@@ -96,7 +99,9 @@ model: dataset
 		$$(test -f $(GUIDED_DIR)/train_state.json && echo --resume)
 	$(VENV)/bin/trajdiffuser train --data $(DATA) --out $(GUIDED2_DIR) --init-from $(GUIDED_DIR) $(GUIDED2_ARGS) \
 		$$(test -f $(GUIDED2_DIR)/train_state.json && echo --resume)
-	$(VENV)/bin/trajdiffuser train --data $(DATA) --out $(MODEL_DIR) --init-from $(GUIDED2_DIR) $(GUIDED3_ARGS) \
+	$(VENV)/bin/trajdiffuser train --data $(DATA) --out $(GUIDED3_DIR) --init-from $(GUIDED2_DIR) $(GUIDED3_ARGS) \
+		$$(test -f $(GUIDED3_DIR)/train_state.json && echo --resume)
+	$(VENV)/bin/trajdiffuser train --data $(DATA) --out $(MODEL_DIR) --init-from $(GUIDED3_DIR) $(GUIDED4_ARGS) \
 		$$(test -f $(MODEL_DIR)/train_state.json && echo --resume)
 	cp $(MODEL_DIR)/model.json $(MODEL_DIR)/model.safetensors src/trajdiffuser/models/default/
 	$(VENV)/bin/trajdiffuser distill --data $(DATA) --model $(MODEL_DIR) $(DISTILL_ARGS) \
