@@ -51,6 +51,9 @@ OPT2_ARGS    := --physics 3 --optimum-weight 2 --steps 8000 --batch 256 --lr 2e-
 OPT3_ARGS    := --physics 10 --optimum-weight 3 --steps 8000 --batch 256 --lr 2e-4 --seed 0
 CORNER_DATA  := data/corner-seed8
 OPT4_ARGS    := --extra-data $(CORNER_DATA) --physics 10 --optimum-weight 3 --steps 6000 --batch 256 --lr 2e-4 --seed 0
+# one training step of the energy model: $(call train_from,FROM,TO,ARGS), resumed when a run exists
+train_from = $(VENV)/bin/trajdiffuser train --data $(DATA) --out $(2) --init-from $(1) $(3) \
+	$$(test -f $(2)/train_state.json && echo --resume)
 # one fine-tune: $(call finetune,FROM,TO,ARGS), resumed when a run exists
 finetune = $(VENV)/bin/trajdiffuser distill --data $(DATA) --model $(MODEL_DIR) --init-from $(MODEL_DIR)/$(1) \
 	--out $(MODEL_DIR)/$(2) $(3) $$(test -f $(MODEL_DIR)/$(2)/train_state.json && echo --resume)
@@ -91,18 +94,12 @@ dataset: install
 model: dataset
 	$(VENV)/bin/trajdiffuser train --data $(DATA) --out $(BASE_DIR) $(TRAIN_ARGS) \
 		$$(test -f $(BASE_DIR)/train_state.json && echo --resume)
-	$(VENV)/bin/trajdiffuser train --data $(DATA) --out $(LOWNOISE_DIR) --init-from $(BASE_DIR) $(FINETUNE_ARGS) \
-		$$(test -f $(LOWNOISE_DIR)/train_state.json && echo --resume)
-	$(VENV)/bin/trajdiffuser train --data $(DATA) --out $(CHAIN_DIR) --init-from $(LOWNOISE_DIR) $(CHAIN_ARGS) \
-		$$(test -f $(CHAIN_DIR)/train_state.json && echo --resume)
-	$(VENV)/bin/trajdiffuser train --data $(DATA) --out $(GUIDED_DIR) --init-from $(CHAIN_DIR) $(GUIDED_ARGS) \
-		$$(test -f $(GUIDED_DIR)/train_state.json && echo --resume)
-	$(VENV)/bin/trajdiffuser train --data $(DATA) --out $(GUIDED2_DIR) --init-from $(GUIDED_DIR) $(GUIDED2_ARGS) \
-		$$(test -f $(GUIDED2_DIR)/train_state.json && echo --resume)
-	$(VENV)/bin/trajdiffuser train --data $(DATA) --out $(GUIDED3_DIR) --init-from $(GUIDED2_DIR) $(GUIDED3_ARGS) \
-		$$(test -f $(GUIDED3_DIR)/train_state.json && echo --resume)
-	$(VENV)/bin/trajdiffuser train --data $(DATA) --out $(MODEL_DIR) --init-from $(GUIDED3_DIR) $(GUIDED4_ARGS) \
-		$$(test -f $(MODEL_DIR)/train_state.json && echo --resume)
+	$(call train_from,$(BASE_DIR),$(LOWNOISE_DIR),$(FINETUNE_ARGS))
+	$(call train_from,$(LOWNOISE_DIR),$(CHAIN_DIR),$(CHAIN_ARGS))
+	$(call train_from,$(CHAIN_DIR),$(GUIDED_DIR),$(GUIDED_ARGS))
+	$(call train_from,$(GUIDED_DIR),$(GUIDED2_DIR),$(GUIDED2_ARGS))
+	$(call train_from,$(GUIDED2_DIR),$(GUIDED3_DIR),$(GUIDED3_ARGS))
+	$(call train_from,$(GUIDED3_DIR),$(MODEL_DIR),$(GUIDED4_ARGS))
 	cp $(MODEL_DIR)/model.json $(MODEL_DIR)/model.safetensors src/trajdiffuser/models/default/
 	$(VENV)/bin/trajdiffuser distill --data $(DATA) --model $(MODEL_DIR) $(DISTILL_ARGS) \
 		$$(test -f $(MODEL_DIR)/distilled/train_state.json && echo --resume)
