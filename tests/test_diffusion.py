@@ -570,3 +570,78 @@ def test_classifier_free_guidance_is_the_guided_energys_gradient(trained):
     for bad in (-1.0, float("nan"), 100.0):
         with pytest.raises(UserError, match="guidance"):
             model.sample(problem, n=1, steps=2, guidance=bad)
+
+
+def test_omega_as_the_integral_of_the_torque_round_trips(small_store):
+    """With a rate map the omega rows after node 0 hold the residual to the torque integral:
+    zero (to the optimizer's tolerance) on optimizer solutions of this vehicle (J = 0.01 I, so
+    no gyroscopic term), exactly invertible, the same through the differentiable decode, and
+    the final rate is the final condition."""
+    from trajdiffuser.diffusion.representation import rate_map_of, rates_to_residuals
+    from trajdiffuser.layout import OMEGA
+
+    rec = small_store.read()
+    problems = small_store.problems("converged")
+    rate_map = rate_map_of(problems[0])
+    residuals = rates_to_residuals(rec["z"], rec["t_f"], rate_map)[:, OMEGA, 1:]
+    assert np.abs(residuals).max() < 1e-6 < np.abs(np.diff(rec["z"][:, OMEGA], axis=2)).max()
+    plain = TrajectoryScaler.fit(rec["z"], rec["t_f"], rec["problem"][:, 14:18])
+    sc = plain.with_rate_map(rec["z"], rec["t_f"], rate_map)
+    x = sc.encode(rec["z"], rec["t_f"])
+    z, t_f = sc.decode(x)
+    np.testing.assert_allclose(z, rec["z"], atol=1e-5)
+    np.testing.assert_allclose(t_f, rec["t_f"], rtol=1e-6)
+    z_torch, _ = sc.decode_differentiable(x.double())
+    np.testing.assert_allclose(z_torch.numpy(), z, atol=1e-9)
+    # the other entries keep their scaled values (a fine-tune starts in the same space)
+    keep = ~sc.derived()
+    np.testing.assert_array_equal(x.numpy()[:, keep], plain.encode(rec["z"], rec["t_f"]).numpy()[:, keep])
+    # the residuals are fixed entries, zero: clipped and inpainted there; a decoded sample ends
+    # at omega = 0 whatever they say
+    derived = torch.as_tensor(sc.derived())
+    assert derived[OMEGA, 1:].all() and derived.sum() == 3 * (sc.K - 1)
+    noisy = x.clone()
+    noisy[:, OMEGA, 1:] += 1.0
+    z_noisy, _ = sc.decode(noisy)
+    assert np.all(z_noisy[:, OMEGA, -1] == 0) and not np.allclose(z_noisy[:, OMEGA, 1:-1], z[:, OMEGA, 1:-1])
+    zero = lambda v: np.abs(rates_to_residuals(*sc.decode(v), rate_map)[:, OMEGA, 1:]).max() < 1e-6  # noqa: E731
+    assert zero(sc.clip_x0()(noisy)) and not zero(noisy)
+    mask, values = sc.boundary(problems[:1])
+    assert (mask & derived).equal(derived) and zero(torch.where(derived, values, noisy[:1]))
+    # it survives the checkpoint's arrays, and is another scaled space
+    again = TrajectoryScaler.from_arrays(sc.to_arrays())
+    np.testing.assert_array_equal(again.rate_map, rate_map)
+    assert again.sha256() == sc.sha256() != plain.sha256()
+
+
+
+def test_a_fine_tune_into_the_torque_integral_keeps_its_scaled_space_on_resume(small_store, trained, tmp_path):
+    """`train --init-from DIR --omega-from-torque`: DIR's scaler with the omega rows re-fitted;
+    a resumed run reads its own scaled space back (not a fresh fit of the data)."""
+    from trajdiffuser.diffusion.checkpoint import load_model
+    from trajdiffuser.layout import OMEGA
+
+    kw = dict(steps=20, init_from=str(trained[0]), omega_from_torque=True)
+    first = Trainer(_config(small_store, tmp_path / "om", **kw))
+    first.run(stop_after=10)
+    start = trained[1].scaler
+    assert first.scaler.rate_map is not None
+    keep = np.ones_like(start.center, dtype=bool)
+    keep[OMEGA, 1:] = False
+    np.testing.assert_array_equal(first.scaler.center[keep], start.center[keep])
+    resumed = Trainer(_config(small_store, tmp_path / "om", **kw), resume=True)
+    assert resumed.scaler.sha256() == first.scaler.sha256()
+    resumed.run()
+    model = load_model(tmp_path / "om")
+    assert model.scaler.sha256() == first.scaler.sha256()
+    # its draws, conditioned or not, keep the residuals at zero: omega is the torque's integral
+    from trajdiffuser.diffusion.representation import rates_to_residuals
+
+    for problem in (small_store.problems("converged")[0], None):
+        s = model.sample(problem, n=2, steps=3)
+        assert np.abs(rates_to_residuals(s.z, s.t_f, model.scaler.rate_map)[:, OMEGA, 1:-1]).max() < 1e-5
+    # a fine-tune from another model without the flag resumed in that model's space too
+    other = Trainer(_config(small_store, tmp_path / "ft", steps=20, init_from=str(tmp_path / "om")))
+    other.run(stop_after=10)
+    assert Trainer(_config(small_store, tmp_path / "ft", steps=20, init_from=str(tmp_path / "om")),
+                   resume=True).scaler.sha256() == first.scaler.sha256()

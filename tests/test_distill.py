@@ -131,13 +131,20 @@ def test_a_model_without_a_student_says_how_to_make_one(teacher):
 def test_a_stale_or_corrupt_student_is_refused(distilled, tmp_path):
     """A student beside other teacher weights: taken where the model kept the scaled space the
     student draws in (a retrained model before its own distillation, flagged from_teacher
-    False), refused where the space differs; a corrupt student file is refused."""
+    False), and where it carries its own scaled space (every student distill writes), in which
+    it then draws; a student without its own scaler is refused where the space differs; a
+    corrupt student file is refused."""
     import dataclasses
+    import json
 
-    from trajdiffuser.diffusion.checkpoint import save_model
+    from safetensors.torch import save_file
+
+    from trajdiffuser.diffusion.checkpoint import file_sha256, read_weights, save_model
 
     model = TrajDiffuser.load(distilled[0])
-    assert model.student.from_teacher
+    assert model.student.from_teacher and model.student.scaler.sha256() == model.scaler.sha256()
+    problem = sample_problem(3, 0)
+    before = model.sample(problem, n=3, sampler="distilled", seed=5)
     with torch.no_grad():
         for p in model.net.parameters():
             p.add_(0.01)
@@ -149,6 +156,18 @@ def test_a_stale_or_corrupt_student_is_refused(distilled, tmp_path):
     other_space = tmp_path / "other-space"
     shutil.copytree(distilled[0], other_space)
     save_model(other_space, model.net, dataclasses.replace(model.scaler, scale=model.scaler.scale * 1.01), {})
+    moved = TrajDiffuser.load(other_space)
+    assert not moved.student.from_teacher and moved.student.scaler.sha256() == model.scaler.sha256()
+    after = moved.sample(problem, n=3, sampler="distilled", seed=5)
+    np.testing.assert_array_equal(after.z, before.z)  # the same draw, in the student's own space
+    # a student written before students carried their scaler: bound to the model's space
+    student_dir = other_space / DISTILLED_DIR
+    weights = {k: v for k, v in read_weights(student_dir / "student.safetensors").items() if not k.startswith("scaler.")}
+    save_file(weights, str(student_dir / "student.safetensors"))
+    doc = json.loads((student_dir / "student.json").read_text())
+    doc.pop("own_scaler")
+    doc["weights_sha256"] = file_sha256(student_dir / "student.safetensors")
+    (student_dir / "student.json").write_text(json.dumps(doc))
     with pytest.raises(ModelError, match="other teacher weights"):
         TrajDiffuser.load(other_space)
     corrupt = tmp_path / "corrupt"

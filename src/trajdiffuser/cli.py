@@ -570,6 +570,9 @@ def _add_train(sub, fmt) -> None:
                         "is 1, at twice the steps' cost)")
     p.add_argument("--init-from", type=_nonempty, metavar="MODEL_DIR",
                    help="start from this model's weights and scaler (a fine-tune; its architecture is kept)")
+    p.add_argument("--omega-from-torque", action="store_const", const=True,
+                   help="the angular rate as the integral of the thrust's torque: the omega rows after node 0 "
+                        "hold its residual to that integral (zero for this vehicle), in a scaled space of their own")
     p.add_argument("--json", action="store_true", help="print the final summary as one JSON object")
     p.set_defaults(func=cmd_train)
 
@@ -593,7 +596,8 @@ def cmd_train(args: argparse.Namespace) -> int:
              "scaler_from": args.scaler_from, "net": {"dims": list(args.dims)} if args.dims else None,
              "physics": args.physics, "physics_t_max": args.physics_t_max,
              "physics_first_interval": args.physics_first_interval, "physics_chain": args.physics_chain,
-             "physics_chain_guidance": args.physics_chain_guidance, "init_from": args.init_from}
+             "physics_chain_guidance": args.physics_chain_guidance, "init_from": args.init_from,
+             "omega_from_torque": args.omega_from_torque}
     # on --resume an option left out is the run's own (one given differently is refused, but --steps)
     saved = saved_settings(args.out, RESUME_TAKES) if args.resume else {}
     config = TrainConfig(data=args.data, out=args.out, device=args.device,

@@ -30,7 +30,9 @@ def load_drag_model(model_dir: str | Path | None, partner) -> TrajDiffuser:
         raise ModelError(f"{path}: is a full trajectory model, not a drag model (trained on a drag3dof store)")
     if drag.K != partner.K:
         raise ModelError(f"{path}: has K = {drag.K} nodes, the model it is composed with K = {partner.K}")
-    if not (np.allclose(drag.scaler.center, partner.scaler.center) and np.allclose(drag.scaler.scale, partner.scaler.scale)):
+    rows = list(drag.config.rows)  # the rows the drag model reads are the ones that must share a space
+    if not (np.allclose(drag.scaler.center[rows], partner.scaler.center[rows])
+            and np.allclose(drag.scaler.scale[rows], partner.scaler.scale[rows])):
         raise ModelError(f"{path}: was trained in another model's scaled space; retrain it with "
                          f"`trajdiffuser train --scaler-from MODEL_DIR` for the model it is composed with")
     return drag

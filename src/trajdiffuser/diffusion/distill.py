@@ -56,12 +56,12 @@ from torch import nn
 from ..errors import UserError
 from ..models import DISTILLED_DIR, STUDENT_JSON, STUDENT_WEIGHTS
 from ..sampling_plan import LAND_STEPS
-from .checkpoint import SHIPPED_MODEL, read_weights
+from .checkpoint import SHIPPED_MODEL
 from .loop import (LOSS_PLOT, RESUME_MAY_CHANGE, TRAIN_JSON, TRAIN_WEIGHTS, RunConfig, TrainingRun,
                    mean_over_chunks, read_training_state, torch_device)
 from .pairs import PAIR_SETTINGS, PairCache, Pairs, check_same_run, holds_pairs
 from .representation import N_CHANNELS, TF_ROW
-from .student import build_student, save_student, student_forward, weights_sha256
+from .student import build_student, read_student_weights, save_student, student_forward, weights_sha256
 
 __all__ = ["DISTILLED_DIR", "DefectLoss", "DistillConfig", "Distiller", "student_forward"]
 
@@ -223,7 +223,7 @@ class Distiller(TrainingRun):
             raise UserError(f"--init-from {init_from}: no readable {STUDENT_JSON} ({exc})") from None
         if (doc.get("teacher") or {}).get("sha256") != self.identity["teacher_sha256"]:
             raise UserError(f"--init-from {init_from}: that student was distilled from another teacher")
-        return read_weights(init_from / STUDENT_WEIGHTS)
+        return read_student_weights(init_from / STUDENT_WEIGHTS)[0]
 
     # --- pairs ---------------------------------------------------------------------------
     def make_pairs(self, progress: Callable[[int, int], None] | None = None) -> None:
@@ -288,8 +288,7 @@ class Distiller(TrainingRun):
 
     def save_files(self, train_meta: dict[str, Any]) -> dict[str, Any]:
         """The EMA student (student.py), with its teacher, data and training summary."""
-        meta = {"scaler_sha256": self.teacher.scaler.sha256(),
-                "teacher": {"sha256": self.identity["teacher_sha256"], "sampler": "ddim",
+        meta = {"teacher": {"sha256": self.identity["teacher_sha256"], "sampler": "ddim",
                             "steps": self.config.teacher_steps, "path": str(self.teacher_dir)},
                 "dataset": {"path": str(self.config.data), "fingerprint": self.identity["dataset_fingerprint"],
                             "problems": len(self.problems),
@@ -300,5 +299,5 @@ class Distiller(TrainingRun):
                 "physics": None if self.defects is None else {"weight": self.config.physics,
                                                               "t_f_weight": self.config.t_f_weight,
                                                               "group_scales": self.defects.group_scales}}
-        save_student(self.out, self.ema.module, self.cfg, meta)
+        save_student(self.out, self.ema.module, self.cfg, meta, self.teacher.scaler)
         return {"identity": {**self.identity, **self.run_identity}}

@@ -76,19 +76,24 @@ class TrajDiffuser:
         return self.net.energy(x, t, cond)
 
     def condition(self, problem: Problem | None, n: int, config: NetConfig | None = None,
-                  boundary: bool = True) -> torch.Tensor:
+                  boundary: bool = True, scaler: TrajectoryScaler | None = None) -> torch.Tensor:
         """The (n, config.n_cond) network input for `problem` (None: unconditional; `boundary`
-        False: its vehicle limits only); `config`: of the network that reads it (default: the
-        energy's; the student's may differ)."""
+        False: its vehicle limits only); `config` and `scaler`: of the network that reads it
+        (default: the energy's; the student's may differ)."""
         config = config or self.config
         if problem is None:
             return torch.zeros(n, config.n_cond)
-        return condition_of(self.scaler, [problem], config.cond_state, boundary).expand(n, -1)
+        return condition_of(scaler or self.scaler, [problem], config.cond_state, boundary).expand(n, -1)
 
-    def inpainter(self, problem: Problem | None, n: int):
+    def inpainter(self, problem: Problem | None, n: int, scaler: TrajectoryScaler | None = None):
+        """x -> x with the problem's boundary values and the entries the representation fixes
+        (in `scaler`'s space, default the energy's); without a problem those entries only, or
+        None where there are none."""
+        scaler = scaler or self.scaler
         if problem is None:
-            return None
-        mask, values = self.scaler.boundary([problem])
+            derived = torch.as_tensor(scaler.derived())  # zero in the scaled space too
+            return (lambda x: torch.where(derived, torch.zeros((), dtype=x.dtype), x)) if derived.any() else None
+        mask, values = scaler.boundary([problem])
         values = values.expand(n, -1, -1)
         return lambda x: torch.where(mask, values, x)
 
@@ -131,12 +136,13 @@ class TrajDiffuser:
         x = torch.randn((n, N_CHANNELS, self.K), generator=generator)
         # in chunks: memory stays bounded, and a call of <= SAMPLE_CHUNK samples is one batch
         x = torch.cat([self._reverse(chunk, problem, boundary, plan, generator) for chunk in x.split(SAMPLE_CHUNK)])
-        z, t_f = self.scaler.decode(x)
+        scaler = self.scaler_of(plan)
+        z, t_f = scaler.decode(x)
         stats = {}
         if problem is not None and boundary:
             impose_boundary(z, problem)
         if project:
-            stats["projection_defects"] = self.project(problem, z, t_f, project)
+            stats["projection_defects"] = self.project(problem, z, t_f, project, scaler)
         return SampleResult(z, t_f, time.perf_counter() - t0, sampler, steps, problem is not None, stats,
                             plan.guidance, plan.spacing)
 
@@ -145,23 +151,31 @@ class TrajDiffuser:
         """One batch of start noise -> scaled samples."""
         n = len(x)
         reader = self.student.cfg if plan.sampler == "distilled" else None  # whose condition input
-        cond = self.condition(problem, n, reader, boundary=boundary)
-        inpaint = self.inpainter(problem if boundary else None, n)
+        scaler = self.scaler_of(plan)
+        cond = self.condition(problem, n, reader, boundary=boundary, scaler=scaler)
+        inpaint = self.inpainter(problem if boundary else None, n, scaler)
         if plan.sampler == "distilled":
-            return self.student.draw(x, cond, inpaint or (lambda v: v), self.scaler.clip_x0())
+            return self.student.draw(x, cond, inpaint or (lambda v: v), scaler.clip_x0())
         return EPS_SAMPLERS[plan.sampler](self.eps_fn(cond, plan.guidance), x, self.schedule, timesteps(self.schedule, plan),
-                                          generator=generator, inpaint=inpaint, clip_x0=self.scaler.clip_x0())
+                                          generator=generator, inpaint=inpaint, clip_x0=scaler.clip_x0())
 
-    def project(self, problem: Problem, z: np.ndarray, t_f: np.ndarray, iterations: int) -> list[list[float]]:
+    def scaler_of(self, plan: SamplingPlan) -> TrajectoryScaler:
+        """The scaled space `plan`'s sampler draws in: the student's own for the distilled one."""
+        return self.student.scaler if plan.sampler == "distilled" else self.scaler
+
+    def project(self, problem: Problem, z: np.ndarray, t_f: np.ndarray, iterations: int,
+                scaler: TrajectoryScaler | None = None) -> list[list[float]]:
         """Project physical samples (N, 17, K), (N,) onto the dynamics in place (projection.py),
-        each entry weighted by its scale in this model's scaler; the defect history of each."""
+        each entry weighted by its scale in `scaler` (default: the energy's, where the samples
+        were drawn); the defect history of each."""
         from ..projection import project_onto_dynamics
 
+        scales = (scaler or self.scaler).scale
         # t_f is one value behind K image entries; PROJECT_T_F_WEIGHT < 1 makes it stiffer
-        t_f_scale = PROJECT_T_F_WEIGHT * float(self.scaler.scale[-1, 0]) / np.sqrt(self.K)
+        t_f_scale = PROJECT_T_F_WEIGHT * float(scales[-1, 0]) / np.sqrt(self.K)
         histories = []
         for i in range(len(z)):
-            out = project_onto_dynamics(problem, z[i], float(t_f[i]), iterations, self.scaler.scale, t_f_scale)
+            out = project_onto_dynamics(problem, z[i], float(t_f[i]), iterations, scales, t_f_scale)
             z[i], t_f[i] = out.z, out.t_f
             histories.append(out.defects)
         return histories

@@ -15,6 +15,18 @@ Conditioning on a problem (beyond the paper):
     flag that is 0 when the condition is dropped (unconditional sampling, as in the paper);
     networks made with NetConfig.cond_state also get the initial state there (scaled as node 0
     of the image), a global input the whole trajectory can follow.
+
+The angular rate as the integral of the torque (a scaler with `rate_map`, `train
+--omega-from-torque`): domega/dt = J^-1 (r_T x T - omega x J omega), and under the
+first-order-hold thrust the torque term integrates exactly to dt J^-1 r_T x (T_k + T_k+1) / 2
+over an interval. So the omega rows of nodes 1..K-1 hold omega's residual to that integral,
+not omega: omega_k+1 = omega_k + dt A (T_k + T_k+1) / 2 + residual_k, A = J^-1 [r_T]x. For
+an inertia with J omega parallel to omega (this vehicle: J = 0.01 I) the residual is zero to
+1e-8 in the optimizer's solutions, so the network no longer has to reproduce the coupling of
+thrust and rate to 0.1 % of the rate's change (docs/journal.md, session 17): the residual
+entries are fixed at zero (`derived`), inpainted in every draw, conditioned or not. Node K-1's
+rate is the final condition, omega = 0: what the chain of node K-2 misses of it is the last
+interval's defect.
 """
 
 from __future__ import annotations
@@ -26,6 +38,7 @@ import numpy as np
 import torch
 
 from ..layout import N_ROWS, N_STATE, OMEGA, Q, R, V
+from ..layout import T as T_ROWS
 from ..problem import Problem
 
 N_CHANNELS = N_ROWS + 1  # 17 trajectory rows + the t_f row
@@ -43,6 +56,9 @@ MIN_SCALE = 0.02
 # is ~100 in scaled units) must not set the box.
 BOUNDS_QUANTILE = (0.5, 99.5)  # percent
 BOUNDS_MARGIN = 0.1
+# the largest residual of the rate to the torque integral (non-dimensional rate) on the data that
+# lets the representation fix it at zero (the optimizer's solutions of this vehicle: 2e-8)
+RESIDUAL_TOLERANCE = 1e-6
 
 
 @dataclass(frozen=True)
@@ -55,6 +71,9 @@ class TrajectoryScaler:
     limit_scale: np.ndarray  # (4,)
     lo: np.ndarray  # (18, K) scaled-space bounds of the training data (central 99 %, widened):
     hi: np.ndarray  # (18, K) samplers clip their x0 predictions to [lo, hi]
+    # (3, 3) J^-1 [r_T]x: the omega rows of nodes 1..K-1 hold the rate's residual to the
+    # integral of the torque (module docstring); None: they hold omega
+    rate_map: np.ndarray | None = None
 
     @property
     def K(self) -> int:
@@ -62,27 +81,49 @@ class TrajectoryScaler:
 
     @classmethod
     def fit(cls, z: np.ndarray, t_f: np.ndarray, limits: np.ndarray) -> "TrajectoryScaler":
-        n, rows, K = z.shape
-        flat = np.concatenate([z.reshape(n, rows * K), t_f.reshape(n, 1)], axis=1)
-        flat_center, flat_scale = robust_center_scale(flat)
-        center = np.vstack([flat_center[:-1].reshape(rows, K), np.full((1, K), flat_center[-1])])
-        scale = np.vstack([flat_scale[:-1].reshape(rows, K), np.full((1, K), flat_scale[-1])])
+        center, scale, lo, hi = _fit_image(z, t_f)
         lim_center, lim_scale = robust_center_scale(np.asarray(limits, dtype=np.float64))
-        scale = np.maximum(scale, MIN_SCALE)
-        img = (np.concatenate([z, np.repeat(t_f.reshape(-1, 1, 1), K, axis=2)], axis=1) - center) / scale
-        lo, hi = np.percentile(img, BOUNDS_QUANTILE, axis=0)
-        margin = BOUNDS_MARGIN * (hi - lo) + 1e-3
-        return cls(center, scale, lim_center, np.maximum(lim_scale, MIN_SCALE), lo - margin, hi + margin)
+        return cls(center, scale, lim_center, np.maximum(lim_scale, MIN_SCALE), lo, hi)
+
+    def with_rate_map(self, z: np.ndarray, t_f: np.ndarray, rate_map: np.ndarray) -> "TrajectoryScaler":
+        """This scaled space with the omega rows of nodes 1..K-1 holding the rate's residuals to
+        the torque integral (rate_map, module docstring), which must be zero on (z, t_f); every
+        other entry as it was, so a network trained here can be fine-tuned into it."""
+        if self.rate_map is not None:
+            raise ValueError("the omega rows already hold residuals to the torque integral")
+        worst = float(np.nanmax(np.abs(rates_to_residuals(z, t_f, rate_map)[:, OMEGA, 1:]), initial=0.0))
+        if worst > RESIDUAL_TOLERANCE:
+            raise ValueError(f"the rate is not the integral of the torque on these trajectories (residual up to "
+                             f"{worst:.2g}: a gyroscopic term, J omega not parallel to omega); keep omega")
+        derived = np.zeros_like(self.center, dtype=bool)
+        derived[OMEGA, 1:] = True
+        # the residuals are zero: scaled by 1 about 0, and clipped there
+        return TrajectoryScaler(np.where(derived, 0.0, self.center), np.where(derived, 1.0, self.scale),
+                                self.limit_center, self.limit_scale, np.where(derived, 0.0, self.lo),
+                                np.where(derived, 0.0, self.hi), np.asarray(rate_map, dtype=np.float64))
+
+    def derived(self) -> np.ndarray:
+        """(18, K) bool: the entries this representation fixes whatever the problem (the rate's
+        residuals to the torque integral, zero), inpainted in every draw and in no loss."""
+        mask = np.zeros(self.center.shape, dtype=bool)
+        if self.rate_map is not None:
+            mask[OMEGA, 1:] = True
+        return mask
 
     def to_arrays(self) -> dict[str, np.ndarray]:
-        return {"scaler.center": self.center, "scaler.scale": self.scale,
-                "scaler.limit_center": self.limit_center, "scaler.limit_scale": self.limit_scale,
-                "scaler.lo": self.lo, "scaler.hi": self.hi}
+        arrays = {"scaler.center": self.center, "scaler.scale": self.scale,
+                  "scaler.limit_center": self.limit_center, "scaler.limit_scale": self.limit_scale,
+                  "scaler.lo": self.lo, "scaler.hi": self.hi}
+        if self.rate_map is not None:
+            arrays["scaler.rate_map"] = self.rate_map
+        return arrays
 
     @classmethod
     def from_arrays(cls, arrays: dict[str, np.ndarray]) -> "TrajectoryScaler":
+        rate_map = arrays.get("scaler.rate_map")
         return cls(*(np.asarray(arrays[f"scaler.{k}"], dtype=np.float64)
-                     for k in ("center", "scale", "limit_center", "limit_scale", "lo", "hi")))
+                     for k in ("center", "scale", "limit_center", "limit_scale", "lo", "hi")),
+                   rate_map=None if rate_map is None else np.asarray(rate_map, dtype=np.float64))
 
     def sha256(self) -> str:
         """The identity of this scaled space: the SHA-256 of the float64 arrays, by name (a
@@ -103,6 +144,8 @@ class TrajectoryScaler:
     # --- trajectories ------------------------------------------------------------------
     def encode(self, z: np.ndarray, t_f: np.ndarray) -> torch.Tensor:
         """Physical (N, 17, K), (N,) -> scaled images (N, 18, K), float32."""
+        if self.rate_map is not None:
+            z = rates_to_residuals(z, t_f, self.rate_map)
         img = np.concatenate([z, np.repeat(np.asarray(t_f, float).reshape(-1, 1, 1), self.K, axis=2)], axis=1)
         return torch.as_tensor((img - self.center) / self.scale, dtype=torch.float32)
 
@@ -111,12 +154,18 @@ class TrajectoryScaler:
         device, keeping the autograd graph (for losses and energies in physical units)."""
         img = x * torch.as_tensor(self.scale, dtype=x.dtype, device=x.device) \
             + torch.as_tensor(self.center, dtype=x.dtype, device=x.device)
-        return img[:, :N_ROWS, :], img[:, TF_ROW, :].mean(dim=1)
+        z, t_f = img[:, :N_ROWS, :], img[:, TF_ROW, :].mean(dim=1)
+        if self.rate_map is not None:
+            z = residuals_to_rates(z, t_f, torch.as_tensor(self.rate_map, dtype=x.dtype, device=x.device))
+        return z, t_f
 
     def decode(self, x: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
         """Scaled images (N, 18, K) -> physical z (N, 17, K) and t_f (N,), float64."""
         img = x.detach().cpu().double().numpy() * self.scale + self.center
-        return img[:, :N_ROWS, :], img[:, TF_ROW, :].mean(axis=1)
+        z, t_f = img[:, :N_ROWS, :], img[:, TF_ROW, :].mean(axis=1)
+        if self.rate_map is not None:
+            z = residuals_to_rates(torch.as_tensor(z), torch.as_tensor(t_f), torch.as_tensor(self.rate_map)).numpy()
+        return z, t_f
 
     # --- conditions --------------------------------------------------------------------
     def condition(self, limits: np.ndarray, present: np.ndarray | None = None,
@@ -136,16 +185,69 @@ class TrajectoryScaler:
         return torch.as_tensor(out, dtype=torch.float32)
 
     def boundary(self, problems: Sequence[Problem]) -> tuple[torch.Tensor, torch.Tensor]:
-        """Inpainting mask (18, K) bool and the scaled known values (N, 18, K)."""
+        """Inpainting mask (18, K) bool and the scaled known values (N, 18, K): the boundary
+        conditions and the entries the representation fixes (derived)."""
         K = self.K
-        mask = boundary_mask(K)
+        derived = self.derived()
+        mask = boundary_mask(K) | derived
         values = np.zeros((len(problems), N_CHANNELS, K))
         for i, p in enumerate(problems):
             values[i, :, :] = self.center  # scaled value 0 where unknown
+            values[i][derived] = 0.0  # a residual to the torque integral: zero
             values[i, :N_STATE, 0] = p.x0
             values[i, :, K - 1][mask[:, K - 1]] = final_values(p)
         scaled = (values - self.center) / self.scale
         return torch.as_tensor(mask), torch.as_tensor(scaled, dtype=torch.float32)
+
+
+def _fit_image(z: np.ndarray, t_f: np.ndarray):
+    """center, scale, lo, hi (18, K) of the images of (z, t_f): robust per entry, floored at
+    MIN_SCALE, the bounds the central BOUNDS_QUANTILE widened by BOUNDS_MARGIN."""
+    n, rows, K = z.shape
+    flat = np.concatenate([z.reshape(n, rows * K), np.asarray(t_f, float).reshape(n, 1)], axis=1)
+    flat_center, flat_scale = robust_center_scale(flat)
+    center = np.vstack([flat_center[:-1].reshape(rows, K), np.full((1, K), flat_center[-1])])
+    scale = np.maximum(np.vstack([flat_scale[:-1].reshape(rows, K), np.full((1, K), flat_scale[-1])]), MIN_SCALE)
+    img = (np.concatenate([z, np.repeat(np.asarray(t_f, float).reshape(-1, 1, 1), K, axis=2)], axis=1) - center) / scale
+    lo, hi = np.percentile(img, BOUNDS_QUANTILE, axis=0)
+    margin = BOUNDS_MARGIN * (hi - lo) + 1e-3
+    return center, scale, lo - margin, hi + margin
+
+
+def rate_map_of(problem: Problem) -> np.ndarray:
+    """A = J^-1 [r_T]x of the problem's vehicle: the rate change per unit body thrust and time
+    without the gyroscopic term (exact where J omega is parallel to omega)."""
+    from ..dynamics import Vehicle, skew
+
+    vehicle = Vehicle.from_problem(problem)
+    return vehicle.J_inv @ skew(vehicle.r_T)
+
+
+def _torque_increments(T, t_f, rate_map, xp):
+    """(N, 3, K-1): dt A (T_k + T_k+1) / 2 per interval (numpy or torch, by xp)."""
+    K = T.shape[-1]
+    mean_thrust = (T[..., :-1] + T[..., 1:]) / 2
+    dt = (t_f / (K - 1)).reshape(-1, 1, 1)
+    return dt * xp.einsum("ij,njk->nik", rate_map, mean_thrust)
+
+
+def rates_to_residuals(z: np.ndarray, t_f: np.ndarray, rate_map: np.ndarray) -> np.ndarray:
+    """Physical (N, 17, K) -> the same with omega at nodes 1..K-1 replaced by its residual to
+    the torque integral (module docstring); NaN rows stay NaN."""
+    z = np.array(z, dtype=np.float64)
+    omega = z[:, OMEGA, :].copy()
+    increments = _torque_increments(z[:, T_ROWS, :], np.asarray(t_f, float), rate_map, np)
+    z[:, OMEGA, 1:] = omega[:, :, 1:] - omega[:, :, :-1] - increments
+    return z
+
+
+def residuals_to_rates(z: torch.Tensor, t_f: torch.Tensor, rate_map: torch.Tensor) -> torch.Tensor:
+    """The inverse of rates_to_residuals, differentiable: omega_k = omega_0 + the sum of the
+    torque increments and residuals before k, and omega_K-1 = 0 (the final condition)."""
+    steps = _torque_increments(z[:, T_ROWS, :], t_f, rate_map, torch) + z[:, OMEGA, 1:]
+    omega = torch.cat([z[:, OMEGA, :1], z[:, OMEGA, :1] + torch.cumsum(steps, dim=2)], dim=2)
+    omega = torch.cat([omega[..., :-1], torch.zeros_like(omega[..., -1:])], dim=2)
+    return torch.cat([z[:, :OMEGA.start], omega, z[:, OMEGA.stop:]], dim=1)
 
 
 def robust_center_scale(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -10,10 +10,13 @@ MODEL_DIR/distilled/ (DISTILLED_DIR)
 
 A student is bound to its teacher by the SHA-256 of the teacher's weights file, and to the
 scaled space it draws in by the SHA-256 of the teacher's scaler (all a draw reads of the model).
-load_student takes the student of the model's own weights, or else one made in the same scaled
-space (a retrained model that kept the scaler, before its own student is distilled: the
-sampler then says `from_teacher` False and names the teacher it came from); any other is
-refused (it would draw in another space).
+A student that carries that scaler in its weights file ("scaler.*", `own_scaler` in
+student.json; every student distill writes) draws in it whatever the model's own scaled space
+is, so a model retrained in another one keeps its earlier student until its own is distilled.
+load_student takes such a student, the student of the model's own weights, or one made in the
+same scaled space (a retrained model that kept the scaler); the sampler says `from_teacher`
+False where the teacher it names is another. Any other is refused (it would draw in another
+space).
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ from .. import __version__
 from ..models import DISTILLED_DIR, MODEL_WEIGHTS, STUDENT_JSON, STUDENT_WEIGHTS, student_fits
 from .checkpoint import ModelError, check_weights, file_sha256, read_weights, write_json_atomic
 from .networks import BACKBONES, NetConfig, cpu_kernels_for
+from .representation import TrajectoryScaler
 
 FORMAT = "trajdiffuser.distilled"
 FORMAT_VERSION = 1
@@ -37,11 +41,13 @@ FORMAT_VERSION = 1
 class DistilledSampler:
     """The student: one forward pass from start noise to sample (scaled image space)."""
 
-    def __init__(self, net: nn.Module, meta: dict[str, Any], cfg: NetConfig, from_teacher: bool = True) -> None:
+    def __init__(self, net: nn.Module, meta: dict[str, Any], cfg: NetConfig, scaler: TrajectoryScaler,
+                 from_teacher: bool = True) -> None:
         self.net = net.eval()
         self.meta = meta
         self.cfg = cfg  # its condition input may differ from a teacher's (cond_state)
-        self.from_teacher = from_teacher  # distilled from the weights it is loaded with (else: same scaler only)
+        self.scaler = scaler  # the scaled space it draws in (its own, or the model's)
+        self.from_teacher = from_teacher  # distilled from the weights it is loaded with
 
     @property
     def teacher_steps(self) -> int:
@@ -67,17 +73,28 @@ def weights_sha256(model_dir: Path) -> str:
     return file_sha256(model_dir / MODEL_WEIGHTS)
 
 
-def save_student(out: Path, net: nn.Module, cfg: NetConfig, meta: dict[str, Any]) -> None:
+def save_student(out: Path, net: nn.Module, cfg: NetConfig, meta: dict[str, Any], scaler: TrajectoryScaler) -> None:
+    """The student's files; its weights file carries `scaler`, the scaled space it draws in."""
     from safetensors.torch import save_file
 
     out.mkdir(parents=True, exist_ok=True)
     tmp = out / (STUDENT_WEIGHTS + ".tmp")
-    save_file({k: v.detach().cpu().contiguous() for k, v in net.state_dict().items()}, str(tmp))
+    tensors = {k: v.detach().cpu().contiguous() for k, v in net.state_dict().items()}
+    tensors.update({k: torch.as_tensor(v, dtype=torch.float64) for k, v in scaler.to_arrays().items()})
+    save_file(tensors, str(tmp))
     sha = file_sha256(tmp)
     tmp.replace(out / STUDENT_WEIGHTS)
     write_json_atomic(out / STUDENT_JSON, {"format": FORMAT, "format_version": FORMAT_VERSION,
                                            "code_version": __version__, "net": cfg.to_dict(), **meta,
+                                           "scaler_sha256": scaler.sha256(), "own_scaler": True,
                                            "weights_sha256": sha})
+
+
+def read_student_weights(path: Path) -> tuple[dict[str, torch.Tensor], dict]:
+    """A student's network weights and the arrays of the scaler it carries (none: {})."""
+    weights = read_weights(path)
+    arrays = {k: weights.pop(k).numpy() for k in [k for k in weights if k.startswith("scaler.")]}
+    return weights, arrays
 
 
 def load_student(model_dir: Path, scaler=None, weights_sha: str | None = None) -> DistilledSampler | None:
@@ -99,8 +116,11 @@ def load_student(model_dir: Path, scaler=None, weights_sha: str | None = None) -
     if not fits:
         raise ModelError(f"{out}: was distilled from other teacher weights than {model_dir / MODEL_WEIGHTS}, in "
                          f"another scaled space; run `trajdiffuser distill` again or remove {out}")
-    weights = read_weights(out / STUDENT_WEIGHTS)
+    weights, arrays = read_student_weights(out / STUDENT_WEIGHTS)
     check_weights(out / STUDENT_WEIGHTS, doc)
+    own = TrajectoryScaler.from_arrays(arrays) if doc.get("own_scaler") else None
+    if own is not None and own.sha256() != doc.get("scaler_sha256"):
+        raise ModelError(f"{out}: its scaler is not the one {STUDENT_JSON} names")
     try:
         cfg = NetConfig.from_dict(doc["net"])
         net = build_student(cfg)
@@ -108,4 +128,4 @@ def load_student(model_dir: Path, scaler=None, weights_sha: str | None = None) -
     except (KeyError, TypeError, ValueError, RuntimeError) as exc:
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise ModelError(f"{out}: the weights do not match the distilled sampler's description ({first})") from None
-    return DistilledSampler(net, doc, cfg, from_teacher)
+    return DistilledSampler(net, doc, cfg, own or scaler, from_teacher)

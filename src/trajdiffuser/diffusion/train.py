@@ -31,11 +31,11 @@ from ..checks import is_finite, is_int
 from ..errors import UserError
 from ..layout import GROUPS, N_STATE
 from ..models import MODEL_JSON, MODEL_WEIGHTS
-from .checkpoint import save_model
+from .checkpoint import load_model, save_model
 from .loop import (LOSS_PLOT, TRAIN_JSON, TRAIN_WEIGHTS, RunConfig, TrainingRun, mean_over_chunks,
                    read_training_state, torch_device)
 from .networks import ARCH_DEFAULTS, EnergyModel, NetConfig
-from .representation import LIMIT_FIELDS, N_COND, TF_ROW, TrajectoryScaler, boundary_mask
+from .representation import LIMIT_FIELDS, N_COND, TF_ROW, TrajectoryScaler, boundary_mask, rate_map_of
 from .schedule import cosine_schedule
 
 MAX_CHANNELS = 1024  # per U-Net level; the shipped unet1d has 128
@@ -84,6 +84,9 @@ class TrainConfig(RunConfig):
     # (sampling_plan.GUIDANCE) makes the term see what a draw keeps, at two passes a step
     physics_chain_guidance: float = 0.0
     init_from: str | None = None
+    # the omega rows of nodes 1..K-1 as residuals to the integral of the torque
+    # (representation.py): a new scaled space for those rows, the others kept (init_from's too)
+    omega_from_torque: bool = False
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -160,8 +163,6 @@ def image_rows(groups: list[str]) -> tuple[int, ...]:
 
 
 def _partial_model_scaler(config: TrainConfig) -> TrajectoryScaler:
-    from .checkpoint import load_model
-
     return load_model(config.scaler_from).scaler
 
 
@@ -201,12 +202,23 @@ class Trainer(TrainingRun):
         self.rows = image_rows(self.store_identity["rows"]) if "rows" in self.store_identity else None
         initial = None
         if config.init_from is not None and state is None:
-            from .checkpoint import load_model
-
             initial = load_model(config.init_from)
-        self.scaler = (initial.scaler if initial is not None
-                       else _partial_model_scaler(config) if self.rows is not None or config.scaler_from
-                       else TrajectoryScaler.fit(train["z"], train["t_f"], train["limits"]))
+        if self.rows is not None and config.omega_from_torque:
+            raise UserError("--omega-from-torque: a partial model keeps the scaled space of the model it composes with")
+        if state is not None:  # the run's own scaled space, whatever it was made from
+            self.scaler = load_model(out).scaler
+        else:
+            self.scaler = (initial.scaler if initial is not None
+                           else _partial_model_scaler(config) if self.rows is not None or config.scaler_from
+                           else TrajectoryScaler.fit(train["z"], train["t_f"], train["limits"]))
+            if config.omega_from_torque and self.scaler.rate_map is None:
+                from ..dataset import TrajectoryStore
+
+                rate_map = rate_map_of(TrajectoryStore.open(config.data).problems("converged")[0])
+                try:
+                    self.scaler = self.scaler.with_rate_map(train["z"], train["t_f"], rate_map)
+                except ValueError as exc:
+                    raise UserError(f"--omega-from-torque: {exc}") from None
         self.net_cfg = (NetConfig.from_dict(state["json"]["net"]) if state is not None
                         else initial.config if initial is not None else config.net_config(K, self.rows))
         self.train, self.val = (_tensors(split, self.scaler, self.device, self.net_cfg.cond_state) for split in (train, val))
@@ -226,6 +238,7 @@ class Trainer(TrainingRun):
                                      self.device)
             self.clip = self.scaler.clip_x0()
         self.mask = torch.as_tensor(boundary_mask(K), device=self.device)
+        self.derived = torch.as_tensor(self.scaler.derived(), device=self.device)  # known in every example
         self.loss_rows = torch.ones(self.mask.shape[0], 1, dtype=torch.bool, device=self.device)
         if self.rows is not None:
             self.loss_rows = torch.zeros_like(self.loss_rows)
@@ -249,7 +262,7 @@ class Trainer(TrainingRun):
         sched = self.schedule
         ab = sched.alpha_bar.to(self.device)[t].view(-1, 1, 1)
         x_t = ab.sqrt() * x0 + (1 - ab).sqrt() * noise
-        known = self.mask[None] & inpainted.view(-1, 1, 1)
+        known = (self.mask[None] & inpainted.view(-1, 1, 1)) | self.derived[None]
         x_t = torch.where(known, x0, x_t)
         eps = net.eps(x_t, t, c, create_graph=create_graph)
         weight = ((~known) & self.loss_rows[None]).float()

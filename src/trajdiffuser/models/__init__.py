@@ -18,8 +18,10 @@ def student_fits(student_doc: dict, model_weights_sha256: str, model_scaler_sha2
     """(fits, from_teacher) of a student description for a model: it fits when it was distilled
     from these weights (from_teacher), or else made in the same scaled space (the SHA-256 of
     the scaler, all a draw reads of the model: a retrained model that kept the scaler, before
-    its own student is distilled). diffusion/student.py and warm_starts.py both ask here."""
+    its own student is distilled), or it carries its own scaler. diffusion/student.py and
+    warm_starts.py both ask here."""
     teacher = (student_doc.get("teacher") or {}).get("sha256")
     from_teacher = teacher is not None and teacher == model_weights_sha256
     same_space = model_scaler_sha256 is not None and student_doc.get("scaler_sha256") == model_scaler_sha256
-    return from_teacher or same_space, from_teacher
+    # a student that carries its scaler draws in its own space (diffusion/student.py)
+    return from_teacher or same_space or student_doc.get("own_scaler") is True, from_teacher
