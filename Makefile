@@ -15,7 +15,9 @@ CHAIN_DIR  := data/models/unet1d-seed1-chain
 GUIDED_DIR := data/models/unet1d-seed1-guided
 GUIDED2_DIR := data/models/unet1d-seed1-guided2
 GUIDED3_DIR := data/models/unet1d-seed1-guided3
-MODEL_DIR  := data/models/unet1d-seed1-guided4
+GUIDED4_DIR := data/models/unet1d-seed1-guided4
+OMEGA_DIR  := data/models/unet1d-seed1-omega
+MODEL_DIR  := data/models/unet1d-seed1-omega2
 # --scaler-from keeps the scaled space the shipped drag model was trained in (fitted on the first
 # seed-1 dataset), so a retrained default still composes with it.
 TRAIN_ARGS := --arch unet1d --batch 100 --steps 14000 --seed 0 --scaler-from src/trajdiffuser/models/default
@@ -36,13 +38,20 @@ GUIDED3_ARGS := --physics 0.3 --physics-t-max 200 --physics-first-interval 10 --
 	--physics-chain-guidance 1 --steps 1500 --lr 5e-5 --batch 100 --seed 10
 GUIDED4_ARGS := --physics 0.3 --physics-t-max 200 --physics-first-interval 20 --physics-chain 1 \
 	--physics-chain-guidance 1 --steps 1500 --lr 5e-5 --batch 100 --seed 11
+# then the angular rate as the integral of the thrust's torque (--omega-from-torque: omega after
+# node 0 is derived, no longer drawn), 3,000 steps at lr 2e-4, and once more from there (~40 min
+# each; docs/journal.md, session 17)
+OMEGA_ARGS := --omega-from-torque --physics 0.3 --physics-t-max 200 --physics-first-interval 20 \
+	--physics-chain 1 --physics-chain-guidance 1 --steps 3000 --lr 2e-4 --batch 100 --seed 13
+OMEGA2_ARGS := --physics 0.3 --physics-t-max 200 --physics-first-interval 20 --physics-chain 1 \
+	--physics-chain-guidance 1 --steps 3000 --lr 2e-4 --batch 100 --seed 15
 # Its one-step distilled sampler (land's warm starts): teacher pairs ~8 min, training ~1 h;
 # then fine-tunes in which the student's samples also pay their dynamics defects (~20 min),
 # and then, in three rounds of ~22 min with a growing defect weight, also their distance to
 # the optimizer's solutions of the training problems; a last round adds problems from the corner
 # of the paper's box at its widest bounds (T_max ~10, 90 deg gimbal, m_dry ~0.1, T_min ~0.01),
-# which the training set rarely reaches (the shipped student is OPT4's, distilled from the previous
-# energy model of 2026-12-15: it draws in the scaled space the retrained model kept, and this target
+# which the training set rarely reaches (the shipped student is OPT4's, distilled from the energy
+# model of 2026-12-15: it carries that model's scaled space and draws in it, and this target
 # distills the current model's own).
 DISTILL_ARGS := --steps 20000 --batch 256 --seed 0
 PHYSICS_ARGS := --physics 0.1 --steps 6000 --batch 256 --lr 1e-4 --seed 0
@@ -99,7 +108,9 @@ model: dataset
 	$(call train_from,$(CHAIN_DIR),$(GUIDED_DIR),$(GUIDED_ARGS))
 	$(call train_from,$(GUIDED_DIR),$(GUIDED2_DIR),$(GUIDED2_ARGS))
 	$(call train_from,$(GUIDED2_DIR),$(GUIDED3_DIR),$(GUIDED3_ARGS))
-	$(call train_from,$(GUIDED3_DIR),$(MODEL_DIR),$(GUIDED4_ARGS))
+	$(call train_from,$(GUIDED3_DIR),$(GUIDED4_DIR),$(GUIDED4_ARGS))
+	$(call train_from,$(GUIDED4_DIR),$(OMEGA_DIR),$(OMEGA_ARGS))
+	$(call train_from,$(OMEGA_DIR),$(MODEL_DIR),$(OMEGA2_ARGS))
 	cp $(MODEL_DIR)/model.json $(MODEL_DIR)/model.safetensors src/trajdiffuser/models/default/
 	$(VENV)/bin/trajdiffuser distill --data $(DATA) --model $(MODEL_DIR) $(DISTILL_ARGS) \
 		$$(test -f $(MODEL_DIR)/distilled/train_state.json && echo --resume)

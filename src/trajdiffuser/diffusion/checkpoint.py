@@ -5,7 +5,8 @@ MODEL_DIR/
                         training summary, the SHA-256 of model.safetensors (checked on load:
                         a damaged weight still parses, and would sample silently) and of the
                         scaler (the scaled space a student is bound to, student.py)
-    model.safetensors   EMA network weights ("net.*") and the scaler's arrays ("scaler.*")
+    model.safetensors   EMA network weights ("net.*") and the scaler's arrays ("scaler.*";
+                        "scaler.rate_map" where omega is the torque's integral, representation.py)
     train_state.*       (training only) raw weights, EMA, Adam moments and the step, for resume
     distilled/          (optional) the one-step student of the few-step sampler (student.py)
 
