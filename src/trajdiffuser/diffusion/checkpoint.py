@@ -46,7 +46,7 @@ def save_model(model_dir: str | Path, net: EnergyModel, scaler: TrajectoryScaler
     model_dir = Path(model_dir)
     model_dir.mkdir(parents=True, exist_ok=True)
     tensors = {f"net.{k}": v.detach().cpu().contiguous() for k, v in net.state_dict().items()}
-    tensors.update({k: torch.as_tensor(v, dtype=torch.float64) for k, v in scaler.to_arrays().items()})
+    tensors.update(scaler.to_tensors())
     doc = {"format": FORMAT, "format_version": FORMAT_VERSION, "code_version": __version__,
            "net": net.cfg.to_dict(), "schedule": {"kind": "cosine", "T": 1000, "s": 0.008}, **meta,
            "scaler_sha256": scaler.sha256()}
@@ -84,7 +84,7 @@ def load_model(model_dir: str | Path | None = None) -> TrajDiffuser:
     try:
         cfg = NetConfig.from_dict(doc["net"])
         net = EnergyModel(cfg)
-        scaler = TrajectoryScaler.from_arrays({k: v.numpy() for k, v in tensors.items() if k.startswith("scaler.")})
+        scaler = TrajectoryScaler.from_tensors(tensors)
         state = {k[4:]: v for k, v in tensors.items() if k.startswith("net.")}
         _check_keys(net, state)
         net.load_state_dict(state, strict=True)

@@ -134,6 +134,15 @@ class TrajectoryScaler:
             arrays["scaler.rate_estimates"] = np.ones(1)
         return arrays
 
+    def to_tensors(self) -> dict[str, torch.Tensor]:
+        """to_arrays as float64 tensors: what a weights file holds ("scaler.*")."""
+        return {k: torch.as_tensor(v, dtype=torch.float64) for k, v in self.to_arrays().items()}
+
+    @classmethod
+    def from_tensors(cls, tensors: dict[str, torch.Tensor]) -> "TrajectoryScaler":
+        """The scaler of a weights file's "scaler.*" tensors (other keys are ignored)."""
+        return cls.from_arrays({k: v.numpy() for k, v in tensors.items() if k.startswith("scaler.")})
+
     @classmethod
     def from_arrays(cls, arrays: dict[str, np.ndarray]) -> "TrajectoryScaler":
         rate_map = arrays.get("scaler.rate_map")

@@ -80,7 +80,7 @@ def save_student(out: Path, net: nn.Module, cfg: NetConfig, meta: dict[str, Any]
     out.mkdir(parents=True, exist_ok=True)
     tmp = out / (STUDENT_WEIGHTS + ".tmp")
     tensors = {k: v.detach().cpu().contiguous() for k, v in net.state_dict().items()}
-    tensors.update({k: torch.as_tensor(v, dtype=torch.float64) for k, v in scaler.to_arrays().items()})
+    tensors.update(scaler.to_tensors())
     save_file(tensors, str(tmp))
     sha = file_sha256(tmp)
     tmp.replace(out / STUDENT_WEIGHTS)
@@ -90,11 +90,11 @@ def save_student(out: Path, net: nn.Module, cfg: NetConfig, meta: dict[str, Any]
                                            "weights_sha256": sha})
 
 
-def read_student_weights(path: Path) -> tuple[dict[str, torch.Tensor], dict]:
-    """A student's network weights and the arrays of the scaler it carries (none: {})."""
+def read_student_weights(path: Path) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+    """A student's network weights and the tensors of the scaler it carries (none: {})."""
     weights = read_weights(path)
-    arrays = {k: weights.pop(k).numpy() for k in [k for k in weights if k.startswith("scaler.")]}
-    return weights, arrays
+    scaler = {k: weights.pop(k) for k in [k for k in weights if k.startswith("scaler.")]}
+    return weights, scaler
 
 
 def load_student(model_dir: Path, scaler=None, weights_sha: str | None = None) -> DistilledSampler | None:
@@ -116,9 +116,9 @@ def load_student(model_dir: Path, scaler=None, weights_sha: str | None = None) -
     if not fits:
         raise ModelError(f"{out}: was distilled from other teacher weights than {model_dir / MODEL_WEIGHTS}, in "
                          f"another scaled space; run `trajdiffuser distill` again or remove {out}")
-    weights, arrays = read_student_weights(out / STUDENT_WEIGHTS)
+    weights, scaler_tensors = read_student_weights(out / STUDENT_WEIGHTS)
     check_weights(out / STUDENT_WEIGHTS, doc)
-    own = TrajectoryScaler.from_arrays(arrays) if doc.get("own_scaler") else None
+    own = TrajectoryScaler.from_tensors(scaler_tensors) if doc.get("own_scaler") else None
     if own is not None and own.sha256() != doc.get("scaler_sha256"):
         raise ModelError(f"{out}: its scaler is not the one {STUDENT_JSON} names")
     try:
