@@ -636,8 +636,6 @@ def test_rate_estimates_keep_the_scaled_space_and_decode_the_torque_integral(sma
     assert np.abs(rates_to_residuals(*sc.decode(noisy + 0.1), rate_map)[:, OMEGA, 1:-1]).max() < 1e-6
     z_torch, _ = sc.decode_differentiable(noisy.double())
     np.testing.assert_allclose(z_torch.numpy(), z_noisy, atol=1e-9)
-    # what the estimates miss of the integral (the physics term charges it): zero on the data
-    assert sc.estimate_residuals(x.double()).abs().max() < 1e-6 < sc.estimate_residuals(noisy.double()).abs().max()
     again = TrajectoryScaler.from_arrays(sc.to_arrays())
     assert again.rate_estimates and again.sha256() == sc.sha256()
     residual = plain.with_rate_map(rec["z"], rec["t_f"], rate_map)

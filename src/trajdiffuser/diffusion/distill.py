@@ -54,7 +54,6 @@ import torch
 from torch import nn
 
 from ..errors import UserError
-from ..layout import OMEGA
 from ..models import DISTILLED_DIR, STUDENT_JSON, STUDENT_WEIGHTS
 from ..sampling_plan import LAND_STEPS
 from .checkpoint import SHIPPED_MODEL
@@ -148,10 +147,6 @@ class DefectLoss:
 
         z, t_f = self._scaler.decode_differentiable(x)
         d = interval_defects(z, t_f.clamp(min=self.T_F_FLOOR), self._dynamics, substeps=self.SUBSTEPS) / self._row_scale
-        if self._scaler.rate_estimates:
-            # the network's rate estimates pay theirs too: left alone they drift from the rates
-            # its thrust makes, and the attitude it draws follows them (docs/journal.md, session 18)
-            d = torch.cat([d, self._scaler.estimate_residuals(x) / self._row_scale[:, OMEGA]], dim=1)
         per_interval = (d ** 2).mean(dim=1)  # (N, K-1)
         if first_interval_weight == 1.0:
             return per_interval.mean(dim=1)

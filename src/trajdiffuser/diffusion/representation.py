@@ -186,16 +186,6 @@ class TrajectoryScaler:
                                    self.rate_estimates)
         return z, t_f
 
-    def estimate_residuals(self, x: torch.Tensor) -> torch.Tensor:
-        """(N, 3, K-1) physical residuals, differentiable, of the rate estimates in the omega rows
-        of scaled images (rate_estimates only) to the integral of the images' torque: what the
-        network's own rates miss of the rates its thrust makes (zero on the data)."""
-        img = x * torch.as_tensor(self.scale, dtype=x.dtype, device=x.device) \
-            + torch.as_tensor(self.center, dtype=x.dtype, device=x.device)
-        omega, t_f = img[:, OMEGA, :], img[:, TF_ROW, :].mean(dim=1)
-        rate_map = torch.as_tensor(self.rate_map, dtype=x.dtype, device=x.device)
-        return omega[..., 1:] - omega[..., :-1] - _torque_increments(img[:, T_ROWS, :], t_f, rate_map, torch)
-
     def decode(self, x: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
         """Scaled images (N, 18, K) -> physical z (N, 17, K) and t_f (N,), float64."""
         img = x.detach().cpu().double().numpy() * self.scale + self.center
