@@ -614,36 +614,6 @@ def test_omega_as_the_integral_of_the_torque_round_trips(small_store):
     assert again.sha256() == sc.sha256() != plain.sha256()
 
 
-def test_rate_estimates_keep_the_scaled_space_and_decode_the_torque_integral(small_store):
-    """With the rows as estimates the image is the plain scaler's, nothing is fixed, and the
-    decoded rate is the torque integral whatever the omega rows hold (0 at node K-1)."""
-    from trajdiffuser.diffusion.representation import rate_map_of, rates_to_residuals
-    from trajdiffuser.layout import OMEGA
-
-    rec = small_store.read()
-    rate_map = rate_map_of(small_store.problems("converged")[0])
-    plain = TrajectoryScaler.fit(rec["z"], rec["t_f"], rec["problem"][:, 14:18])
-    sc = plain.with_rate_map(rec["z"], rec["t_f"], rate_map, estimates=True)
-    x = sc.encode(rec["z"], rec["t_f"])
-    np.testing.assert_array_equal(x.numpy(), plain.encode(rec["z"], rec["t_f"]).numpy())
-    assert not sc.derived().any()
-    z, t_f = sc.decode(x)
-    np.testing.assert_allclose(z, rec["z"], atol=1e-5)  # the data's rate is the integral
-    noisy = x.clone()
-    noisy[:, OMEGA, 1:] += 1.0  # the estimates move; the decoded rates do not
-    z_noisy, _ = sc.decode(noisy)
-    np.testing.assert_allclose(z_noisy, z, atol=1e-9)
-    assert np.abs(rates_to_residuals(*sc.decode(noisy + 0.1), rate_map)[:, OMEGA, 1:-1]).max() < 1e-6
-    z_torch, _ = sc.decode_differentiable(noisy.double())
-    np.testing.assert_allclose(z_torch.numpy(), z_noisy, atol=1e-9)
-    again = TrajectoryScaler.from_arrays(sc.to_arrays())
-    assert again.rate_estimates and again.sha256() == sc.sha256()
-    residual = plain.with_rate_map(rec["z"], rec["t_f"], rate_map)
-    assert len({plain.sha256(), sc.sha256(), residual.sha256()}) == 3
-    with pytest.raises(ValueError, match="already"):
-        sc.with_rate_map(rec["z"], rec["t_f"], rate_map)
-
-
 
 def test_a_fine_tune_into_the_torque_integral_keeps_its_scaled_space_on_resume(small_store, trained, tmp_path):
     """`train --init-from DIR --omega-from-torque`: DIR's scaler with the omega rows re-fitted;
@@ -675,31 +645,3 @@ def test_a_fine_tune_into_the_torque_integral_keeps_its_scaled_space_on_resume(s
     other.run(stop_after=10)
     assert Trainer(_config(small_store, tmp_path / "ft", steps=20, init_from=str(tmp_path / "om")),
                    resume=True).scaler.sha256() == first.scaler.sha256()
-
-
-def test_a_fine_tune_into_rate_estimates_keeps_the_scaled_space(small_store, trained, tmp_path):
-    """`train --init-from DIR --omega-from-torque estimate`: DIR's scaled space unchanged (only
-    the decoding of the rate), its draws' rates the torque integral; a model whose rows hold
-    residuals is refused for it, in one line."""
-    from trajdiffuser.diffusion.checkpoint import load_model
-    from trajdiffuser.diffusion.representation import rates_to_residuals
-    from trajdiffuser.errors import UserError
-    from trajdiffuser.layout import OMEGA
-
-    start = trained[1].scaler
-    run = Trainer(_config(small_store, tmp_path / "est", steps=10, init_from=str(trained[0]),
-                          omega_from_torque="estimate"))
-    for name in ("center", "scale", "lo", "hi"):
-        np.testing.assert_array_equal(getattr(run.scaler, name), getattr(start, name))
-    assert run.scaler.rate_estimates and not run.derived.any()
-    run.run()
-    model = load_model(tmp_path / "est")
-    s = model.sample(small_store.problems("converged")[0], n=2, steps=3)
-    assert np.abs(rates_to_residuals(s.z, s.t_f, model.scaler.rate_map)[:, OMEGA, 1:-1]).max() < 1e-5
-    residual = tmp_path / "res"
-    Trainer(_config(small_store, residual, steps=2, init_from=str(trained[0]), omega_from_torque=True)).run()
-    with pytest.raises(UserError, match="residual"):
-        Trainer(_config(small_store, tmp_path / "bad", steps=2, init_from=str(residual),
-                        omega_from_torque="estimate"))
-    with pytest.raises(UserError, match="omega_from_torque"):
-        _config(small_store, tmp_path / "bad2", steps=2, omega_from_torque="sideways")

@@ -570,10 +570,9 @@ def _add_train(sub, fmt) -> None:
                         "is 1, at twice the steps' cost)")
     p.add_argument("--init-from", type=_nonempty, metavar="MODEL_DIR",
                    help="start from this model's weights and scaler (a fine-tune; its architecture is kept)")
-    p.add_argument("--omega-from-torque", nargs="?", const="residual", choices=("residual", "estimate"),
-                   help="the angular rate decoded as the integral of the thrust's torque; the omega rows after "
-                        "node 0 hold its residual to that integral (residual, the default: zero for this vehicle, "
-                        "in a scaled space of their own) or the network's estimate of the rate (estimate)")
+    p.add_argument("--omega-from-torque", action="store_const", const=True,
+                   help="the angular rate as the integral of the thrust's torque: the omega rows after node 0 "
+                        "hold its residual to that integral (zero for this vehicle), in a scaled space of their own")
     p.add_argument("--json", action="store_true", help="print the final summary as one JSON object")
     p.set_defaults(func=cmd_train)
 

@@ -27,18 +27,10 @@ thrust and rate to 0.1 % of the rate's change (docs/journal.md, session 17): the
 entries are fixed at zero (`derived`), inpainted in every draw, conditioned or not. Node K-1's
 rate is the final condition, omega = 0: what the chain of node K-2 misses of it is the last
 interval's defect.
-
-The same integral with the rates kept as the network's estimates (`rate_estimates`, `train
---omega-from-torque estimate`): the omega rows hold omega, scaled and denoised like any other
-entry, so the network has a rate to keep the attitude consistent with; the decoded rate is
-still the integral of the drawn torque from node 0's (and 0 at node K-1), so a draw stands for
-the same function of its thrust as above. The estimates are the network's working variables,
-what its attitude follows, not output (docs/journal.md, session 18).
 """
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -79,11 +71,9 @@ class TrajectoryScaler:
     limit_scale: np.ndarray  # (4,)
     lo: np.ndarray  # (18, K) scaled-space bounds of the training data (central 99 %, widened):
     hi: np.ndarray  # (18, K) samplers clip their x0 predictions to [lo, hi]
-    # (3, 3) J^-1 [r_T]x: the decoded rate is the integral of the torque (module docstring) and
-    # the omega rows of nodes 1..K-1 hold its residual, or with rate_estimates the network's
-    # estimate of the rate; None: they hold omega, which is decoded as it is
+    # (3, 3) J^-1 [r_T]x: the omega rows of nodes 1..K-1 hold the rate's residual to the
+    # integral of the torque (module docstring); None: they hold omega
     rate_map: np.ndarray | None = None
-    rate_estimates: bool = False
 
     @property
     def K(self) -> int:
@@ -95,20 +85,16 @@ class TrajectoryScaler:
         lim_center, lim_scale = robust_center_scale(np.asarray(limits, dtype=np.float64))
         return cls(center, scale, lim_center, np.maximum(lim_scale, MIN_SCALE), lo, hi)
 
-    def with_rate_map(self, z: np.ndarray, t_f: np.ndarray, rate_map: np.ndarray,
-                      estimates: bool = False) -> "TrajectoryScaler":
-        """This scaled space with the rate decoded as the torque integral (rate_map, module
-        docstring), whose residual must be zero on (z, t_f), and the omega rows of nodes 1..K-1
-        holding that residual or (`estimates`) the rate as before; every other entry as it was,
-        so a network trained here can be fine-tuned into it."""
+    def with_rate_map(self, z: np.ndarray, t_f: np.ndarray, rate_map: np.ndarray) -> "TrajectoryScaler":
+        """This scaled space with the omega rows of nodes 1..K-1 holding the rate's residuals to
+        the torque integral (rate_map, module docstring), which must be zero on (z, t_f); every
+        other entry as it was, so a network trained here can be fine-tuned into it."""
         if self.rate_map is not None:
-            raise ValueError("the rate is already decoded as the torque integral")
+            raise ValueError("the omega rows already hold residuals to the torque integral")
         worst = float(np.nanmax(np.abs(rates_to_residuals(z, t_f, rate_map)[:, OMEGA, 1:]), initial=0.0))
         if worst > RESIDUAL_TOLERANCE:
             raise ValueError(f"the rate is not the integral of the torque on these trajectories (residual up to "
                              f"{worst:.2g}: a gyroscopic term, J omega not parallel to omega); keep omega")
-        if estimates:  # the omega rows keep their scaled space
-            return dataclasses.replace(self, rate_map=np.asarray(rate_map, dtype=np.float64), rate_estimates=True)
         derived = np.zeros_like(self.center, dtype=bool)
         derived[OMEGA, 1:] = True
         # the residuals are zero: scaled by 1 about 0, and clipped there
@@ -120,7 +106,7 @@ class TrajectoryScaler:
         """(18, K) bool: the entries this representation fixes whatever the problem (the rate's
         residuals to the torque integral, zero), inpainted in every draw and in no loss."""
         mask = np.zeros(self.center.shape, dtype=bool)
-        if self.rate_map is not None and not self.rate_estimates:
+        if self.rate_map is not None:
             mask[OMEGA, 1:] = True
         return mask
 
@@ -130,8 +116,6 @@ class TrajectoryScaler:
                   "scaler.lo": self.lo, "scaler.hi": self.hi}
         if self.rate_map is not None:
             arrays["scaler.rate_map"] = self.rate_map
-        if self.rate_estimates:
-            arrays["scaler.rate_estimates"] = np.ones(1)
         return arrays
 
     def to_tensors(self) -> dict[str, torch.Tensor]:
@@ -148,8 +132,7 @@ class TrajectoryScaler:
         rate_map = arrays.get("scaler.rate_map")
         return cls(*(np.asarray(arrays[f"scaler.{k}"], dtype=np.float64)
                      for k in ("center", "scale", "limit_center", "limit_scale", "lo", "hi")),
-                   rate_map=None if rate_map is None else np.asarray(rate_map, dtype=np.float64),
-                   rate_estimates="scaler.rate_estimates" in arrays)
+                   rate_map=None if rate_map is None else np.asarray(rate_map, dtype=np.float64))
 
     def sha256(self) -> str:
         """The identity of this scaled space: the SHA-256 of the float64 arrays, by name (a
@@ -170,7 +153,7 @@ class TrajectoryScaler:
     # --- trajectories ------------------------------------------------------------------
     def encode(self, z: np.ndarray, t_f: np.ndarray) -> torch.Tensor:
         """Physical (N, 17, K), (N,) -> scaled images (N, 18, K), float32."""
-        if self.rate_map is not None and not self.rate_estimates:
+        if self.rate_map is not None:
             z = rates_to_residuals(z, t_f, self.rate_map)
         img = np.concatenate([z, np.repeat(np.asarray(t_f, float).reshape(-1, 1, 1), self.K, axis=2)], axis=1)
         return torch.as_tensor((img - self.center) / self.scale, dtype=torch.float32)
@@ -182,8 +165,7 @@ class TrajectoryScaler:
             + torch.as_tensor(self.center, dtype=x.dtype, device=x.device)
         z, t_f = img[:, :N_ROWS, :], img[:, TF_ROW, :].mean(dim=1)
         if self.rate_map is not None:
-            z = residuals_to_rates(z, t_f, torch.as_tensor(self.rate_map, dtype=x.dtype, device=x.device),
-                                   self.rate_estimates)
+            z = residuals_to_rates(z, t_f, torch.as_tensor(self.rate_map, dtype=x.dtype, device=x.device))
         return z, t_f
 
     def decode(self, x: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
@@ -191,8 +173,7 @@ class TrajectoryScaler:
         img = x.detach().cpu().double().numpy() * self.scale + self.center
         z, t_f = img[:, :N_ROWS, :], img[:, TF_ROW, :].mean(axis=1)
         if self.rate_map is not None:
-            z = residuals_to_rates(torch.as_tensor(z), torch.as_tensor(t_f), torch.as_tensor(self.rate_map),
-                                   self.rate_estimates).numpy()
+            z = residuals_to_rates(torch.as_tensor(z), torch.as_tensor(t_f), torch.as_tensor(self.rate_map)).numpy()
         return z, t_f
 
     # --- conditions --------------------------------------------------------------------
@@ -269,14 +250,10 @@ def rates_to_residuals(z: np.ndarray, t_f: np.ndarray, rate_map: np.ndarray) -> 
     return z
 
 
-def residuals_to_rates(z: torch.Tensor, t_f: torch.Tensor, rate_map: torch.Tensor,
-                       estimates: bool = False) -> torch.Tensor:
+def residuals_to_rates(z: torch.Tensor, t_f: torch.Tensor, rate_map: torch.Tensor) -> torch.Tensor:
     """The inverse of rates_to_residuals, differentiable: omega_k = omega_0 + the sum of the
-    torque increments and residuals before k, and omega_K-1 = 0 (the final condition).
-    `estimates`: z's omega rows are estimates of the rate, not residuals: the integral alone."""
-    steps = _torque_increments(z[:, T_ROWS, :], t_f, rate_map, torch)
-    if not estimates:
-        steps = steps + z[:, OMEGA, 1:]
+    torque increments and residuals before k, and omega_K-1 = 0 (the final condition)."""
+    steps = _torque_increments(z[:, T_ROWS, :], t_f, rate_map, torch) + z[:, OMEGA, 1:]
     omega = torch.cat([z[:, OMEGA, :1], z[:, OMEGA, :1] + torch.cumsum(steps, dim=2)], dim=2)
     omega = torch.cat([omega[..., :-1], torch.zeros_like(omega[..., -1:])], dim=2)
     return torch.cat([z[:, :OMEGA.start], omega, z[:, OMEGA.stop:]], dim=1)

@@ -84,10 +84,9 @@ class TrainConfig(RunConfig):
     # (sampling_plan.GUIDANCE) makes the term see what a draw keeps, at two passes a step
     physics_chain_guidance: float = 0.0
     init_from: str | None = None
-    # the rate decoded as the integral of the torque (representation.py), the omega rows of
-    # nodes 1..K-1 holding "residual" (its residual: a new scaled space for those rows, the
-    # others kept, init_from's too) or "estimate" (the rate, denoised as before); False: omega
-    omega_from_torque: bool | str = False
+    # the omega rows of nodes 1..K-1 as residuals to the integral of the torque
+    # (representation.py): a new scaled space for those rows, the others kept (init_from's too)
+    omega_from_torque: bool = False
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -104,11 +103,6 @@ class TrainConfig(RunConfig):
         if not is_finite(self.physics_chain_guidance, 0):
             raise UserError("physics_chain_guidance must be a finite number >= 0, "
                             f"got {str(self.physics_chain_guidance)[:40]}")
-        if self.omega_from_torque is True:  # the flag before it took a value
-            object.__setattr__(self, "omega_from_torque", "residual")
-        if self.omega_from_torque not in OMEGA_ROWS:
-            raise UserError(f"omega_from_torque must be one of {', '.join(map(str, OMEGA_ROWS))}, "
-                            f"got {str(self.omega_from_torque)[:40]}")
 
     def net_config(self, K: int, rows: tuple[int, ...] | None = None) -> NetConfig:
         if self.arch not in ARCH_DEFAULTS:
@@ -125,8 +119,6 @@ class TrainConfig(RunConfig):
             raise UserError(f"network: at most {MAX_CHANNELS} channels per level, got {max(cfg.dims)}")
         return cfg
 
-
-OMEGA_ROWS = (False, "residual", "estimate")  # TrainConfig.omega_from_torque
 
 CHAIN_STEPS = 3  # the default DDIM's last steps (89, 32, 0 of 1000) that physics_chain runs
 CHAIN_FRACTION = 0.25  # of a batch's examples (the term costs CHAIN_STEPS network passes each)
@@ -219,19 +211,14 @@ class Trainer(TrainingRun):
             self.scaler = (initial.scaler if initial is not None
                            else _partial_model_scaler(config) if self.rows is not None or config.scaler_from
                            else TrajectoryScaler.fit(train["z"], train["t_f"], train["limits"]))
-            estimates = config.omega_from_torque == "estimate"
             if config.omega_from_torque and self.scaler.rate_map is None:
                 from ..dataset import TrajectoryStore
 
                 rate_map = rate_map_of(TrajectoryStore.open(config.data).problems("converged")[0])
                 try:
-                    self.scaler = self.scaler.with_rate_map(train["z"], train["t_f"], rate_map, estimates)
+                    self.scaler = self.scaler.with_rate_map(train["z"], train["t_f"], rate_map)
                 except ValueError as exc:
                     raise UserError(f"--omega-from-torque: {exc}") from None
-            elif config.omega_from_torque and self.scaler.rate_estimates != estimates:
-                have = "estimate" if self.scaler.rate_estimates else "residual"
-                raise UserError(f"--omega-from-torque {config.omega_from_torque}: {config.init_from} holds the "
-                                f"rate's {have} in its omega rows")
         self.net_cfg = (NetConfig.from_dict(state["json"]["net"]) if state is not None
                         else initial.config if initial is not None else config.net_config(K, self.rows))
         self.train, self.val = (_tensors(split, self.scaler, self.device, self.net_cfg.cond_state) for split in (train, val))
