@@ -48,11 +48,11 @@ OMEGA2_ARGS := --physics 0.3 --physics-t-max 200 --physics-first-interval 20 --p
 # Its one-step distilled sampler (land's warm starts): teacher pairs ~8 min, training ~1 h;
 # then fine-tunes in which the student's samples also pay their dynamics defects (~20 min),
 # and then, in three rounds of ~22 min with a growing defect weight, also their distance to
-# the optimizer's solutions of the training problems; a last round adds problems from the corner
+# the optimizer's solutions of the training problems; a fifth round adds problems from the corner
 # of the paper's box at its widest bounds (T_max ~10, 90 deg gimbal, m_dry ~0.1, T_min ~0.01),
-# which the training set rarely reaches (the shipped student is OPT4's, distilled from the energy
-# model of 2026-12-15: it carries that model's scaled space and draws in it, and this target
-# distills the current model's own).
+# which the training set rarely reaches, and a sixth weights t_f (the shipped student is OPT5's
+# of the energy model of 2026-12-14/15, on today's data/paper-seed1: it carries that model's
+# scaled space and draws in it; this target distills the current model's own; README).
 DISTILL_ARGS := --steps 20000 --batch 256 --seed 0
 PHYSICS_ARGS := --physics 0.1 --steps 6000 --batch 256 --lr 1e-4 --seed 0
 OPT1_ARGS    := --physics 1 --optimum-weight 1 --steps 6000 --batch 256 --lr 3e-4 --seed 0
@@ -60,6 +60,8 @@ OPT2_ARGS    := --physics 3 --optimum-weight 2 --steps 8000 --batch 256 --lr 2e-
 OPT3_ARGS    := --physics 10 --optimum-weight 3 --steps 8000 --batch 256 --lr 2e-4 --seed 0
 CORNER_DATA  := data/corner-seed8
 OPT4_ARGS    := --extra-data $(CORNER_DATA) --physics 10 --optimum-weight 3 --steps 6000 --batch 256 --lr 2e-4 --seed 0
+# and a last one with the t_f row 5-fold (the student's t_f had stayed 2-3 % long; ~18 min)
+OPT5_ARGS    := --extra-data $(CORNER_DATA) --physics 10 --optimum-weight 3 --t-f-weight 5 --steps 3000 --batch 256 --lr 1e-4 --seed 0
 # one training step of the energy model: $(call train_from,FROM,TO,ARGS), resumed when a run exists
 train_from = $(VENV)/bin/trajdiffuser train --data $(DATA) --out $(2) --init-from $(1) $(3) \
 	$$(test -f $(2)/train_state.json && echo --resume)
@@ -121,8 +123,9 @@ model: dataset
 	$(VENV)/bin/trajdiffuser generate --n 4000 --seed 8 --out $(CORNER_DATA) --workers 2 \
 		--distribution configs/widest-bound-corner.json
 	$(call finetune,distilled-opt3,distilled-opt4,$(OPT4_ARGS))
+	$(call finetune,distilled-opt4,distilled-opt5,$(OPT5_ARGS))
 	mkdir -p src/trajdiffuser/models/default/distilled
-	cp $(MODEL_DIR)/distilled-opt4/student.json $(MODEL_DIR)/distilled-opt4/student.safetensors \
+	cp $(MODEL_DIR)/distilled-opt5/student.json $(MODEL_DIR)/distilled-opt5/student.safetensors \
 		src/trajdiffuser/models/default/distilled/
 
 drag-model: install
