@@ -279,6 +279,30 @@ def test_t_f_weight_scales_the_t_f_rows_error(small_store, distilled, tmp_path):
         assert not torch.isclose(plain.loss_on(net, pairs), expected)
 
 
+def test_optimum_t_f_weight_scales_the_t_f_row_of_the_optimum_term_only(small_store, distilled, tmp_path):
+    """optimum_t_f_weight W: the t_f row of the MSE to the optimizer's solution W-fold, the
+    MSE to the teacher as t_f_weight makes it (where the teacher's t_f is biased, the
+    optimum's is the one to learn)."""
+    from trajdiffuser.diffusion.representation import TF_ROW
+
+    model_dir, plain = distilled
+    run = Distiller(_distill_config(small_store, model_dir, tmp_path / "otf", optimum_weight=2.0,
+                                    optimum_t_f_weight=30.0, init_from=str(plain.out)))
+    run.load_pairs()
+    pairs, net = run.train, plain.ema.module.eval()
+    assert pairs.has_optimum.any()
+    with torch.no_grad():
+        pred = student_forward(net, torch.where(plain.mask, pairs.values, pairs.x_T), pairs.cond)
+        w = (~plain.mask).float().expand_as(pred)
+        teacher = ((pred - pairs.x0) ** 2 * w).sum() / w.sum()
+        w_opt = w.clone()
+        w_opt[:, TF_ROW] *= 30.0
+        w_opt = w_opt * pairs.has_optimum.view(-1, 1, 1).float()
+        optimum = ((pred - pairs.optimum) ** 2 * w_opt).sum() / w_opt.sum()
+        torch.testing.assert_close(run.loss_on(net, pairs), teacher + 2.0 * optimum)
+    assert json.loads((plain.out / "student.json").read_text()).get("optimum_t_f_weight") is None
+
+
 @pytest.mark.slow
 def test_the_pair_problems_are_fixed_when_the_first_chunk_is_written(small_store, distilled):
     """A later change of what counts as feasible must not remap chunks to other problems: the

@@ -637,6 +637,8 @@ def _add_distill(sub, fmt) -> None:
     p.add_argument("--optimum-weight", type=_nonneg_float, metavar="W",
                    help="weight of the MSE to the optimizer's solution of each pair's problem, where DATA has one "
                         "(default 0: the teacher's samples only)")
+    p.add_argument("--optimum-t-f-weight", type=_nonneg_float, metavar="W",
+                   help="weight of the t_f row in the MSE to the optimizer's solution (default: --t-f-weight's)")
     p.add_argument("--init-from", type=_nonempty, metavar="DIR",
                    help="start from the student in DIR (an earlier distill OUT of the same teacher) and use its pairs")
     p.add_argument("--extra-data", type=_nonempty, metavar="DATA", action="append", default=[],
@@ -672,7 +674,7 @@ def cmd_distill(args: argparse.Namespace) -> int:
     given = {"steps": args.steps, "batch": args.batch, "lr": args.lr, "seed": args.seed,
              "teacher_steps": args.teacher_steps, "noises": args.noises, "problems": args.problems,
              "physics": args.physics, "t_f_weight": args.t_f_weight, "optimum_weight": args.optimum_weight,
-             "init_from": args.init_from}
+             "optimum_t_f_weight": args.optimum_t_f_weight, "init_from": args.init_from}
     # on --resume an option left out is the run's own (one given differently is refused, but --steps);
     # otherwise DistillConfig's default
     out = DistillConfig(data=args.data, teacher=args.model, out=args.out).out_dir()

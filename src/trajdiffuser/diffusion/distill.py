@@ -85,6 +85,9 @@ class DistillConfig(RunConfig):
     t_f_weight: float = 1.0  # weight of the t_f row in the MSE to the teacher (the defect pulls on it)
     init_from: str | None = None  # a distilled dir of the same teacher: its student starts the run, its pairs serve
     optimum_weight: float = 0.0  # weight of the MSE to the optimizer's solution of the pair's problem (0: off)
+    # weight of the t_f row in that MSE (None: t_f_weight, as in the MSE to the teacher): the
+    # optimum's t_f is the one to learn where the teacher's is biased
+    optimum_t_f_weight: float | None = None
     # more stores whose problems join the pairs (a region of the problem space `data` rarely
     # reaches); their pairs are drawn into OUT/pairs-extra/<store fingerprint>/
     extra_data: tuple[str, ...] = ()
@@ -107,7 +110,7 @@ class DistillConfig(RunConfig):
         return {name: getattr(self, name) for name in PAIR_SETTINGS}
 
 
-RUN_IDENTITY_FIELDS = ("physics", "t_f_weight", "init_from", "optimum_weight")
+RUN_IDENTITY_FIELDS = ("physics", "t_f_weight", "init_from", "optimum_weight", "optimum_t_f_weight")
 # a run saved before these settings existed had their defaults
 RUN_IDENTITY_DEFAULTS = {**{f.name: f.default for f in fields(DistillConfig) if f.name in RUN_IDENTITY_FIELDS},
                          "extra_fingerprints": []}
@@ -246,7 +249,11 @@ class Distiller(TrainingRun):
             weight[:, TF_ROW] *= self.config.t_f_weight
         loss = ((pred - pairs.x0) ** 2 * weight).sum() / weight.sum()
         if self.config.optimum_weight > 0 and pairs.has_optimum.any():
-            w_opt = weight * pairs.has_optimum.view(-1, 1, 1).float()
+            w_opt = weight
+            if self.config.optimum_t_f_weight is not None:
+                w_opt = (~self.mask).float().expand_as(pred).clone()
+                w_opt[:, TF_ROW] *= self.config.optimum_t_f_weight
+            w_opt = w_opt * pairs.has_optimum.view(-1, 1, 1).float()
             loss = loss + self.config.optimum_weight * ((pred - pairs.optimum) ** 2 * w_opt).sum() / w_opt.sum()
         if self.defects is not None:
             sample = torch.where(self.mask, pairs.values, self.teacher.scaler.clip_x0()(pred))  # as draw() returns it
@@ -296,6 +303,7 @@ class Distiller(TrainingRun):
                                        "problems": len(src.problems)} for src in self.sources[1:]]},
                 "train": train_meta,
                 "optimum_weight": self.config.optimum_weight,
+                "optimum_t_f_weight": self.config.optimum_t_f_weight,
                 "physics": None if self.defects is None else {"weight": self.config.physics,
                                                               "t_f_weight": self.config.t_f_weight,
                                                               "group_scales": self.defects.group_scales}}
