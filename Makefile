@@ -50,7 +50,7 @@ OMEGA2_ARGS := --physics 0.3 --physics-t-max 200 --physics-first-interval 20 --p
 # and then, in three rounds of ~22 min with a growing defect weight, also their distance to
 # the optimizer's solutions of the training problems; a fifth round adds problems from the corner
 # of the paper's box at its widest bounds (T_max ~10, 90 deg gimbal, m_dry ~0.1, T_min ~0.01),
-# which the training set rarely reaches, and a sixth weights t_f (the shipped student is OPT5's
+# which the training set rarely reaches, a sixth weights t_f, and a seventh the optimum's t_f (the shipped student is OPT6's
 # of the energy model of 2026-12-14/15, on today's data/paper-seed1: it carries that model's
 # scaled space and draws in it; this target distills the current model's own; README).
 DISTILL_ARGS := --steps 20000 --batch 256 --seed 0
@@ -62,6 +62,9 @@ CORNER_DATA  := data/corner-seed8
 OPT4_ARGS    := --extra-data $(CORNER_DATA) --physics 10 --optimum-weight 3 --steps 6000 --batch 256 --lr 2e-4 --seed 0
 # and a last one with the t_f row 5-fold (the student's t_f had stayed 2-3 % long; ~18 min)
 OPT5_ARGS    := --extra-data $(CORNER_DATA) --physics 10 --optimum-weight 3 --t-f-weight 5 --steps 3000 --batch 256 --lr 1e-4 --seed 0
+# and one with the t_f row 20-fold in the MSE to the optimum only (the teacher's t_f is the less
+# accurate one; the student's t_f error is a spread, not a bias, after OPT5; ~15 min)
+OPT6_ARGS    := --extra-data $(CORNER_DATA) --physics 10 --optimum-weight 3 --optimum-t-f-weight 20 --steps 3000 --batch 256 --lr 1e-4 --seed 0
 # one training step of the energy model: $(call train_from,FROM,TO,ARGS), resumed when a run exists
 train_from = $(VENV)/bin/trajdiffuser train --data $(DATA) --out $(2) --init-from $(1) $(3) \
 	$$(test -f $(2)/train_state.json && echo --resume)
@@ -124,8 +127,9 @@ model: dataset
 		--distribution configs/widest-bound-corner.json
 	$(call finetune,distilled-opt3,distilled-opt4,$(OPT4_ARGS))
 	$(call finetune,distilled-opt4,distilled-opt5,$(OPT5_ARGS))
+	$(call finetune,distilled-opt5,distilled-opt6,$(OPT6_ARGS))
 	mkdir -p src/trajdiffuser/models/default/distilled
-	cp $(MODEL_DIR)/distilled-opt5/student.json $(MODEL_DIR)/distilled-opt5/student.safetensors \
+	cp $(MODEL_DIR)/distilled-opt6/student.json $(MODEL_DIR)/distilled-opt6/student.safetensors \
 		src/trajdiffuser/models/default/distilled/
 
 drag-model: install
