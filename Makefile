@@ -50,9 +50,10 @@ OMEGA2_ARGS := --physics 0.3 --physics-t-max 200 --physics-first-interval 20 --p
 # and then, in three rounds of ~22 min with a growing defect weight, also their distance to
 # the optimizer's solutions of the training problems; a fifth round adds problems from the corner
 # of the paper's box at its widest bounds (T_max ~10, 90 deg gimbal, m_dry ~0.1, T_min ~0.01),
-# which the training set rarely reaches, a sixth weights t_f, and a seventh the optimum's t_f (the shipped student is OPT6's
-# of the energy model of 2026-12-14/15, on today's data/paper-seed1: it carries that model's
-# scaled space and draws in it; this target distills the current model's own; README).
+# which the training set rarely reaches, a sixth weights t_f, and a seventh the optimum's t_f
+# (the shipped student is OPT6's of the energy model of 2026-12-14/15, on today's
+# data/paper-seed1: it carries that model's scaled space and draws in it; this target distills
+# the current model's own; README).
 DISTILL_ARGS := --steps 20000 --batch 256 --seed 0
 PHYSICS_ARGS := --physics 0.1 --steps 6000 --batch 256 --lr 1e-4 --seed 0
 OPT1_ARGS    := --physics 1 --optimum-weight 1 --steps 6000 --batch 256 --lr 3e-4 --seed 0
