@@ -195,15 +195,22 @@ def test_land_uses_the_distilled_sampler_when_the_model_has_one(distilled, teach
 
 @pytest.mark.slow
 def test_distill_cli_and_resume(small_store, teacher, tmp_path, capsys):
+    """The command line's distill, refused over a finished run, resumed with --resume: the
+    options left out (here the extra store) are the run's own."""
+    from trajdiffuser.dataset import GenerateConfig, generate
+
+    extra = tmp_path / "extra"
+    generate(GenerateConfig(n=3, seed=11, out=extra, workers=1))
     out = tmp_path / "cli_student"
-    args = ["distill", "--data", str(small_store.path), "--model", str(teacher), "--out", str(out),
-            "--teacher-steps", "2", "--noises", "2", "--steps", "4", "--batch", "4", "--json"]
+    common = ["distill", "--data", str(small_store.path), "--model", str(teacher), "--out", str(out)]
+    args = common + ["--extra-data", str(extra), "--teacher-steps", "2", "--noises", "2", "--steps", "4",
+                     "--batch", "4", "--json"]
     assert main(args) == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary["step"] == 4 and (out / "student.safetensors").is_file()
     assert main(args) == 2
     assert "pass --resume" in capsys.readouterr().err
-    assert main(args[:-5] + ["--steps", "6", "--batch", "4", "--resume", "--json"]) == 0
+    assert main(common + ["--steps", "6", "--resume", "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["step"] == 6
     assert main(["sample", "--model", str(teacher), "--problem", "none.json", "--sampler", "distilled",
                  "--n", "2", "--out", str(tmp_path / "s.npz")]) == 2

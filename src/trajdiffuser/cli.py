@@ -674,14 +674,15 @@ def cmd_distill(args: argparse.Namespace) -> int:
     given = {"steps": args.steps, "batch": args.batch, "lr": args.lr, "seed": args.seed,
              "teacher_steps": args.teacher_steps, "noises": args.noises, "problems": args.problems,
              "physics": args.physics, "t_f_weight": args.t_f_weight, "optimum_weight": args.optimum_weight,
-             "optimum_t_f_weight": args.optimum_t_f_weight, "init_from": args.init_from}
+             "optimum_t_f_weight": args.optimum_t_f_weight, "init_from": args.init_from,
+             "extra_data": tuple(args.extra_data) or None}
     # on --resume an option left out is the run's own (one given differently is refused, but --steps);
     # otherwise DistillConfig's default
     out = DistillConfig(data=args.data, teacher=args.model, out=args.out).out_dir()
     saved = saved_settings(out, tuple(given)) if args.resume else {}
-    config = DistillConfig(data=args.data, teacher=args.model, out=args.out, device=args.device,
-                           extra_data=tuple(args.extra_data),
-                           **{**saved, **{k: v for k, v in given.items() if v is not None}})
+    settings = {**saved, **{k: v for k, v in given.items() if v is not None}}
+    settings["extra_data"] = tuple(settings.get("extra_data") or ())  # saved as a JSON list
+    config = DistillConfig(data=args.data, teacher=args.model, out=args.out, device=args.device, **settings)
     distiller = Distiller(config, resume=args.resume, overwrite=args.overwrite)
     try:
         with StepsProgress("teacher pairs") as progress:
