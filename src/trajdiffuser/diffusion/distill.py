@@ -243,22 +243,26 @@ class Distiller(TrainingRun):
         `physics` x the sample's mean squared dynamics defect (DefectLoss)."""
         x = torch.where(self.mask, pairs.values, pairs.x_T)
         pred = student_forward(net, x, pairs.cond)
-        weight = (~self.mask).float().expand_as(pred)
-        if self.config.t_f_weight != 1.0:
-            weight = weight.clone()
-            weight[:, TF_ROW] *= self.config.t_f_weight
+        weight = self._entry_weights(pred, self.config.t_f_weight)
         loss = ((pred - pairs.x0) ** 2 * weight).sum() / weight.sum()
         if self.config.optimum_weight > 0 and pairs.has_optimum.any():
-            w_opt = weight
-            if self.config.optimum_t_f_weight is not None:
-                w_opt = (~self.mask).float().expand_as(pred).clone()
-                w_opt[:, TF_ROW] *= self.config.optimum_t_f_weight
+            t_f_weight = self.config.optimum_t_f_weight
+            w_opt = self._entry_weights(pred, self.config.t_f_weight if t_f_weight is None else t_f_weight)
             w_opt = w_opt * pairs.has_optimum.view(-1, 1, 1).float()
             loss = loss + self.config.optimum_weight * ((pred - pairs.optimum) ** 2 * w_opt).sum() / w_opt.sum()
         if self.defects is not None:
             sample = torch.where(self.mask, pairs.values, self.teacher.scaler.clip_x0()(pred))  # as draw() returns it
             loss = loss + self.config.physics * self.defects(sample)
         return loss
+
+    def _entry_weights(self, like: torch.Tensor, t_f_weight: float) -> torch.Tensor:
+        """Weights of the MSE's entries: 1 where the student draws (not inpainted), the t_f row
+        t_f_weight-fold."""
+        weight = (~self.mask).float().expand_as(like)
+        if t_f_weight != 1.0:
+            weight = weight.clone()
+            weight[:, TF_ROW] *= t_f_weight
+        return weight
 
     def _probe_step(self, n: int) -> None:
         """The loss and weight gradients of a training step on n made-up pairs (memory
