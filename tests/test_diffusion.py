@@ -11,6 +11,7 @@ import torch
 
 from trajdiffuser.cli import main
 from trajdiffuser.diffusion import ModelError, TrajDiffuser
+from trajdiffuser.errors import UserError
 from trajdiffuser.diffusion.networks import SMALL_BATCH, EnergyModel, NetConfig, cpu_kernels_for
 from trajdiffuser.diffusion.representation import N_CHANNELS, TF_ROW, TrajectoryScaler, boundary_mask
 from trajdiffuser.sampling_plan import ddim_timesteps
@@ -613,6 +614,83 @@ def test_omega_as_the_integral_of_the_torque_round_trips(small_store):
     np.testing.assert_array_equal(again.rate_map, rate_map)
     assert again.sha256() == sc.sha256() != plain.sha256()
 
+
+
+def test_states_as_the_simulation_of_the_thrust_round_trip(small_store):
+    """With the vehicle's constants the states after node 0 hold their residuals to the
+    simulation of the thrust: zero (to the optimizer's tolerance) on optimizer solutions,
+    exactly invertible, the same through the differentiable decode; a decoded draw follows
+    the dynamics in every interval but the last whatever the network makes of them."""
+    from trajdiffuser.layout import M_ROW
+    from trajdiffuser.optimizer.discretize import node_defects
+    from trajdiffuser.torch_dynamics import Dynamics6DoF
+
+    rec = small_store.read()
+    problems = small_store.problems("converged")
+    vehicle = Dynamics6DoF(problems[0]).constants().numpy()
+    plain = TrajectoryScaler.fit(rec["z"], rec["t_f"], rec["problem"][:, 14:18])
+    sc = plain.with_simulated_states(rec["z"], rec["t_f"], vehicle)
+    x = sc.encode(rec["z"], rec["t_f"])
+    z, t_f = sc.decode(x)
+    np.testing.assert_allclose(z, rec["z"], atol=1e-5)
+    z_torch, _ = sc.decode_differentiable(x.double())
+    np.testing.assert_allclose(z_torch.numpy(), z, atol=1e-9)
+    keep = ~sc.derived()
+    np.testing.assert_array_equal(x.numpy()[:, keep], plain.encode(rec["z"], rec["t_f"]).numpy()[:, keep])
+    derived = torch.as_tensor(sc.derived())
+    assert derived[:14, 1:-1].all() and derived[M_ROW, -1] and derived.sum() == 14 * (sc.K - 2) + 1
+    noisy = x.clone() + 0.3 * torch.randn(x.shape, generator=torch.Generator().manual_seed(0))
+
+    def follows(v):  # every interval but the last follows the dynamics (the metrics' propagation)
+        zs, ts = sc.decode(v)
+        return all(np.abs(node_defects(zi, ti, p)[:-1]).max() < 1e-9 for zi, ti, p in zip(zs, ts, problems))
+    assert follows(sc.clip_x0()(noisy)) and not follows(noisy)
+    mask, values = sc.boundary(problems[:2])
+    inpainted = torch.where(mask, values, noisy[:2])
+    assert follows(inpainted)
+    zb, _ = sc.decode(inpainted)
+    for zi, p in zip(zb, problems[:2]):  # node 0 is the initial state, node K-1 the final conditions
+        np.testing.assert_allclose(zi[:14, 0], p.x0, atol=1e-6)
+        np.testing.assert_allclose(zi[6:10, -1], p.q_f, atol=1e-6)
+    again = TrajectoryScaler.from_arrays(sc.to_arrays())
+    np.testing.assert_array_equal(again.vehicle, vehicle)
+    assert again.sha256() == sc.sha256() != plain.sha256()
+    # trajectories that do not follow the dynamics cannot be simulated: refused
+    bent = rec["z"].copy()
+    bent[:, 0, 5] += 0.01
+    with pytest.raises(ValueError, match="do not follow the equations of motion"):
+        plain.with_simulated_states(bent, rec["t_f"], vehicle)
+    with pytest.raises(ValueError, match="already"):
+        sc.with_simulated_states(rec["z"], rec["t_f"], vehicle)
+
+
+def test_a_fine_tune_into_simulated_states_keeps_its_space_and_draws_dynamical_samples(small_store, trained,
+                                                                                       tmp_path):
+    """`train --init-from DIR --states-from-thrust`: DIR's scaler with the states re-fitted; a
+    resumed run reads it back; its draws, conditioned or not, follow the dynamics in every
+    interval but the last; the rate map cannot be added on top."""
+    from trajdiffuser.diffusion.checkpoint import load_model
+    from trajdiffuser.optimizer.discretize import node_defects
+
+    kw = dict(steps=20, init_from=str(trained[0]), states_from_thrust=True, physics=0.3)
+    first = Trainer(_config(small_store, tmp_path / "st", **kw))
+    first.run(stop_after=10)
+    assert first.scaler.vehicle is not None
+    keep = ~first.scaler.derived()
+    np.testing.assert_array_equal(first.scaler.center[keep], trained[1].scaler.center[keep])
+    resumed = Trainer(_config(small_store, tmp_path / "st", **kw), resume=True)
+    assert resumed.scaler.sha256() == first.scaler.sha256()
+    resumed.run()
+    model = load_model(tmp_path / "st")
+    assert model.scaler.sha256() == first.scaler.sha256()
+    problem = small_store.problems("converged")[0]
+    for condition in (problem, None):
+        s = model.sample(condition, n=2, steps=3)
+        for z, t_f in zip(s.z, s.t_f):
+            assert np.abs(node_defects(z, t_f, problem)[:-1]).max() < 1e-9
+    with pytest.raises(UserError, match="already the simulation"):
+        Trainer(_config(small_store, tmp_path / "both", steps=20, init_from=str(tmp_path / "st"),
+                        omega_from_torque=True))
 
 
 def test_a_fine_tune_into_the_torque_integral_keeps_its_scaled_space_on_resume(small_store, trained, tmp_path):

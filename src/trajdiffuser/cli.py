@@ -573,6 +573,10 @@ def _add_train(sub, fmt) -> None:
     p.add_argument("--omega-from-torque", action="store_const", const=True,
                    help="the angular rate as the integral of the thrust's torque: the omega rows after node 0 "
                         "hold its residual to that integral (zero for this vehicle), in a scaled space of their own")
+    p.add_argument("--states-from-thrust", action="store_const", const=True,
+                   help="the states after node 0 as the simulation of the thrust by the equations of motion: "
+                        "a draw is its thrust, t_f and initial state, and only its last interval can miss the "
+                        "dynamics (what the simulation misses of the final conditions)")
     p.add_argument("--json", action="store_true", help="print the final summary as one JSON object")
     p.set_defaults(func=cmd_train)
 
@@ -597,7 +601,7 @@ def cmd_train(args: argparse.Namespace) -> int:
              "physics": args.physics, "physics_t_max": args.physics_t_max,
              "physics_first_interval": args.physics_first_interval, "physics_chain": args.physics_chain,
              "physics_chain_guidance": args.physics_chain_guidance, "init_from": args.init_from,
-             "omega_from_torque": args.omega_from_torque}
+             "omega_from_torque": args.omega_from_torque, "states_from_thrust": args.states_from_thrust}
     # on --resume an option left out is the run's own (one given differently is refused, but --steps)
     saved = saved_settings(args.out, RESUME_TAKES) if args.resume else {}
     config = TrainConfig(data=args.data, out=args.out, device=args.device,

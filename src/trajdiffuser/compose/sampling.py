@@ -16,8 +16,7 @@ import time
 import numpy as np
 import torch
 
-from ..diffusion.model import (SAMPLE_CHUNK, SampleResult, check_problem_shape, check_projectable, check_sample_count,
-                               impose_boundary)
+from ..diffusion.model import (SAMPLE_CHUNK, SampleResult, check_problem_shape, check_projectable, check_sample_count)
 from ..diffusion.representation import N_CHANNELS
 from ..errors import UserError
 from ..problem import Problem
@@ -52,9 +51,7 @@ def sample_composed(model, energy: Energy, problem: Problem | None, n: int,
         if plan.sampler == "hmc":
             options["leapfrog"] = plan.leapfrog
     x = ENERGY_SAMPLERS[plan.sampler](energy, x, model.schedule, timesteps(model.schedule, plan), **common, **options)
-    z, t_f = model.scaler.decode(x)
-    if problem is not None:
-        impose_boundary(z, problem)
+    z, t_f = model.scaler.decode(x, problem)
     return SampleResult(z, t_f, time.perf_counter() - t0, plan.sampler, plan.steps, problem is not None,
                         _json_stats(stats))
 

@@ -22,8 +22,7 @@ from ..errors import UserError
 from ..problem import Problem
 from ..threads import limited
 from .networks import EnergyModel, NetConfig
-from ..layout import N_ROWS, N_STATE
-from .representation import N_CHANNELS, TrajectoryScaler, boundary_mask, condition_of, final_values
+from .representation import N_CHANNELS, TrajectoryScaler, condition_of
 from ..sampling_plan import SamplingPlan, resolve_plan, timesteps
 from .samplers import EPS_SAMPLERS
 from .schedule import NoiseSchedule, cosine_schedule
@@ -137,10 +136,8 @@ class TrajDiffuser:
         # in chunks: memory stays bounded, and a call of <= SAMPLE_CHUNK samples is one batch
         x = torch.cat([self._reverse(chunk, problem, boundary, plan, generator) for chunk in x.split(SAMPLE_CHUNK)])
         scaler = self.scaler_of(plan)
-        z, t_f = scaler.decode(x)
+        z, t_f = scaler.decode(x, problem if boundary else None)
         stats = {}
-        if problem is not None and boundary:
-            impose_boundary(z, problem)
         if project:
             stats["projection_defects"] = self.project(problem, z, t_f, project, scaler)
         return SampleResult(z, t_f, time.perf_counter() - t0, sampler, steps, problem is not None, stats,
@@ -223,15 +220,6 @@ def check_projectable(problem: Problem | None, project: int) -> None:
     """Refuse, before any sampling, a projection without a problem to project onto."""
     if project and problem is None:
         raise UserError("projecting samples onto the dynamics needs a problem (its boundary values and vehicle)")
-
-
-def impose_boundary(z: np.ndarray, problem: Problem) -> None:
-    """Write the boundary values into physical samples (N, 17, K) exactly, in place (they are
-    inpainted already; this removes the float32 round-off of scaling)."""
-    K = z.shape[2]
-    mask = boundary_mask(K)[:N_ROWS]
-    z[:, :N_STATE, 0] = problem.x0
-    z[:, mask[:, K - 1], K - 1] = final_values(problem)
 
 
 def build(cfg: NetConfig, scaler: TrajectoryScaler, T: int = 1000) -> TrajDiffuser:

@@ -27,6 +27,17 @@ thrust and rate to 0.1 % of the rate's change (docs/journal.md, session 17): the
 entries are fixed at zero (`derived`), inpainted in every draw, conditioned or not. Node K-1's
 rate is the final condition, omega = 0: what the chain of node K-2 misses of it is the last
 interval's defect.
+
+The states as the simulation of the thrust (a scaler with `vehicle`, `train
+--states-from-thrust`): the state rows of nodes 1..K-2, and the mass of node K-1, hold the
+residual of each node to its predecessor propagated over the interval by the equations of
+motion (x_k+1 - F(x_k, u_k, u_k+1), the sample metrics' own propagation), zero to 1e-6 in the
+optimizer's solutions; they are fixed at zero (`derived`) like the rate's residuals above. A
+draw is then its thrust, t_f and node 0, and its states are their simulation from node 0
+(torch_dynamics.rollout): every interval follows the dynamics but the last, which holds what
+the simulation misses of the final conditions (node K-1's r, v, q, omega, inpainted). The
+network no longer has to reproduce any integral of its own thrust (docs/journal.md, session
+20: the attitude's double integral of the torque was the defect it could not learn).
 """
 
 from __future__ import annotations
@@ -37,7 +48,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from ..layout import N_ROWS, N_STATE, OMEGA, Q, R, V
+from ..layout import M_ROW, N_ROWS, N_STATE, OMEGA, Q, R, V
 from ..layout import T as T_ROWS
 from ..problem import Problem
 
@@ -59,6 +70,9 @@ BOUNDS_MARGIN = 0.1
 # the largest residual of the rate to the torque integral (non-dimensional rate) on the data that
 # lets the representation fix it at zero (the optimizer's solutions of this vehicle: 2e-8)
 RESIDUAL_TOLERANCE = 1e-6
+# the largest residual of a node to its propagated predecessor on the data that lets the states
+# be simulated instead of drawn (the optimizer's solutions: 1e-6, its convergence tolerance)
+STATE_RESIDUAL_TOLERANCE = 1e-5
 
 
 @dataclass(frozen=True)
@@ -74,6 +88,9 @@ class TrajectoryScaler:
     # (3, 3) J^-1 [r_T]x: the omega rows of nodes 1..K-1 hold the rate's residual to the
     # integral of the torque (module docstring); None: they hold omega
     rate_map: np.ndarray | None = None
+    # (16,) the vehicle constants of torch_dynamics.Dynamics6DoF (g, alpha_m, r_T, J): the
+    # states after node 0 are the simulation of the thrust (module docstring); None: drawn
+    vehicle: np.ndarray | None = None
 
     @property
     def K(self) -> int:
@@ -91,6 +108,8 @@ class TrajectoryScaler:
         other entry as it was, so a network trained here can be fine-tuned into it."""
         if self.rate_map is not None:
             raise ValueError("the omega rows already hold residuals to the torque integral")
+        if self.vehicle is not None:
+            raise ValueError("the states are already the simulation of the thrust")
         worst = float(np.nanmax(np.abs(rates_to_residuals(z, t_f, rate_map)[:, OMEGA, 1:]), initial=0.0))
         if worst > RESIDUAL_TOLERANCE:
             raise ValueError(f"the rate is not the integral of the torque on these trajectories (residual up to "
@@ -102,9 +121,30 @@ class TrajectoryScaler:
                                 self.limit_center, self.limit_scale, np.where(derived, 0.0, self.lo),
                                 np.where(derived, 0.0, self.hi), np.asarray(rate_map, dtype=np.float64))
 
+    def with_simulated_states(self, z: np.ndarray, t_f: np.ndarray, vehicle: np.ndarray) -> "TrajectoryScaler":
+        """This scaled space with the states after node 0 simulated from the thrust (module
+        docstring; vehicle: Dynamics6DoF.constants()), which (z, t_f) must follow to
+        STATE_RESIDUAL_TOLERANCE; every other entry as it was (a rate-map scaler's omega rows
+        included: they are simulated too), so a network trained here can be fine-tuned into it."""
+        if self.vehicle is not None:
+            raise ValueError("the states are already the simulation of the thrust")
+        vehicle = np.asarray(vehicle, dtype=np.float64)
+        residual = _state_residuals(np.asarray(z, float), np.asarray(t_f, float), vehicle)
+        derived = _simulated(self.K)
+        worst = float(np.nanmax(np.abs(residual[:, derived[:N_ROWS]]), initial=0.0))
+        if worst > STATE_RESIDUAL_TOLERANCE:
+            raise ValueError(f"these trajectories do not follow the equations of motion of their vehicle (a node "
+                             f"differs from its propagated predecessor by up to {worst:.2g}); keep the states drawn")
+        return TrajectoryScaler(np.where(derived, 0.0, self.center), np.where(derived, 1.0, self.scale),
+                                self.limit_center, self.limit_scale, np.where(derived, 0.0, self.lo),
+                                np.where(derived, 0.0, self.hi), vehicle=vehicle)
+
     def derived(self) -> np.ndarray:
         """(18, K) bool: the entries this representation fixes whatever the problem (the rate's
-        residuals to the torque integral, zero), inpainted in every draw and in no loss."""
+        residuals to the torque integral, or the states' to their simulation: zero), inpainted
+        in every draw and in no loss."""
+        if self.vehicle is not None:
+            return _simulated(self.K)
         mask = np.zeros(self.center.shape, dtype=bool)
         if self.rate_map is not None:
             mask[OMEGA, 1:] = True
@@ -116,6 +156,8 @@ class TrajectoryScaler:
                   "scaler.lo": self.lo, "scaler.hi": self.hi}
         if self.rate_map is not None:
             arrays["scaler.rate_map"] = self.rate_map
+        if self.vehicle is not None:
+            arrays["scaler.vehicle"] = self.vehicle
         return arrays
 
     def to_tensors(self) -> dict[str, torch.Tensor]:
@@ -129,10 +171,10 @@ class TrajectoryScaler:
 
     @classmethod
     def from_arrays(cls, arrays: dict[str, np.ndarray]) -> "TrajectoryScaler":
-        rate_map = arrays.get("scaler.rate_map")
+        optional = {k: np.asarray(arrays[f"scaler.{k}"], dtype=np.float64)
+                    for k in ("rate_map", "vehicle") if f"scaler.{k}" in arrays}
         return cls(*(np.asarray(arrays[f"scaler.{k}"], dtype=np.float64)
-                     for k in ("center", "scale", "limit_center", "limit_scale", "lo", "hi")),
-                   rate_map=None if rate_map is None else np.asarray(rate_map, dtype=np.float64))
+                     for k in ("center", "scale", "limit_center", "limit_scale", "lo", "hi")), **optional)
 
     def sha256(self) -> str:
         """The identity of this scaled space: the SHA-256 of the float64 arrays, by name (a
@@ -155,6 +197,8 @@ class TrajectoryScaler:
         """Physical (N, 17, K), (N,) -> scaled images (N, 18, K), float32."""
         if self.rate_map is not None:
             z = rates_to_residuals(z, t_f, self.rate_map)
+        if self.vehicle is not None:
+            z = _state_residuals(np.asarray(z, float), np.asarray(t_f, float), self.vehicle)
         img = np.concatenate([z, np.repeat(np.asarray(t_f, float).reshape(-1, 1, 1), self.K, axis=2)], axis=1)
         return torch.as_tensor((img - self.center) / self.scale, dtype=torch.float32)
 
@@ -166,14 +210,24 @@ class TrajectoryScaler:
         z, t_f = img[:, :N_ROWS, :], img[:, TF_ROW, :].mean(dim=1)
         if self.rate_map is not None:
             z = residuals_to_rates(z, t_f, torch.as_tensor(self.rate_map, dtype=x.dtype, device=x.device))
+        if self.vehicle is not None:
+            z = simulate_states(z, t_f, self.vehicle)
         return z, t_f
 
-    def decode(self, x: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
-        """Scaled images (N, 18, K) -> physical z (N, 17, K) and t_f (N,), float64."""
+    def decode(self, x: torch.Tensor, problem: Problem | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Scaled images (N, 18, K) -> physical z (N, 17, K) and t_f (N,), float64; with the
+        problem they were drawn for, its boundary values written exactly (they are inpainted
+        already: this removes the float32 round-off of scaling) before the derived entries are
+        reconstructed, so that a simulation starts from the exact initial state."""
         img = x.detach().cpu().double().numpy() * self.scale + self.center
         z, t_f = img[:, :N_ROWS, :], img[:, TF_ROW, :].mean(axis=1)
+        if problem is not None:
+            impose_boundary(z, problem)
         if self.rate_map is not None:
             z = residuals_to_rates(torch.as_tensor(z), torch.as_tensor(t_f), torch.as_tensor(self.rate_map)).numpy()
+        if self.vehicle is not None:
+            with torch.no_grad():
+                z = simulate_states(torch.as_tensor(z), torch.as_tensor(t_f), self.vehicle).numpy()
         return z, t_f
 
     # --- conditions --------------------------------------------------------------------
@@ -198,13 +252,14 @@ class TrajectoryScaler:
         conditions and the entries the representation fixes (derived)."""
         K = self.K
         derived = self.derived()
+        final = boundary_mask(K)[:, K - 1]
         mask = boundary_mask(K) | derived
         values = np.zeros((len(problems), N_CHANNELS, K))
         for i, p in enumerate(problems):
             values[i, :, :] = self.center  # scaled value 0 where unknown
             values[i][derived] = 0.0  # a residual to the torque integral: zero
             values[i, :N_STATE, 0] = p.x0
-            values[i, :, K - 1][mask[:, K - 1]] = final_values(p)
+            values[i, :, K - 1][final] = final_values(p)
         scaled = (values - self.center) / self.scale
         return torch.as_tensor(mask), torch.as_tensor(scaled, dtype=torch.float32)
 
@@ -259,6 +314,36 @@ def residuals_to_rates(z: torch.Tensor, t_f: torch.Tensor, rate_map: torch.Tenso
     return torch.cat([z[:, :OMEGA.start], omega, z[:, OMEGA.stop:]], dim=1)
 
 
+def _simulated(K: int) -> np.ndarray:
+    """(18, K) bool: the entries that hold a state's residual to its simulation (module
+    docstring): every state row of nodes 1..K-2, and the mass of node K-1 (free at the end)."""
+    mask = np.zeros((N_CHANNELS, K), dtype=bool)
+    mask[:N_STATE, 1:K - 1] = True
+    mask[M_ROW, K - 1] = True
+    return mask
+
+
+def _state_residuals(z: np.ndarray, t_f: np.ndarray, vehicle: np.ndarray) -> np.ndarray:
+    """Physical (N, 17, K) -> the same with the simulated entries (_simulated) replaced by the
+    residuals x_k+1 - F(x_k, u_k, u_k+1) (torch_dynamics.residuals); NaN rows stay NaN."""
+    from ..optimizer.discretize import DEFAULT_SUBSTEPS
+    from ..torch_dynamics import Dynamics6DoF, residuals
+
+    with torch.no_grad():
+        return residuals(torch.as_tensor(z, dtype=torch.float64), torch.as_tensor(t_f, dtype=torch.float64),
+                         Dynamics6DoF.from_constants(vehicle), DEFAULT_SUBSTEPS).numpy()
+
+
+def simulate_states(z: torch.Tensor, t_f: torch.Tensor, vehicle: np.ndarray) -> torch.Tensor:
+    """The inverse of _state_residuals, differentiable (torch_dynamics.rollout), with the RK4
+    steps of the sample metrics and the optimizer's check (optimizer/discretize.py), so that a
+    simulated interval has no defect by their measure."""
+    from ..optimizer.discretize import DEFAULT_SUBSTEPS
+    from ..torch_dynamics import Dynamics6DoF, rollout
+
+    return rollout(z, t_f, Dynamics6DoF.from_constants(vehicle), DEFAULT_SUBSTEPS)
+
+
 def robust_center_scale(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per column of x (n, d): the median and the interquartile range (25-75 %, linear
     interpolation), with a zero range read as 1, which is what scikit-learn's RobustScaler
@@ -289,6 +374,14 @@ def boundary_mask(K: int) -> np.ndarray:
         mask[rows, K - 1] = True
     mask[15:17, K - 1] = True  # final thrust along body e1: T_2 = T_3 = 0
     return mask
+
+
+def impose_boundary(z: np.ndarray, problem: Problem) -> None:
+    """Write the boundary values into physical trajectories (N, 17, K) exactly, in place."""
+    K = z.shape[2]
+    mask = boundary_mask(K)[:N_ROWS]
+    z[:, :N_STATE, 0] = problem.x0
+    z[:, mask[:, K - 1], K - 1] = final_values(problem)
 
 
 def final_values(problem: Problem) -> np.ndarray:

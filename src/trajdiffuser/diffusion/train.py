@@ -87,6 +87,9 @@ class TrainConfig(RunConfig):
     # the omega rows of nodes 1..K-1 as residuals to the integral of the torque
     # (representation.py): a new scaled space for those rows, the others kept (init_from's too)
     omega_from_torque: bool = False
+    # the states after node 0 as the simulation of the thrust (representation.py): a new scaled
+    # space for them, every other entry kept (init_from's too)
+    states_from_thrust: bool = False
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -203,8 +206,10 @@ class Trainer(TrainingRun):
         initial = None
         if config.init_from is not None and state is None:
             initial = load_model(config.init_from)
-        if self.rows is not None and config.omega_from_torque:
-            raise UserError("--omega-from-torque: a partial model keeps the scaled space of the model it composes with")
+        for flag, on in (("--omega-from-torque", config.omega_from_torque),
+                         ("--states-from-thrust", config.states_from_thrust)):
+            if self.rows is not None and on:
+                raise UserError(f"{flag}: a partial model keeps the scaled space of the model it composes with")
         if state is not None:  # the run's own scaled space, whatever it was made from
             self.scaler = load_model(out).scaler
         else:
@@ -219,6 +224,8 @@ class Trainer(TrainingRun):
                     self.scaler = self.scaler.with_rate_map(train["z"], train["t_f"], rate_map)
                 except ValueError as exc:
                     raise UserError(f"--omega-from-torque: {exc}") from None
+            if config.states_from_thrust and self.scaler.vehicle is None:
+                self.scaler = self._simulated_space(config, train)
         self.net_cfg = (NetConfig.from_dict(state["json"]["net"]) if state is not None
                         else initial.config if initial is not None else config.net_config(K, self.rows))
         self.train, self.val = (_tensors(split, self.scaler, self.device, self.net_cfg.cond_state) for split in (train, val))
@@ -244,6 +251,17 @@ class Trainer(TrainingRun):
             self.loss_rows = torch.zeros_like(self.loss_rows)
             self.loss_rows[list(self.rows)] = True
         self._check_memory()
+
+    def _simulated_space(self, config: TrainConfig, train: dict) -> TrajectoryScaler:
+        """The scaler with the states simulated from the thrust, by the store's vehicle."""
+        from ..dataset import TrajectoryStore
+        from ..torch_dynamics import Dynamics6DoF
+
+        vehicle = Dynamics6DoF(TrajectoryStore.open(config.data).problems("converged")[0]).constants().numpy()
+        try:
+            return self.scaler.with_simulated_states(train["z"], train["t_f"], vehicle)
+        except ValueError as exc:
+            raise UserError(f"--states-from-thrust: {exc}") from None
 
     def loss_on(self, net: EnergyModel, x0: torch.Tensor, cond: torch.Tensor, g: torch.Generator,
                 create_graph: bool) -> torch.Tensor:

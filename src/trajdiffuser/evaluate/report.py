@@ -605,7 +605,9 @@ def _variant_name(name: str) -> str:
 def _quality_section(r: dict[str, Any], out: Path) -> Section:
     q = r["samples"]
     groups = list(q["dynamics_violation"])
-    rows = [[GROUP_NAMES.get(g, g), v["diffusion_mean"], v["straight_line_mean"], v["ratio"], v["meets_target"]]
+    last = q.get("last_interval", {})  # reports written before it was measured have none
+    rows = [[GROUP_NAMES.get(g, g), v["diffusion_mean"], v["straight_line_mean"], v["ratio"], v["meets_target"],
+             last.get(g, {}).get("vs_straight_line_mean")]
             for g, v in q["dynamics_violation"].items()]
     t = q["t_f_relative_error"]
     n = q["n_problems"] * q["samples_per_problem"]
@@ -635,13 +637,15 @@ def _quality_section(r: dict[str, Any], out: Path) -> Section:
     from .samples import VIOLATION_RATIO_TARGET
 
     table1 = _table(["state group", "TrajDiffuser sample", "straight-line guess", "ratio",
-                     f"ratio ≤ {_num(VIOLATION_RATIO_TARGET)}"], rows,
+                     f"ratio ≤ {_num(VIOLATION_RATIO_TARGET)}", "last interval ÷ straight line"], rows,
                     ident="violation", short="Dynamics violation per state group",
                     caption="Dynamics violation of TrajDiffuser's samples per state group: mean of "
                             "|x<sub>k+1</sub> − F(x<sub>k</sub>, u; t<sub>f</sub>)| over samples and intervals "
                             "(each sample propagated with its problem's constants), against the straight-line "
                             f"guess of the same problems; the target is a ratio ≤ {_num(VIOLATION_RATIO_TARGET)} "
-                            "in every group.")
+                            "in every group. The last column is the samples' mean over the last interval alone "
+                            "(into the final conditions), in units of the straight line's mean per interval: "
+                            "where the states are simulated from the thrust, all of a sample's defect is there.")
     table2 = _table(["sampling", *(GROUP_NAMES.get(g, g) for g in groups), _H("median t<sub>f</sub> error")], variants,
                     ident="variants", short="Violation ratio by sampler",
                     caption="Violation ratio (sample / straight-line guess) per state group, and the median "

@@ -96,6 +96,7 @@ def evaluate_samples(model, data: str | Path, out_dir: str | Path, n_problems: i
                                "fraction_within_target": float(np.mean(tf_errors_a <= T_F_TARGET))},
         "t_f_target_met": bool(np.median(tf_errors_a) <= T_F_TARGET),
         "first_interval": first_interval_ratio(sample_defects, G),
+        "last_interval": last_interval_summary(sample_groups, guess_groups),
         # per-entry std in the model's scaled units: of one problem's draws (mean over problems)
         # and of the optima across the problems; conditioning should make the first far smaller
         "spread": {"draws_per_problem": float(np.mean(spreads)),
@@ -137,6 +138,21 @@ def first_interval_ratio(sample_defects: list[np.ndarray], guess_defects: np.nda
     median = float(np.median(ratios)) if ratios else None
     return {"median": median, "max": float(np.max(ratios)) if ratios else None, "target": FIRST_INTERVAL_TARGET,
             "meets_target": bool(median is not None and median <= FIRST_INTERVAL_TARGET)}
+
+
+def last_interval_summary(sample_groups: dict[str, np.ndarray], guess_groups: dict[str, np.ndarray]) -> dict:
+    """The last interval (node K-2 to the final conditions) per state group: the samples' mean
+    defect there in physical units, in units of the straight line's mean per interval, and
+    over the samples' own mean on the other intervals. A model that simulates its states
+    from the thrust (representation.py) has all its defect here: what its simulation misses
+    of the final conditions, so it is reported beside the mean over intervals."""
+    out = {}
+    for g in STATE_GROUPS:
+        last, others = _nanmean(sample_groups[g][:, -1]), _nanmean(sample_groups[g][:, :-1])
+        line = _nanmean(guess_groups[g])
+        out[g] = {"mean": last, "vs_straight_line_mean": last / line if last is not None and line else None,
+                  "vs_other_intervals": last / others if last is not None and others else None}
+    return out
 
 
 def _nanmean(values: np.ndarray) -> float | None:

@@ -2,7 +2,7 @@
 
 kernels.py is the one source of the kernels. Run through numba's JIT, a process pays ~0.3 s
 to import numba and ~0.25 s to load the cached machine code at its first solve: most of the
-start-up of `trajdiffuser solve` (0.1 s of solving). `make install` compiles the two entry
+start-up of `trajdiffuser solve` (0.1 s of solving). `make install` compiles the entry
 kernels once, ahead of time, into an extension module beside this file (numba.pycc: the
 same numba compiler, no numba at run time); `load_kernels` takes it when it was built from
 the current kernels.py (a SHA-256 beside it says so), else the JIT kernels. The results are
@@ -26,7 +26,7 @@ STAMP = HERE / f"{MODULE}.sha256"  # the SHA-256 of the kernels.py the module wa
 # the entry kernels' signatures: C-contiguous float64 arrays (discretize.py makes them so)
 _ARGS = "(f8[:,::1], f8[:,::1], f8, i8, f8[::1], f8, f8[::1], f8[:,::1], f8[:,::1])"
 SIGNATURES = {"foh_discretize": "Tuple((f8[:,:,::1], f8[:,::1], f8[:,::1]))" + _ARGS,
-              "foh_propagate": "f8[:,::1]" + _ARGS}
+              "foh_propagate": "f8[:,::1]" + _ARGS, "foh_rollout": "f8[:,::1]" + _ARGS}
 
 
 def source_hash() -> str:

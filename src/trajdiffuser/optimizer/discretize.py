@@ -71,6 +71,12 @@ def propagate_intervals(X: np.ndarray, U: np.ndarray, sigma: float, veh: Vehicle
     return kernels.foh_propagate(X, U, float(sigma), int(substeps), *_vehicle_args(veh))
 
 
+def rollout_states(X: np.ndarray, U: np.ndarray, sigma: float, veh: Vehicle,
+                   substeps: int = DEFAULT_SUBSTEPS) -> np.ndarray:
+    """The chain of interval propagations from node 0 plus residuals (14 x K): kernels.foh_rollout."""
+    return kernels.foh_rollout(_f64(X), _f64(U), float(sigma), int(substeps), *_vehicle_args(veh))
+
+
 def node_defects(z: np.ndarray, t_f: float, problem) -> np.ndarray:
     """(K-1, 14) dynamics errors of a trajectory z (17 x K) over its own t_f: node k+1 minus
     node k propagated under the first-order-hold thrust (d_k = x_{k+1} - F(x_k, u_k, u_{k+1}));

@@ -361,3 +361,23 @@ def foh_propagate(X, U, sigma, substeps, g, alpha_m, r_T, J, J_inv):
         _state_interval(x_end[k], U[:, k].copy(), U[:, k + 1].copy(), sigma, dtau, substeps,
                         g, alpha_m, r_T, J, J_inv)
     return x_end
+
+
+@_jit
+def foh_rollout(X, U, sigma, substeps, g, alpha_m, r_T, J, J_inv):
+    """The chain x_k+1 = F(x_k, u_k, u_k+1) + d_k (14 x K): X holds node 0's state and, in
+    columns 1..K-1, the residuals d_k, except that column K-1's rows 0..12 (r, v, q, omega) are
+    the final state itself, kept as it is; its mass is the chain's (torch_dynamics.rollout)."""
+    K = X.shape[1]
+    dtau = 1.0 / (K - 1)
+    out = np.empty((N_STATE, K))
+    x = X[:, 0].copy()
+    out[:, 0] = x
+    for k in range(K - 1):
+        _state_interval(x, U[:, k].copy(), U[:, k + 1].copy(), sigma, dtau, substeps, g, alpha_m, r_T, J, J_inv)
+        for i in range(N_STATE):
+            x[i] += X[i, k + 1]
+        out[:, k + 1] = x
+    for i in range(N_STATE - 1):
+        out[i, K - 1] = X[i, K - 1]
+    return out
