@@ -136,6 +136,36 @@ def test_load_drag_model_refuses_what_cannot_compose(drag_model_dir, model, tmp_
         load_drag_model(tmp_path / "shifted", model)
 
 
+def test_a_drag_model_is_read_through_physical_units_beside_simulated_states(drag_model_dir, model):
+    """Beside a model whose image holds no states (simulated from the thrust), the drag model
+    reads the decoded sample in its own scaled space: its energy is its network's on that
+    image, and its gradient reaches the thrust through the simulation."""
+    from trajdiffuser.compose.drag import drag_energy
+    from trajdiffuser.diffusion.model import TrajDiffuser as Model
+    from trajdiffuser.optimizer import solve
+    from trajdiffuser.torch_dynamics import Dynamics6DoF
+
+    problem = sample_problem(2, 1)
+    solution = solve(problem)
+    sim_scaler = model.scaler.__class__(model.scaler.center, model.scaler.scale, model.scaler.limit_center,
+                                        model.scaler.limit_scale, model.scaler.lo, model.scaler.hi)
+    sim_scaler = sim_scaler.with_simulated_states(solution.trajectory.z[None], np.array([solution.t_f]),
+                                                  Dynamics6DoF(problem).constants().numpy())
+    partner = Model(model.net, sim_scaler, model.schedule)
+    drag = load_drag_model(drag_model_dir, partner)  # another scaled space, accepted: read through units
+    x = sim_scaler.encode(solution.trajectory.z[None], np.array([solution.t_f])).repeat(2, 1, 1)
+    x[1, 14:17] += 0.1
+    t = torch.full((2,), 50)
+    energy = drag_energy(drag, partner, 2)
+    seen = drag.scaler.encode(*sim_scaler.decode(x))
+    expected = ModelEnergy(drag, drag.condition(None, 2)).energy(seen, t)
+    torch.testing.assert_close(energy.energy(x, t), expected, rtol=1e-4, atol=1e-5)
+    eps = energy.eps(x, t)
+    assert torch.all(eps[:, 14:17].abs().sum(dim=(1, 2)) > 0)  # the thrust, through the simulation
+    # beside a model that holds its states it reads the image itself, as before
+    assert drag_energy(drag, model, 2).view is None and energy.view is not None
+
+
 def _shipped_dir():
     from trajdiffuser.diffusion.checkpoint import SHIPPED_MODEL
 

@@ -594,6 +594,8 @@ def test_omega_as_the_integral_of_the_torque_round_trips(small_store):
     np.testing.assert_allclose(t_f, rec["t_f"], rtol=1e-6)
     z_torch, _ = sc.decode_differentiable(x.double())
     np.testing.assert_allclose(z_torch.numpy(), z, atol=1e-9)
+    again_x = sc.encode_differentiable(torch.as_tensor(rec["z"]), torch.as_tensor(rec["t_f"]))
+    np.testing.assert_allclose(again_x.numpy(), x.numpy(), atol=1e-5)
     # the other entries keep their scaled values (a fine-tune starts in the same space)
     keep = ~sc.derived()
     np.testing.assert_array_equal(x.numpy()[:, keep], plain.encode(rec["z"], rec["t_f"]).numpy()[:, keep])

@@ -94,12 +94,16 @@ class ModelEnergy(Energy):
     `model` is a TrajDiffuser (its .net is used) or a bare EnergyModel.
     `guidance` w: the classifier-free guided energy (1 + w) E(x, t, c) - w E(x, t, 0)
     (EnergyModel.energy; rows with c = 0 unchanged), itself an energy, so it composes as any.
+    `view`: a differentiable map from the composed image to this model's own (a model trained
+    in another scaled space: compose/drag.py); None, the same image.
     """
 
-    def __init__(self, model, cond: torch.Tensor, guidance: float = 0.0) -> None:
+    def __init__(self, model, cond: torch.Tensor, guidance: float = 0.0,
+                 view: Callable[[torch.Tensor], torch.Tensor] | None = None) -> None:
         self.net = getattr(model, "net", model)
         self.cond = cond
         self.guidance = float(guidance)
+        self.view = view
 
     @classmethod
     def for_problem(cls, model, problem, n: int, guidance: float = 0.0) -> ModelEnergy:
@@ -109,6 +113,8 @@ class ModelEnergy(Energy):
         cond = self.cond.to(dtype=x.dtype, device=x.device)
         if cond.shape[0] == 1 and x.shape[0] != 1:
             cond = cond.expand(x.shape[0], -1)
+        if self.view is not None:
+            x = self.view(x)
         return self.net.energy(x, t, cond, self.guidance) / self.net.sigma.to(x)[t]
 
 

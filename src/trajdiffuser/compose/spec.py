@@ -224,7 +224,7 @@ class _Builder:
         return ConstraintEnergy(g, self.model.scaler, lam=lam, negate=satisfied, cap=None if cap == "none" else cap)
 
     def drag(self, spec: dict, where: str) -> Energy:
-        from .drag import load_drag_model
+        from .drag import drag_energy, load_drag_model
 
         self.uses_drag = True
         if "model" in spec:
@@ -232,7 +232,7 @@ class _Builder:
         else:
             drag = self.drag_model or load_drag_model(None, self.model)
             self.drag_model = drag
-        return ModelEnergy(drag, drag.condition(None, self.n))
+        return drag_energy(drag, self.model, self.n)
 
     def constraint(self, name: str, spec: dict, where: str):
         p = self.problem

@@ -202,6 +202,21 @@ class TrajectoryScaler:
         img = np.concatenate([z, np.repeat(np.asarray(t_f, float).reshape(-1, 1, 1), self.K, axis=2)], axis=1)
         return torch.as_tensor((img - self.center) / self.scale, dtype=torch.float32)
 
+    def encode_differentiable(self, z: torch.Tensor, t_f: torch.Tensor) -> torch.Tensor:
+        """`encode` in torch, keeping the autograd graph (a model read through physical units,
+        compose/drag.py); not for a space whose states are simulated."""
+        if self.vehicle is not None:
+            raise ValueError("encode_differentiable is not for a scaled space whose states are simulated")
+        if self.rate_map is not None:
+            rate_map = torch.as_tensor(self.rate_map, dtype=z.dtype, device=z.device)
+            steps = _torque_increments(z[:, T_ROWS, :], t_f, rate_map, torch)
+            residual = z[:, OMEGA, 1:] - z[:, OMEGA, :-1] - steps
+            omega = torch.cat([z[:, OMEGA, :1], residual], dim=2)
+            z = torch.cat([z[:, :OMEGA.start], omega, z[:, OMEGA.stop:]], dim=1)
+        img = torch.cat([z, t_f.reshape(-1, 1, 1).expand(-1, 1, self.K)], dim=1)
+        return (img - torch.as_tensor(self.center, dtype=z.dtype, device=z.device)) \
+            / torch.as_tensor(self.scale, dtype=z.dtype, device=z.device)
+
     def decode_differentiable(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Scaled images (N, 18, K) -> physical z (N, 17, K) and t_f (N,) in x's dtype and
         device, keeping the autograd graph (for losses and energies in physical units)."""

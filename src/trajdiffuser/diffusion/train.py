@@ -165,8 +165,20 @@ def image_rows(groups: list[str]) -> tuple[int, ...]:
     return tuple(i for name in groups for i in range(GROUPS[name].start, GROUPS[name].stop))
 
 
-def _partial_model_scaler(config: TrainConfig) -> TrajectoryScaler:
-    return load_model(config.scaler_from).scaler
+def _scaler_from(config: TrainConfig, partial: bool) -> TrajectoryScaler:
+    """--scaler-from's scaled space (a partial model's default: the shipped model's). A partial
+    model reads r, v and T as they are, so where the shipped model's image holds no states
+    (simulated from the thrust, representation.py) it takes the shipped drag model's space,
+    and compose/drag.py reads it through physical units."""
+    from ..models import SHIPPED_DRAG_MODEL
+
+    scaler = load_model(config.scaler_from).scaler
+    if not (partial and scaler.vehicle is not None):
+        return scaler
+    if config.scaler_from is not None:
+        raise UserError(f"--scaler-from {config.scaler_from}: its image holds no states (they are simulated from "
+                        "the thrust); a partial model needs one that holds them, e.g. src/trajdiffuser/models/drag")
+    return load_model(SHIPPED_DRAG_MODEL).scaler
 
 
 def _tensors(split: dict, scaler: TrajectoryScaler, device: str, cond_state: bool) -> TrainingData:
@@ -214,7 +226,7 @@ class Trainer(TrainingRun):
             self.scaler = load_model(out).scaler
         else:
             self.scaler = (initial.scaler if initial is not None
-                           else _partial_model_scaler(config) if self.rows is not None or config.scaler_from
+                           else _scaler_from(config, self.rows is not None) if self.rows is not None or config.scaler_from
                            else TrajectoryScaler.fit(train["z"], train["t_f"], train["limits"]))
             if config.omega_from_torque and self.scaler.rate_map is None:
                 from ..dataset import TrajectoryStore
