@@ -695,6 +695,29 @@ def test_a_fine_tune_into_simulated_states_keeps_its_space_and_draws_dynamical_s
                         omega_from_torque=True))
 
 
+def test_physics_at_the_estimates_t_f_and_the_t_f_weight_change_the_training_loss_only(small_store, trained,
+                                                                                       tmp_path):
+    """--physics-estimate-t-f propagates the estimate at its own t_f (not the example's), and
+    --t-f-weight weights the t_f row of a training step's denoising loss; validation is the
+    plain denoising loss either way."""
+    def losses(**kw):
+        trainer = Trainer(_config(small_store, tmp_path / str(len(kw)) / "x", steps=20, init_from=str(trained[0]),
+                                  physics=1.0, **kw))
+        idx = torch.arange(min(6, trainer.n_train))
+        out = []
+        for create_graph in (True, False):
+            g = torch.Generator().manual_seed(3)
+            out.append(float(trainer.loss_on(trainer.net, trainer.train.x[idx], trainer.train.cond[idx], g,
+                                             create_graph=create_graph)))
+        return out
+    plain, estimate, weighted = losses(), losses(physics_estimate_t_f=True), losses(physics_estimate_t_f=False,
+                                                                                   t_f_weight=5.0)
+    assert plain[0] != estimate[0] and plain[0] != weighted[0]
+    assert plain[1] == estimate[1] == weighted[1]
+    with pytest.raises(UserError, match="t_f_weight"):
+        _config(small_store, tmp_path / "bad", t_f_weight=-1.0)
+
+
 def test_a_fine_tune_into_the_torque_integral_keeps_its_scaled_space_on_resume(small_store, trained, tmp_path):
     """`train --init-from DIR --omega-from-torque`: DIR's scaler with the omega rows re-fitted;
     a resumed run reads its own scaled space back (not a fresh fit of the data)."""

@@ -577,6 +577,10 @@ def _add_train(sub, fmt) -> None:
                    help="the states after node 0 as the simulation of the thrust by the equations of motion: "
                         "a draw is its thrust, t_f and initial state, and only its last interval can miss the "
                         "dynamics (what the simulation misses of the final conditions)")
+    p.add_argument("--physics-estimate-t-f", action="store_const", const=True,
+                   help="the physics terms at the estimate's own t_f (default: the training example's)")
+    p.add_argument("--t-f-weight", type=_nonneg_float, metavar="W",
+                   help="weight of the t_f row in the denoising loss (default 1)")
     p.add_argument("--json", action="store_true", help="print the final summary as one JSON object")
     p.set_defaults(func=cmd_train)
 
@@ -601,7 +605,8 @@ def cmd_train(args: argparse.Namespace) -> int:
              "physics": args.physics, "physics_t_max": args.physics_t_max,
              "physics_first_interval": args.physics_first_interval, "physics_chain": args.physics_chain,
              "physics_chain_guidance": args.physics_chain_guidance, "init_from": args.init_from,
-             "omega_from_torque": args.omega_from_torque, "states_from_thrust": args.states_from_thrust}
+             "omega_from_torque": args.omega_from_torque, "states_from_thrust": args.states_from_thrust,
+             "physics_estimate_t_f": args.physics_estimate_t_f, "t_f_weight": args.t_f_weight}
     # on --resume an option left out is the run's own (one given differently is refused, but --steps)
     saved = saved_settings(args.out, RESUME_TAKES) if args.resume else {}
     config = TrainConfig(data=args.data, out=args.out, device=args.device,

@@ -90,9 +90,17 @@ class TrainConfig(RunConfig):
     # the states after node 0 as the simulation of the thrust (representation.py): a new scaled
     # space for them, every other entry kept (init_from's too)
     states_from_thrust: bool = False
+    # the physics terms at the estimate's own t_f instead of the example's: where the states are
+    # simulated, t_f is part of what lands the simulation (with drawn states it let an
+    # inconsistent estimate move t_f instead: docs/journal.md)
+    physics_estimate_t_f: bool = False
+    # weight of the t_f row in the denoising loss of a training step (validation stays at 1)
+    t_f_weight: float = 1.0
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        if not is_finite(self.t_f_weight, 0):
+            raise UserError(f"t_f_weight must be a finite number >= 0, got {str(self.t_f_weight)[:40]}")
         w, t_max = self.physics, self.physics_t_max
         if not is_finite(w, 0):
             raise UserError(f"physics must be a finite number >= 0, got {str(w)[:40]}")
@@ -296,12 +304,15 @@ class Trainer(TrainingRun):
         x_t = torch.where(known, x0, x_t)
         eps = net.eps(x_t, t, c, create_graph=create_graph)
         weight = ((~known) & self.loss_rows[None]).float()
+        if create_graph and self.config.t_f_weight != 1.0:
+            weight = torch.cat([weight[:, :TF_ROW], weight[:, TF_ROW:] * self.config.t_f_weight], dim=1)
         loss = ((eps - noise) ** 2 * weight).sum() / weight.sum()
         if self.defect is not None and create_graph:  # training steps only: validation stays comparable
             x0_hat = torch.where(known, x0, self.clip((x_t - (1 - ab).sqrt() * eps) / ab.sqrt()))
             # at the example's own t_f: with the estimate's, the term also pulls t_f to where an
             # inconsistent estimate's defect is smallest (measured: t_f error 12.5 -> 24.5 %)
-            x0_hat = torch.cat([x0_hat[:, :TF_ROW], x0[:, TF_ROW:]], dim=1)
+            if not self.config.physics_estimate_t_f:
+                x0_hat = torch.cat([x0_hat[:, :TF_ROW], x0[:, TF_ROW:]], dim=1)
             weight = ab.view(-1)
             if self.config.physics_t_max is not None:
                 weight = weight * (t < self.config.physics_t_max).float()
@@ -331,7 +342,8 @@ class Trainer(TrainingRun):
             eps = net.eps(x, steps_of(x, i), cc, create_graph=True, guidance=self.config.physics_chain_guidance)
             x = ddim_step(x, eps, self.schedule, i, steps[j + 1] if j + 1 < len(steps) else None, clip_x0=self.clip)
             x = torch.where(kc, x0c, x)
-        x = torch.cat([x[:, :TF_ROW], x0c[:, TF_ROW:]], dim=1)
+        if not self.config.physics_estimate_t_f:
+            x = torch.cat([x[:, :TF_ROW], x0c[:, TF_ROW:]], dim=1)
         return self.defect.per_sample(x, self.config.physics_first_interval).mean()
 
     # --- the model's parts of the training loop ------------------------------------------
