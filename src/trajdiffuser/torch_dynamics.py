@@ -109,10 +109,11 @@ def rollout(z: torch.Tensor, t_f: torch.Tensor, f: Dynamics6DoF, substeps: int =
     which z holds as they are (the final conditions): what the chain misses of them is the last
     interval's defect. The inverse of `residuals`; differentiable.
 
-    The chain is sequential, 4 substeps x (K-1) evaluations of f: in torch that is ~2,000 tiny
-    operations (0.35 s a batch on this CPU), so it runs in the compiled kernels of the
-    optimizer's discretization, and its gradient is the adjoint of their sensitivities (the
-    Jacobians of each interval's RK4 map, exact for an explicit Runge-Kutta method)."""
+    The chain is sequential, 4 x substeps evaluations of f per interval: in torch that is
+    ~10,000 tiny operations (0.35 s a batch on this CPU, `rollout_reference`), so it runs in the
+    compiled kernels of the optimizer's discretization, and its gradient is the adjoint of their
+    sensitivities (the Jacobians of each interval's RK4 map, exact for an explicit Runge-Kutta
+    method): 0.5 ms for one trajectory, ~85 ms forward and backward for 256."""
     return _Rollout.apply(z, t_f, f, substeps)
 
 
@@ -130,10 +131,10 @@ def rollout_reference(z: torch.Tensor, t_f: torch.Tensor, f: Dynamics6DoF,
 
 
 def _kernel_vehicle(f: Dynamics6DoF):
+    """The constants as the compiled kernels take them (dynamics.Vehicle)."""
     from .dynamics import Vehicle
 
-    J = f.J.numpy()
-    return Vehicle(g=f.g.numpy(), alpha_m=f.alpha_m, r_T=f.r_T.numpy(), J=J, J_inv=f.J_inv.numpy())
+    return Vehicle(g=f.g.numpy(), alpha_m=f.alpha_m, r_T=f.r_T.numpy(), J=f.J.numpy(), J_inv=f.J_inv.numpy())
 
 
 class _Rollout(torch.autograd.Function):
@@ -141,14 +142,14 @@ class _Rollout(torch.autograd.Function):
     def forward(ctx, z, t_f, f, substeps):
         import numpy as np
 
-        from .optimizer.discretize import discretize, rollout_states
+        from .optimizer.discretize import rollout_states
 
         veh = _kernel_vehicle(f)
         zn, tn = z.detach().cpu().double().numpy(), t_f.detach().cpu().double().numpy()
         states = np.stack([rollout_states(zi[:N_STATE], zi[N_STATE:], ti, veh, substeps) for zi, ti in zip(zn, tn)])
         if ctx.needs_input_grad[0] or ctx.needs_input_grad[1]:
             # the interval maps' Jacobians about the chain: [Phi, P_B, P_C, P_S] (N, K-1, 14, 21)
-            ctx.sens = np.stack([_sensitivities(discretize, xi, zi[N_STATE:], ti, veh, substeps)
+            ctx.sens = np.stack([_sensitivities(xi, zi[N_STATE:], ti, veh, substeps)
                                  for xi, zi, ti in zip(states, zn, tn)])
         out = torch.cat([torch.as_tensor(states), torch.as_tensor(zn[:, N_STATE:])], dim=1)
         return out.to(dtype=z.dtype, device=z.device)
@@ -177,9 +178,11 @@ class _Rollout(torch.autograd.Function):
         return gz.to(grad), g_tf.to(grad), None, None
 
 
-def _sensitivities(discretize, states, U, t_f, veh, substeps):
+def _sensitivities(states, U, t_f, veh, substeps):
     """[Phi, P_B, P_C, P_S] (K-1, 14, 21) of each interval about the trajectory `states` (14 x K)."""
     import numpy as np
+
+    from .optimizer.discretize import discretize
 
     d = discretize(states, U, t_f, veh, substeps)
     return np.concatenate([d.A, d.B, d.C, d.S[:, :, None]], axis=2)

@@ -20,7 +20,7 @@ are judged like the teacher's, by the warm starts they give (`bench warmstart`).
 
 Physics (`physics` > 0, beyond plain distillation): the student's own samples also pay for
 their dynamics defects, d_k = x_{k+1} - F(x_k, u_k, u_{k+1}; t_f) through the 6-DoF equations
-of motion in torch (compose/dynamics.py), each state group measured in units of the mean
+of motion in torch (torch_dynamics.py), each state group measured in units of the mean
 defect of the straight-line guess on the training problems (the yardstick of the sample
 metrics). The teacher samples from noised data and leaves defects as large as a straight
 line's (docs/journal.md); the student is trained on its samples, so it can be taught to
@@ -125,7 +125,7 @@ class DefectLoss:
     T_F_FLOOR = 0.1  # a sample's t_f below this is propagated at this (the clip keeps it positive)
 
     def __init__(self, scaler, problems: list, device: torch.device) -> None:
-        from ..compose.dynamics import Dynamics6DoF
+        from ..torch_dynamics import Dynamics6DoF
         from ..evaluate.metrics import STATE_GROUPS, group_violations, node_defects, straight_line_guess
         from ..layout import GROUPS, N_STATE
 
@@ -146,7 +146,7 @@ class DefectLoss:
     def per_sample(self, x: torch.Tensor, first_interval_weight: float = 1.0) -> torch.Tensor:
         """(N,) mean squared normalized defect of each sample; the first interval (from the
         inpainted initial state) weighted by `first_interval_weight` (a weighted mean)."""
-        from ..compose.dynamics import interval_defects
+        from ..torch_dynamics import interval_defects
 
         z, t_f = self._scaler.decode_differentiable(x)
         d = interval_defects(z, t_f.clamp(min=self.T_F_FLOOR), self._dynamics, substeps=self.SUBSTEPS) / self._row_scale
@@ -158,7 +158,7 @@ class DefectLoss:
         return (per_interval * w).sum(dim=1) / w.sum()
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
-        from ..compose.dynamics import interval_defects
+        from ..torch_dynamics import interval_defects
 
         z, t_f = self._scaler.decode_differentiable(x)
         d = interval_defects(z, t_f.clamp(min=self.T_F_FLOOR), self._dynamics, substeps=self.SUBSTEPS) / self._row_scale

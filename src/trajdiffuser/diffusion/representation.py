@@ -272,7 +272,7 @@ class TrajectoryScaler:
         values = np.zeros((len(problems), N_CHANNELS, K))
         for i, p in enumerate(problems):
             values[i, :, :] = self.center  # scaled value 0 where unknown
-            values[i][derived] = 0.0  # a residual to the torque integral: zero
+            values[i][derived] = 0.0  # a residual the representation fixes: zero
             values[i, :N_STATE, 0] = p.x0
             values[i, :, K - 1][final] = final_values(p)
         scaled = (values - self.center) / self.scale
