@@ -309,10 +309,7 @@ class Trainer(TrainingRun):
         loss = ((eps - noise) ** 2 * weight).sum() / weight.sum()
         if self.defect is not None and create_graph:  # training steps only: validation stays comparable
             x0_hat = torch.where(known, x0, self.clip((x_t - (1 - ab).sqrt() * eps) / ab.sqrt()))
-            # at the example's own t_f: with the estimate's, the term also pulls t_f to where an
-            # inconsistent estimate's defect is smallest (measured: t_f error 12.5 -> 24.5 %)
-            if not self.config.physics_estimate_t_f:
-                x0_hat = torch.cat([x0_hat[:, :TF_ROW], x0[:, TF_ROW:]], dim=1)
+            x0_hat = self._physics_t_f(x0_hat, x0)
             weight = ab.view(-1)
             if self.config.physics_t_max is not None:
                 weight = weight * (t < self.config.physics_t_max).float()
@@ -321,6 +318,15 @@ class Trainer(TrainingRun):
         if self.config.physics_chain > 0 and create_graph:
             loss = loss + self.config.physics_chain * self._chain_defect(net, x0, c, noise, known, inpainted)
         return loss
+
+    def _physics_t_f(self, estimate: torch.Tensor, x0: torch.Tensor) -> torch.Tensor:
+        """The estimate as the physics terms propagate it: at the example's own t_f (with drawn
+        states the estimate's t_f let an inconsistent estimate hide its defect, t_f error 12.5 ->
+        24.5 %), or at its own with physics_estimate_t_f (simulated states: t_f is part of what
+        lands the simulation)."""
+        if self.config.physics_estimate_t_f:
+            return estimate
+        return torch.cat([estimate[:, :TF_ROW], x0[:, TF_ROW:]], dim=1)
 
     def _chain_defect(self, net: EnergyModel, x0: torch.Tensor, c: torch.Tensor, noise: torch.Tensor,
                       known: torch.Tensor, inpainted: torch.Tensor) -> torch.Tensor:
@@ -342,8 +348,7 @@ class Trainer(TrainingRun):
             eps = net.eps(x, steps_of(x, i), cc, create_graph=True, guidance=self.config.physics_chain_guidance)
             x = ddim_step(x, eps, self.schedule, i, steps[j + 1] if j + 1 < len(steps) else None, clip_x0=self.clip)
             x = torch.where(kc, x0c, x)
-        if not self.config.physics_estimate_t_f:
-            x = torch.cat([x[:, :TF_ROW], x0c[:, TF_ROW:]], dim=1)
+        x = self._physics_t_f(x, x0c)
         return self.defect.per_sample(x, self.config.physics_first_interval).mean()
 
     # --- the model's parts of the training loop ------------------------------------------
