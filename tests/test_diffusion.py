@@ -708,7 +708,7 @@ def test_physics_at_the_estimates_t_f_and_the_t_f_weight_change_the_training_los
         for create_graph in (True, False):
             g = torch.Generator().manual_seed(3)
             out.append(float(trainer.loss_on(trainer.net, trainer.train.x[idx], trainer.train.cond[idx], g,
-                                             create_graph=create_graph)))
+                                             create_graph=create_graph).detach()))
         return out
     plain, estimate, weighted = losses(), losses(physics_estimate_t_f=True), losses(physics_estimate_t_f=False,
                                                                                    t_f_weight=5.0)

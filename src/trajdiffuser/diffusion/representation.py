@@ -345,7 +345,7 @@ def _state_residuals(z: np.ndarray, t_f: np.ndarray, vehicle: np.ndarray) -> np.
     from ..torch_dynamics import Dynamics6DoF, residuals
 
     with torch.no_grad():
-        return residuals(torch.as_tensor(z, dtype=torch.float64), torch.as_tensor(t_f, dtype=torch.float64),
+        return residuals(torch.tensor(z, dtype=torch.float64), torch.tensor(t_f, dtype=torch.float64),
                          Dynamics6DoF.from_constants(vehicle), DEFAULT_SUBSTEPS).numpy()
 
 
