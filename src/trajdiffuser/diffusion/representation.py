@@ -208,11 +208,7 @@ class TrajectoryScaler:
         if self.vehicle is not None:
             raise ValueError("encode_differentiable is not for a scaled space whose states are simulated")
         if self.rate_map is not None:
-            rate_map = torch.as_tensor(self.rate_map, dtype=z.dtype, device=z.device)
-            steps = _torque_increments(z[:, T_ROWS, :], t_f, rate_map, torch)
-            residual = z[:, OMEGA, 1:] - z[:, OMEGA, :-1] - steps
-            omega = torch.cat([z[:, OMEGA, :1], residual], dim=2)
-            z = torch.cat([z[:, :OMEGA.start], omega, z[:, OMEGA.stop:]], dim=1)
+            z = _rate_residuals(z, t_f, torch.as_tensor(self.rate_map, dtype=z.dtype, device=z.device))
         img = torch.cat([z, t_f.reshape(-1, 1, 1).expand(-1, 1, self.K)], dim=1)
         return (img - torch.as_tensor(self.center, dtype=z.dtype, device=z.device)) \
             / torch.as_tensor(self.scale, dtype=z.dtype, device=z.device)
@@ -302,28 +298,32 @@ def rate_map_of(problem: Problem) -> np.ndarray:
     return vehicle.J_inv @ skew(vehicle.r_T)
 
 
-def _torque_increments(T, t_f, rate_map, xp):
-    """(N, 3, K-1): dt A (T_k + T_k+1) / 2 per interval (numpy or torch, by xp)."""
+def _torque_increments(T: torch.Tensor, t_f: torch.Tensor, rate_map: torch.Tensor) -> torch.Tensor:
+    """(N, 3, K-1): dt A (T_k + T_k+1) / 2 per interval."""
     K = T.shape[-1]
     mean_thrust = (T[..., :-1] + T[..., 1:]) / 2
     dt = (t_f / (K - 1)).reshape(-1, 1, 1)
-    return dt * xp.einsum("ij,njk->nik", rate_map, mean_thrust)
+    return dt * torch.einsum("ij,njk->nik", rate_map, mean_thrust)
 
 
 def rates_to_residuals(z: np.ndarray, t_f: np.ndarray, rate_map: np.ndarray) -> np.ndarray:
     """Physical (N, 17, K) -> the same with omega at nodes 1..K-1 replaced by its residual to
     the torque integral (module docstring); NaN rows stay NaN."""
-    z = np.array(z, dtype=np.float64)
-    omega = z[:, OMEGA, :].copy()
-    increments = _torque_increments(z[:, T_ROWS, :], np.asarray(t_f, float), rate_map, np)
-    z[:, OMEGA, 1:] = omega[:, :, 1:] - omega[:, :, :-1] - increments
-    return z
+    return _rate_residuals(torch.tensor(z, dtype=torch.float64), torch.tensor(t_f, dtype=torch.float64),
+                           torch.as_tensor(rate_map, dtype=torch.float64)).numpy()
+
+
+def _rate_residuals(z: torch.Tensor, t_f: torch.Tensor, rate_map: torch.Tensor) -> torch.Tensor:
+    """rates_to_residuals in torch, differentiable (encode's and encode_differentiable's rule)."""
+    steps = _torque_increments(z[:, T_ROWS, :], t_f, rate_map)
+    omega = torch.cat([z[:, OMEGA, :1], z[:, OMEGA, 1:] - z[:, OMEGA, :-1] - steps], dim=2)
+    return torch.cat([z[:, :OMEGA.start], omega, z[:, OMEGA.stop:]], dim=1)
 
 
 def residuals_to_rates(z: torch.Tensor, t_f: torch.Tensor, rate_map: torch.Tensor) -> torch.Tensor:
     """The inverse of rates_to_residuals, differentiable: omega_k = omega_0 + the sum of the
     torque increments and residuals before k, and omega_K-1 = 0 (the final condition)."""
-    steps = _torque_increments(z[:, T_ROWS, :], t_f, rate_map, torch) + z[:, OMEGA, 1:]
+    steps = _torque_increments(z[:, T_ROWS, :], t_f, rate_map) + z[:, OMEGA, 1:]
     omega = torch.cat([z[:, OMEGA, :1], z[:, OMEGA, :1] + torch.cumsum(steps, dim=2)], dim=2)
     omega = torch.cat([omega[..., :-1], torch.zeros_like(omega[..., -1:])], dim=2)
     return torch.cat([z[:, :OMEGA.start], omega, z[:, OMEGA.stop:]], dim=1)
