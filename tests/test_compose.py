@@ -15,7 +15,7 @@ from trajdiffuser.compose import (ConstraintEnergy, Energy, Mixture, ModelEnergy
 from trajdiffuser.diffusion.model import TrajDiffuser
 from trajdiffuser.diffusion.networks import EnergyModel, NetConfig
 from trajdiffuser.diffusion.representation import N_CHANNELS, TrajectoryScaler
-from trajdiffuser.diffusion.samplers import sample_ddim
+from trajdiffuser.diffusion.samplers import HeldRow, sample_ddim, sample_ddpm
 from trajdiffuser.diffusion.schedule import cosine_schedule
 from trajdiffuser.sampling_plan import ddim_timesteps
 from trajdiffuser.optimizer.socp import stc_value
@@ -343,6 +343,35 @@ def test_samplers_on_a_composed_model_respect_inpaint_and_are_deterministic(mode
     five = ddim_timesteps(m1.schedule.T, 5)
     _close(sample_reverse(e1, x, m1.schedule, five, inpaint=inpaint),
            sample_ddim(m1.eps_fn(cond), x, m1.schedule, five, inpaint=inpaint))
+
+
+@pytest.mark.parametrize("sampler", ["ddim", "ddpm", "reverse", "mala"])
+def test_a_held_row_is_drawn_down_to_its_level_then_held_at_that_estimate(sampler):
+    """samplers.HeldRow: above `below` the row moves with the draw; from the first x below it
+    on it holds the row mean of the x_0 estimate at the last level >= below, through every
+    reverse and MCMC step, and the sample ends with it."""
+    sched = cosine_schedule(40)
+    energy = _Quadratic(torch.tensor(0.7, dtype=torch.float64))
+    held = HeldRow(row=1, below=20)
+    x = torch.randn(5, 3, 4, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    levels = ddim_timesteps(sched.T, sched.T) if sampler == "ddpm" else ddim_timesteps(sched.T, 8)
+    seen = {}  # level -> x at that level (the callback sees x after the step from level i)
+    run = {"ddim": lambda **kw: sample_ddim(energy.eps, x, sched, levels, **kw),
+           "ddpm": lambda **kw: sample_ddpm(energy.eps, x, sched, levels, **kw),
+           "reverse": lambda **kw: sample_reverse(energy, x, sched, levels, **kw),
+           "mala": lambda **kw: sample_mala(energy, x, sched, levels, mcmc_steps=3, step_size=0.5,
+                                            generator=torch.Generator().manual_seed(2), **kw)}[sampler]
+    nxt = dict(zip(levels, levels[1:]))
+    out = run(held=held, callback=lambda i, xi: seen.__setitem__(nxt.get(i), xi.clone()))
+    last_above = min(i for i in levels if i >= held.below)
+    x_last = seen[last_above]
+    value = held.estimate(x_last, energy.eps(x_last, torch.full((5,), last_above)), sched.alpha_bar[last_above].to(x), None)
+    below = [i for i in seen if i is None or i < held.below]
+    assert below and all(torch.equal(seen[i][:, 1], value.expand(5, 4)) for i in below)
+    assert torch.equal(out[:, 1], value.expand(5, 4))
+    assert (seen[last_above][:, 1].std(dim=1) > 0).all()  # not held above the level
+    free = run(callback=None)  # without the hold the row ends elsewhere
+    assert not torch.allclose(free[:, 1], out[:, 1])
 
 
 def test_annealed_samplers_without_mcmc_are_ddim_and_ddpm():

@@ -718,6 +718,35 @@ def test_physics_at_the_estimates_t_f_and_the_t_f_weight_change_the_training_los
         _config(small_store, tmp_path / "bad", t_f_weight=-1.0)
 
 
+def test_t_f_held_below_trains_t_f_as_a_known_entry_and_the_checkpoint_says_so(small_store, trained, tmp_path):
+    """--t-f-held-below T: below step T the t_f row is clean, a known entry outside the loss
+    (so the t_f weight cannot change a loss where every step is below T); the checkpoint
+    records T and the model's samplers hold t_f there (samplers.HeldRow)."""
+    from trajdiffuser.diffusion.checkpoint import load_model
+    from trajdiffuser.diffusion.samplers import HeldRow
+
+    def loss(**kw):
+        trainer = Trainer(_config(small_store, tmp_path / f"l{len(list(tmp_path.iterdir()))}", steps=4,
+                                  init_from=str(trained[0]), **kw))
+        idx = torch.arange(min(6, trainer.n_train))
+        return float(trainer.loss_on(trainer.net, trainer.train.x[idx], trainer.train.cond[idx],
+                                     torch.Generator().manual_seed(3), create_graph=True).detach())
+
+    assert loss(t_f_held_below=1000) == loss(t_f_held_below=1000, t_f_weight=5.0)
+    assert loss(t_f_held_below=0) != loss(t_f_held_below=0, t_f_weight=5.0)
+    trainer = Trainer(_config(small_store, tmp_path / "held", steps=4, init_from=str(trained[0]),
+                              t_f_held_below=600))
+    trainer.run()
+    model = load_model(tmp_path / "held")
+    assert model.config.t_f_held_below == 600 and model.held_row == HeldRow(TF_ROW, 600)
+    assert load_model(trained[0]).held_row is None  # a model trained without it holds nothing
+    problem = sample_problem(3, 5)
+    draws = model.sample(problem, n=3, seed=1)
+    assert np.isfinite(draws.t_f).all()
+    with pytest.raises(UserError, match="t_f_held_below"):
+        _config(small_store, tmp_path / "bad", t_f_held_below=-3)
+
+
 def test_a_fine_tune_into_the_torque_integral_keeps_its_scaled_space_on_resume(small_store, trained, tmp_path):
     """`train --init-from DIR --omega-from-torque`: DIR's scaler with the omega rows re-fitted;
     a resumed run reads its own scaled space back (not a fresh fit of the data)."""

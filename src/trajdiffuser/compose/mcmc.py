@@ -45,7 +45,7 @@ from collections.abc import Callable
 
 import torch
 
-from ..diffusion.samplers import EPS_SAMPLERS, ddim_step, randn_like, steps_of
+from ..diffusion.samplers import EPS_SAMPLERS, HeldRow, ddim_step, randn_like, steps_of, track_held
 from ..diffusion.schedule import NoiseSchedule
 from ..sampling_plan import DDIM_ETA, LEAPFROG, MCMC_ETA, MCMC_STEPS, REVERSE_METHODS, STEP_SCALE, STEP_SIZE
 from .energy import Energy
@@ -95,13 +95,13 @@ def mcmc_step_sizes(schedule: NoiseSchedule, step_size: float | torch.Tensor = S
 def sample_reverse(energy: Energy, x: torch.Tensor, schedule: NoiseSchedule, timesteps: list[int], *,
                    generator: torch.Generator | None = None, inpaint: Inpaint | None = None,
                    clip_x0: Clip | None = None, callback=None, method: str = "ddim",
-                   eta: float = DDIM_ETA) -> torch.Tensor:
+                   eta: float = DDIM_ETA, held: HeldRow | None = None) -> torch.Tensor:
     """Reverse diffusion (DDIM, or DDPM over all T steps) with eps = grad_x E of the composite."""
     if method not in REVERSE_METHODS:
         raise ValueError(f"method must be 'ddim' or 'ddpm', got {method!r}")
     extra = {"eta": eta} if method == "ddim" else {}
     return EPS_SAMPLERS[method](energy.eps, x, schedule, timesteps, generator=generator, inpaint=inpaint,
-                                clip_x0=clip_x0, callback=callback, **extra)
+                                clip_x0=clip_x0, callback=callback, held=held, **extra)
 
 
 # ---------------------------------------------------------------------------------------
@@ -182,7 +182,7 @@ KERNELS = {"ula": ula_step, "mala": mala_step, "hmc": hmc_step}
 def _annealed(kernel, energy: Energy, x: torch.Tensor, schedule: NoiseSchedule, timesteps: list[int], *,
               generator: torch.Generator | None, inpaint: Inpaint | None, clip_x0: Clip | None, callback,
               mcmc_steps: int, step_size: float | torch.Tensor, step_scale: str, eta: float, stats: dict | None,
-              **kernel_options) -> torch.Tensor:
+              held: HeldRow | None = None, **kernel_options) -> torch.Tensor:
     if mcmc_steps < 0:
         raise ValueError(f"mcmc_steps must be >= 0, got {mcmc_steps}")
     free = free_entries(inpaint, x)
@@ -191,17 +191,22 @@ def _annealed(kernel, energy: Energy, x: torch.Tensor, schedule: NoiseSchedule, 
     hs = mcmc_step_sizes(schedule, step_size, step_scale)
     levels, sizes, rates = [], [], []
     accepted_total = torch.zeros(x.shape[0], dtype=torch.float64, device=x.device)
+    value = None  # the held row's value (samplers.HeldRow)
     for j, i in enumerate(timesteps):
         i_next = timesteps[j + 1] if j + 1 < len(timesteps) else None
         eps = energy.eps(x, steps_of(x, i))
+        value = track_held(held, value, i, x, eps, schedule, clip_x0)
         x = inpaint(ddim_step(x, eps, schedule, i, i_next, eta=eta, generator=generator, clip_x0=clip_x0))
+        if held is not None:
+            x = held.write(x, value, i_next)
         if i_next is not None and mcmc_steps > 0:
             t = steps_of(x, i_next)
             sigma = schedule.sigma[i_next].to(x).expand(x.shape[0])
             h = float(hs[i_next])
+            free_here = free if held is None or value is None else held.free(free, i_next)
             accepted, cache = torch.zeros_like(accepted_total), None
             for _ in range(mcmc_steps):
-                x_new, acc, cache = kernel(energy, x, t, h, sigma, generator, free, cache, **kernel_options)
+                x_new, acc, cache = kernel(energy, x, t, h, sigma, generator, free_here, cache, **kernel_options)
                 x = inpaint(x_new)
                 if cache is not None and not torch.equal(x, x_new):
                     cache = None  # inpaint moved a free entry: recompute at the next step
@@ -224,34 +229,35 @@ def sample_ula(energy: Energy, x: torch.Tensor, schedule: NoiseSchedule, timeste
                generator: torch.Generator | None = None, inpaint: Inpaint | None = None,
                clip_x0: Clip | None = None, callback=None, mcmc_steps: int = MCMC_STEPS,
                step_size: float | torch.Tensor = STEP_SIZE, step_scale: str = STEP_SCALE, eta: float = MCMC_ETA,
-               stats: dict | None = None) -> torch.Tensor:
+               stats: dict | None = None, held: HeldRow | None = None) -> torch.Tensor:
     """Annealed ULA (Du et al. 2023): `mcmc_steps` unadjusted Langevin steps at each intermediate level."""
     return _annealed(ula_step, energy, x, schedule, timesteps, generator=generator, inpaint=inpaint, clip_x0=clip_x0,
                      callback=callback, mcmc_steps=mcmc_steps, step_size=step_size, step_scale=step_scale, eta=eta,
-                     stats=stats)
+                     stats=stats, held=held)
 
 
 def sample_mala(energy: Energy, x: torch.Tensor, schedule: NoiseSchedule, timesteps: list[int], *,
                 generator: torch.Generator | None = None, inpaint: Inpaint | None = None,
                 clip_x0: Clip | None = None, callback=None, mcmc_steps: int = MCMC_STEPS,
                 step_size: float | torch.Tensor = STEP_SIZE, step_scale: str = STEP_SCALE, eta: float = MCMC_ETA,
-                stats: dict | None = None) -> torch.Tensor:
+                stats: dict | None = None, held: HeldRow | None = None) -> torch.Tensor:
     """Annealed MALA (Du et al. 2023): per-sample Metropolis test on U_t = E / sigma_t."""
     return _annealed(mala_step, energy, x, schedule, timesteps, generator=generator, inpaint=inpaint, clip_x0=clip_x0,
                      callback=callback, mcmc_steps=mcmc_steps, step_size=step_size, step_scale=step_scale, eta=eta,
-                     stats=stats)
+                     stats=stats, held=held)
 
 
 def sample_hmc(energy: Energy, x: torch.Tensor, schedule: NoiseSchedule, timesteps: list[int], *,
                generator: torch.Generator | None = None, inpaint: Inpaint | None = None,
                clip_x0: Clip | None = None, callback=None, mcmc_steps: int = MCMC_STEPS,
                step_size: float | torch.Tensor = STEP_SIZE, step_scale: str = STEP_SCALE, eta: float = MCMC_ETA,
-               stats: dict | None = None, leapfrog: int = LEAPFROG) -> torch.Tensor:
+               stats: dict | None = None, leapfrog: int = LEAPFROG,
+               held: HeldRow | None = None) -> torch.Tensor:
     """Annealed HMC (Du et al. 2023): `leapfrog` leapfrog steps of size sqrt(2 h_t) per move,
     per-sample Metropolis test on H = E / sigma_t + |p|^2 / 2."""
     return _annealed(hmc_step, energy, x, schedule, timesteps, generator=generator, inpaint=inpaint, clip_x0=clip_x0,
                      callback=callback, mcmc_steps=mcmc_steps, step_size=step_size, step_scale=step_scale, eta=eta,
-                     stats=stats, leapfrog=leapfrog)
+                     stats=stats, leapfrog=leapfrog, held=held)
 
 
 ENERGY_SAMPLERS = {"reverse": sample_reverse, "ula": sample_ula, "mala": sample_mala, "hmc": sample_hmc}

@@ -42,7 +42,8 @@ def sample_composed(model, energy: Energy, problem: Problem | None, n: int,
     t0 = time.perf_counter()
     generator = torch.Generator().manual_seed(int(seed))
     x = torch.randn((n, N_CHANNELS, model.K), generator=generator)
-    common = dict(generator=generator, inpaint=model.inpainter(problem, n), clip_x0=model.scaler.clip_x0())
+    common = dict(generator=generator, inpaint=model.inpainter(problem, n), clip_x0=model.scaler.clip_x0(),
+                  held=model.held_row)
     stats: dict = {}
     if plan.sampler == "reverse":
         options = dict(method=plan.method)

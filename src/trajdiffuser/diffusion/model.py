@@ -22,9 +22,9 @@ from ..errors import UserError
 from ..problem import Problem
 from ..threads import limited
 from .networks import EnergyModel, NetConfig
-from .representation import N_CHANNELS, TrajectoryScaler, condition_of
+from .representation import N_CHANNELS, TF_ROW, TrajectoryScaler, condition_of
 from ..sampling_plan import SamplingPlan, resolve_plan, timesteps
-from .samplers import EPS_SAMPLERS
+from .samplers import EPS_SAMPLERS, HeldRow
 from .schedule import NoiseSchedule, cosine_schedule
 
 PROJECT_T_F_WEIGHT = 0.1  # measured: t_f moves 10x less in the weighted norm, so samples keep their t_f (docs/journal.md)
@@ -60,6 +60,12 @@ class TrajDiffuser:
     @property
     def config(self) -> NetConfig:
         return self.net.cfg
+
+    @property
+    def held_row(self) -> HeldRow | None:
+        """The row this model's samplers hold below a level (its t_f, NetConfig.t_f_held_below), or None."""
+        below = self.net.cfg.t_f_held_below
+        return HeldRow(TF_ROW, below) if below > 0 else None
 
     @classmethod
     def load(cls, model_dir: str | Path | None = None) -> "TrajDiffuser":
@@ -154,7 +160,8 @@ class TrajDiffuser:
         if plan.sampler == "distilled":
             return self.student.draw(x, cond, inpaint or (lambda v: v), scaler.clip_x0())
         return EPS_SAMPLERS[plan.sampler](self.eps_fn(cond, plan.guidance), x, self.schedule, timesteps(self.schedule, plan),
-                                          generator=generator, inpaint=inpaint, clip_x0=scaler.clip_x0())
+                                          generator=generator, inpaint=inpaint, clip_x0=scaler.clip_x0(),
+                                          held=self.held_row)
 
     def scaler_of(self, plan: SamplingPlan) -> TrajectoryScaler:
         """The scaled space `plan`'s sampler draws in: the student's own for the distilled one."""

@@ -54,6 +54,10 @@ class NetConfig:
     # badly (issue "generative model": node 1 broke the dynamics 12x more than later nodes).
     # False in checkpoints made before it (their condition is the limits alone).
     cond_state: bool = False
+    # t_f drawn down to this diffusion level and then held (samplers.HeldRow): trained with the
+    # t_f row clean below it, so its low-noise steps refine the thrust for the t_f drawn above
+    # instead of moving t_f to fit an imperfect thrust (0: never held; checkpoints before it)
+    t_f_held_below: int = 0
 
     @property
     def n_cond(self) -> int:

@@ -51,7 +51,8 @@ def teacher_pairs(teacher, problems: list, noises: int, steps: int, generator: t
     mask, values = scaler.boundary(reps)
     x_T = torch.randn((len(reps), N_CHANNELS, teacher.K), generator=generator)
     x0 = sample_ddim(teacher.eps_fn(cond), x_T, teacher.schedule, ddim_timesteps(teacher.schedule.T, steps),
-                     generator=generator, inpaint=lambda x: torch.where(mask, values, x), clip_x0=scaler.clip_x0())
+                     generator=generator, inpaint=lambda x: torch.where(mask, values, x), clip_x0=scaler.clip_x0(),
+                     held=teacher.held_row)
     return {"x_T": x_T.numpy(), "cond": cond.numpy(), "values": values.numpy(), "x0": x0.detach().numpy()}
 
 

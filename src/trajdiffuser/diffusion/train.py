@@ -20,7 +20,7 @@ validation set; the scaler is fitted on the training split only.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -96,11 +96,17 @@ class TrainConfig(RunConfig):
     physics_estimate_t_f: bool = False
     # weight of the t_f row in the denoising loss of a training step (validation stays at 1)
     t_f_weight: float = 1.0
+    # t_f held below this diffusion step (NetConfig.t_f_held_below, samplers.HeldRow): examples
+    # drawn below it see their t_f clean, a known entry, as the samplers hold it there. None:
+    # the initial model's (a new one: 0, never held)
+    t_f_held_below: int | None = None
 
     def __post_init__(self) -> None:
         super().__post_init__()
         if not is_finite(self.t_f_weight, 0):
             raise UserError(f"t_f_weight must be a finite number >= 0, got {str(self.t_f_weight)[:40]}")
+        if self.t_f_held_below is not None and not is_int(self.t_f_held_below, 0, 1000):
+            raise UserError(f"t_f_held_below must be an integer in [0, 1000], got {str(self.t_f_held_below)[:40]}")
         w, t_max = self.physics, self.physics_t_max
         if not is_finite(w, 0):
             raise UserError(f"physics must be a finite number >= 0, got {str(w)[:40]}")
@@ -248,6 +254,8 @@ class Trainer(TrainingRun):
                 self.scaler = self._simulated_space(config, train)
         self.net_cfg = (NetConfig.from_dict(state["json"]["net"]) if state is not None
                         else initial.config if initial is not None else config.net_config(K, self.rows))
+        if state is None and config.t_f_held_below is not None:
+            self.net_cfg = replace(self.net_cfg, t_f_held_below=config.t_f_held_below)
         self.train, self.val = (_tensors(split, self.scaler, self.device, self.net_cfg.cond_state) for split in (train, val))
         self.schedule = cosine_schedule(1000)  # the one the checkpoint records and the samplers read
         self._build(lambda: EnergyModel(self.net_cfg, self.schedule).to(self.device), state)
@@ -266,6 +274,8 @@ class Trainer(TrainingRun):
             self.clip = self.scaler.clip_x0()
         self.mask = torch.as_tensor(boundary_mask(K), device=self.device)
         self.derived = torch.as_tensor(self.scaler.derived(), device=self.device)  # known in every example
+        self.t_f_entries = torch.zeros_like(self.mask)
+        self.t_f_entries[TF_ROW] = True
         self.loss_rows = torch.ones(self.mask.shape[0], 1, dtype=torch.bool, device=self.device)
         if self.rows is not None:
             self.loss_rows = torch.zeros_like(self.loss_rows)
@@ -301,6 +311,8 @@ class Trainer(TrainingRun):
         ab = sched.alpha_bar.to(self.device)[t].view(-1, 1, 1)
         x_t = ab.sqrt() * x0 + (1 - ab).sqrt() * noise
         known = (self.mask[None] & inpainted.view(-1, 1, 1)) | self.derived[None]
+        if self.net_cfg.t_f_held_below:  # as the samplers hold it (samplers.HeldRow)
+            known = known | (self.t_f_entries[None] & (t < self.net_cfg.t_f_held_below).view(-1, 1, 1))
         x_t = torch.where(known, x0, x_t)
         eps = net.eps(x_t, t, c, create_graph=create_graph)
         weight = ((~known) & self.loss_rows[None]).float()
@@ -342,6 +354,8 @@ class Trainer(TrainingRun):
             return x0.new_zeros(())
         steps = ddim_timesteps(self.schedule.T, DDIM_STEPS, DDIM_SPACING)[-CHAIN_STEPS:]
         x0c, cc, kc = x0[chosen], c[chosen], known[chosen]
+        if self.net_cfg.t_f_held_below > steps[0]:  # the samplers hold t_f over these steps
+            kc = kc | self.t_f_entries[None]
         ab = self.schedule.alpha_bar.to(self.device)[steps[0]]
         x = torch.where(kc, x0c, ab.sqrt() * x0c + (1 - ab).sqrt() * noise[chosen])
         for j, i in enumerate(steps):
