@@ -166,6 +166,37 @@ def test_a_drag_model_is_read_through_physical_units_beside_simulated_states(dra
     assert drag_energy(drag, model, 2).view is None and energy.view is not None
 
 
+def test_constraints_beside_simulated_states_read_the_models_x0_estimate(model):
+    """For a model whose states are simulated from its thrust, a spec's constraint leaf is read
+    at the model's x_0 estimate of x_t, weighted by alpha_bar_t (compose.OnEstimate); beside
+    a model that holds its states, at x_t itself, as the paper writes it."""
+    from trajdiffuser.compose import ConstraintEnergy, OnEstimate, build, stc_aoa
+    from trajdiffuser.diffusion.representation import N_CHANNELS
+    from trajdiffuser.diffusion.model import TrajDiffuser as Model
+    from trajdiffuser.optimizer import solve
+    from trajdiffuser.torch_dynamics import Dynamics6DoF
+
+    problem = sample_problem(2, 1)
+    solution = solve(problem)
+    sim_scaler = model.scaler.__class__(model.scaler.center, model.scaler.scale, model.scaler.limit_center,
+                                        model.scaler.limit_scale, model.scaler.lo, model.scaler.hi)
+    sim_scaler = sim_scaler.with_simulated_states(solution.trajectory.z[None], np.array([solution.t_f]),
+                                                  Dynamics6DoF(problem).constants().numpy())
+    partner = Model(model.net, sim_scaler, model.schedule)
+    product = build(parse_spec("product:stc_aoa"), partner, problem, 2).energy
+    leaf = product.terms[1]
+    assert isinstance(leaf, OnEstimate) and isinstance(build(parse_spec("product:stc_aoa"), model, problem, 2)
+                                                       .energy.terms[1], ConstraintEnergy)
+    x = torch.randn(2, N_CHANNELS, partner.K, generator=torch.Generator().manual_seed(4))
+    t = torch.tensor([700, 30])
+    me = ModelEnergy(partner, partner.condition(problem, 2))  # build's guidance: 0
+    ab = 1 - model.schedule.sigma[t] ** 2
+    x0 = sim_scaler.clip_x0()((x - (1 - ab).sqrt().view(-1, 1, 1) * me.eps(x, t)) / ab.sqrt().view(-1, 1, 1))
+    direct = ConstraintEnergy(stc_aoa(), sim_scaler, lam=10.0)
+    torch.testing.assert_close(leaf.energy(x, t), ab * direct.energy(x0, t), rtol=1e-4, atol=1e-6)
+    assert not torch.allclose(leaf.energy(x, t), direct.energy(x, t))
+
+
 def _shipped_dir():
     from trajdiffuser.diffusion.checkpoint import SHIPPED_MODEL
 

@@ -714,6 +714,17 @@ def test_physics_at_the_estimates_t_f_and_the_t_f_weight_change_the_training_los
                                                                                    t_f_weight=5.0)
     assert plain[0] != estimate[0] and plain[0] != weighted[0]
     assert plain[1] == estimate[1] == weighted[1]
+
+    def gradient(**kw):  # --physics-t-f-detached: the same loss, another gradient (t_f not moved by it)
+        trainer = Trainer(_config(small_store, tmp_path / f"g{len(kw)}" / "x", steps=20,
+                                  init_from=str(trained[0]), physics=1.0, physics_estimate_t_f=True, **kw))
+        idx = torch.arange(min(6, trainer.n_train))
+        loss = trainer.loss_on(trainer.net, trainer.train.x[idx], trainer.train.cond[idx],
+                               torch.Generator().manual_seed(3), create_graph=True)
+        return float(loss.detach()), torch.cat([g.flatten() for g in torch.autograd.grad(loss, list(
+            trainer.net.parameters()))])
+    (loss_a, grad_a), (loss_b, grad_b) = gradient(), gradient(physics_t_f_detached=True)
+    assert loss_a == loss_b and not torch.allclose(grad_a, grad_b)
     with pytest.raises(UserError, match="t_f_weight"):
         _config(small_store, tmp_path / "bad", t_f_weight=-1.0)
 

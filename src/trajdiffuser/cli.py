@@ -581,6 +581,9 @@ def _add_train(sub, fmt) -> None:
                    help="the physics terms at the estimate's own t_f (default: the training example's)")
     p.add_argument("--t-f-weight", type=_nonneg_float, metavar="W",
                    help="weight of the t_f row in the denoising loss (default 1)")
+    p.add_argument("--physics-t-f-detached", action="store_const", const=True,
+                   help="with --physics-estimate-t-f: the physics terms move the thrust only, not the estimate's "
+                        "t_f (learned from the denoising loss alone)")
     p.add_argument("--t-f-held-below", type=_int_in(0, 1000), metavar="T",
                    help="t_f drawn down to diffusion step T and then held by the samplers: trained with t_f "
                         "clean below T, so the low-noise steps refine the thrust for it (default: the "
@@ -611,7 +614,7 @@ def cmd_train(args: argparse.Namespace) -> int:
              "physics_chain_guidance": args.physics_chain_guidance, "init_from": args.init_from,
              "omega_from_torque": args.omega_from_torque, "states_from_thrust": args.states_from_thrust,
              "physics_estimate_t_f": args.physics_estimate_t_f, "t_f_weight": args.t_f_weight,
-             "t_f_held_below": args.t_f_held_below}
+             "physics_t_f_detached": args.physics_t_f_detached, "t_f_held_below": args.t_f_held_below}
     # on --resume an option left out is the run's own (one given differently is refused, but --steps)
     saved = saved_settings(args.out, RESUME_TAKES) if args.resume else {}
     config = TrainConfig(data=args.data, out=args.out, device=args.device,

@@ -22,7 +22,7 @@ diffusion on the composed eps and annealed ULA / MALA / HMC (Du et al. 2023).
 
 from .constraints import (Inequality, all_of, body_axis, gimbal, glideslope, inequality, max_time, stc_aoa,
                           stc_aoa_violation, thrust_bounds)
-from .energy import ConstraintEnergy, Energy, Mixture, ModelEnergy, Negation, Product, level_sigma
+from .energy import ConstraintEnergy, Energy, Mixture, ModelEnergy, Negation, OnEstimate, Product, level_sigma
 from .drag import SHIPPED_DRAG_MODEL, load_drag_model
 from .dynamics import Dynamics6DoF, dynamics_defect, interval_defects
 from .sampling import SamplerSettings, draw, sample_composed
@@ -31,7 +31,7 @@ from .mcmc import (ENERGY_SAMPLERS, KERNELS, free_entries, hmc_step, mala_step, 
                    sample_mala, sample_reverse, sample_ula, ula_step)
 
 __all__ = [
-    "Energy", "ModelEnergy", "Product", "Mixture", "Negation", "ConstraintEnergy", "level_sigma",
+    "Energy", "ModelEnergy", "Product", "Mixture", "Negation", "ConstraintEnergy", "OnEstimate", "level_sigma",
     "Inequality", "inequality", "all_of", "body_axis", "stc_aoa", "stc_aoa_violation", "thrust_bounds",
     "gimbal", "glideslope", "max_time", "dynamics_defect", "interval_defects", "Dynamics6DoF",
     "ENERGY_SAMPLERS", "KERNELS", "sample_reverse", "sample_ula", "sample_mala", "sample_hmc", "ula_step",

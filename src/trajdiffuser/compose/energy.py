@@ -109,6 +109,14 @@ class ModelEnergy(Energy):
     def for_problem(cls, model, problem, n: int, guidance: float = 0.0) -> ModelEnergy:
         return cls(model, model.condition(problem, n), guidance)
 
+    def x0_estimate(self, x: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(x_0 = (x - sigma_t eps) / sqrt(alpha_bar_t), alpha_bar_t (N,)), eps this energy's
+        noise prediction at x, detached (the estimate is read, not differentiated through)."""
+        sigma = self.net.sigma.to(x)[t]
+        alpha_bar = 1 - sigma**2
+        shape = (-1, *([1] * (x.dim() - 1)))
+        return (x - sigma.view(shape) * self.eps(x, t)) / alpha_bar.sqrt().view(shape), alpha_bar
+
     def energy(self, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         cond = self.cond.to(dtype=x.dtype, device=x.device)
         if cond.shape[0] == 1 and x.shape[0] != 1:
@@ -170,6 +178,27 @@ class Negation(Energy):
 
     def energy(self, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         return self.alpha0 * self.e0.energy(x, t) - self.alpha1 * self.e1.energy(x, t)
+
+
+class OnEstimate(Energy):
+    """alpha_bar_t * E(x_0(x_t), t): an energy of the trajectory read at a model's x_0 estimate
+    of x_t (ModelEnergy.x0_estimate, clamped by `clip`) instead of at x_t, as diffusion
+    posterior sampling reads a measurement (Chung et al. 2023); its gradient is
+    sqrt(alpha_bar_t) grad E at the estimate. For a model whose states are the simulation of
+    its thrust (representation.py): decoding a noisy x_t simulates the noise, whose effect
+    grows along the trajectory (the product with the STC left 12.7 % of nodes violating, with
+    samples whose simulation diverged; docs/journal.md, session 21), while the estimate
+    decodes to a trajectory. The weight fades the term out where the estimate is a blur."""
+
+    def __init__(self, term: Energy, model: ModelEnergy, clip: Callable[[torch.Tensor], torch.Tensor] | None = None
+                 ) -> None:
+        self.term, self.model, self.clip = term, model, clip
+
+    def energy(self, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        x0, alpha_bar = self.model.x0_estimate(x, t)
+        if self.clip is not None:
+            x0 = self.clip(x0)
+        return alpha_bar.to(x) * self.term.energy(x0, t)
 
 
 class ConstraintEnergy(Energy):

@@ -41,7 +41,7 @@ from ..checks import is_int
 from ..errors import UserError, excerpt
 from ..problem import Problem
 from .constraints import gimbal, glideslope, max_time, stc_aoa, thrust_bounds
-from .energy import ConstraintEnergy, Energy, Mixture, ModelEnergy, Negation, Product
+from .energy import ConstraintEnergy, Energy, Mixture, ModelEnergy, Negation, OnEstimate, Product
 
 OPS = ("product", "mixture", "negation")
 # The satisfied amount of a negated constraint counts up to DEFAULT_CAP (physical units; a speed
@@ -221,7 +221,11 @@ class _Builder:
         cap = spec.get("cap", DEFAULT_CAP)
         if cap != "none":
             cap = _number(spec, "cap", where, DEFAULT_CAP, minimum=0.0, strict=True)
-        return ConstraintEnergy(g, self.model.scaler, lam=lam, negate=satisfied, cap=None if cap == "none" else cap)
+        energy = ConstraintEnergy(g, self.model.scaler, lam=lam, negate=satisfied, cap=None if cap == "none" else cap)
+        if self.model.scaler.vehicle is not None:  # states simulated from the thrust: read at the estimate
+            model = ModelEnergy(self.model, self.model.condition(self.problem, self.n), self.guidance)
+            return OnEstimate(energy, model, self.model.scaler.clip_x0())
+        return energy
 
     def drag(self, spec: dict, where: str) -> Energy:
         from .drag import drag_energy, load_drag_model

@@ -94,6 +94,9 @@ class TrainConfig(RunConfig):
     # simulated, t_f is part of what lands the simulation (with drawn states it let an
     # inconsistent estimate move t_f instead: docs/journal.md)
     physics_estimate_t_f: bool = False
+    # with it: the physics terms move the thrust only, not the estimate's t_f (its gradient is
+    # stopped there), so that t_f is learned from the denoising loss alone
+    physics_t_f_detached: bool = False
     # weight of the t_f row in the denoising loss of a training step (validation stays at 1)
     t_f_weight: float = 1.0
     # t_f held below this diffusion step (NetConfig.t_f_held_below, samplers.HeldRow): examples
@@ -337,6 +340,8 @@ class Trainer(TrainingRun):
         24.5 %), or at its own with physics_estimate_t_f (simulated states: t_f is part of what
         lands the simulation)."""
         if self.config.physics_estimate_t_f:
+            if self.config.physics_t_f_detached:
+                return torch.cat([estimate[:, :TF_ROW], estimate[:, TF_ROW:].detach()], dim=1)
             return estimate
         return torch.cat([estimate[:, :TF_ROW], x0[:, TF_ROW:]], dim=1)
 
