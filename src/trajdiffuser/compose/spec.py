@@ -223,7 +223,10 @@ class _Builder:
             cap = _number(spec, "cap", where, DEFAULT_CAP, minimum=0.0, strict=True)
         energy = ConstraintEnergy(g, self.model.scaler, lam=lam, negate=satisfied, cap=None if cap == "none" else cap)
         if self.model.scaler.vehicle is not None:  # states simulated from the thrust: read at the estimate
-            model = ModelEnergy(self.model, self.model.condition(self.problem, self.n), self.guidance)
+            # of the conditioned model, unguided: a guided eps extrapolates, and its estimate is no
+            # trajectory (land --compose product:stc_aoa, 30 STC problems: 16 SCvx iterations
+            # guided, 10 unguided; docs/journal.md, session 21)
+            model = ModelEnergy(self.model, self.model.condition(self.problem, self.n))
             return OnEstimate(energy, model, self.model.scaler.clip_x0())
         return energy
 
