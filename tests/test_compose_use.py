@@ -101,6 +101,15 @@ def test_drag_store_refuses_to_resume_as_6dof(drag_store):
         GenerateConfig(n=1, seed=0, out="x", dynamics="4dof")
 
 
+def test_a_partial_model_refuses_to_hold_t_f(drag_store, tmp_path):
+    from trajdiffuser.diffusion.train import TrainConfig, Trainer
+    from trajdiffuser.errors import UserError
+
+    with pytest.raises(UserError, match="partial model draws no t_f"):
+        Trainer(TrainConfig(data=str(drag_store.path), out=str(tmp_path / "m"), steps=3, batch=8,
+                            net={"dims": [8, 16]}, t_f_held_below=400))
+
+
 @pytest.fixture(scope="module")
 def drag_model_dir(drag_store, tmp_path_factory):
     from trajdiffuser.diffusion.train import TrainConfig, Trainer

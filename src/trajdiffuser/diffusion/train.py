@@ -257,6 +257,8 @@ class Trainer(TrainingRun):
                 self.scaler = self._simulated_space(config, train)
         self.net_cfg = (NetConfig.from_dict(state["json"]["net"]) if state is not None
                         else initial.config if initial is not None else config.net_config(K, self.rows))
+        if self.rows is not None and config.t_f_held_below:
+            raise UserError("--t-f-held-below: a partial model draws no t_f")
         if state is None and config.t_f_held_below is not None:
             self.net_cfg = replace(self.net_cfg, t_f_held_below=config.t_f_held_below)
         self.train, self.val = (_tensors(split, self.scaler, self.device, self.net_cfg.cond_state) for split in (train, val))
