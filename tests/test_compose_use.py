@@ -145,11 +145,9 @@ def test_load_drag_model_refuses_what_cannot_compose(drag_model_dir, model, tmp_
         load_drag_model(tmp_path / "shifted", model)
 
 
-def test_a_drag_model_is_read_through_physical_units_beside_simulated_states(drag_model_dir, model):
-    """Beside a model whose image holds no states (simulated from the thrust), the drag model
-    reads the decoded sample in its own scaled space: its energy is its network's on that
-    image, and its gradient reaches the thrust through the simulation."""
-    from trajdiffuser.compose.drag import drag_energy
+def _simulated_partner(model):
+    """A problem, its solution, and `model`'s network in a scaled space whose states are
+    simulated from the thrust (fitted on that one solution)."""
     from trajdiffuser.diffusion.model import TrajDiffuser as Model
     from trajdiffuser.optimizer import solve
     from trajdiffuser.torch_dynamics import Dynamics6DoF
@@ -160,7 +158,16 @@ def test_a_drag_model_is_read_through_physical_units_beside_simulated_states(dra
                                         model.scaler.limit_scale, model.scaler.lo, model.scaler.hi)
     sim_scaler = sim_scaler.with_simulated_states(solution.trajectory.z[None], np.array([solution.t_f]),
                                                   Dynamics6DoF(problem).constants().numpy())
-    partner = Model(model.net, sim_scaler, model.schedule)
+    return problem, solution, sim_scaler, Model(model.net, sim_scaler, model.schedule)
+
+
+def test_a_drag_model_is_read_through_physical_units_beside_simulated_states(drag_model_dir, model):
+    """Beside a model whose image holds no states (simulated from the thrust), the drag model
+    reads the decoded sample in its own scaled space: its energy is its network's on that
+    image, and its gradient reaches the thrust through the simulation."""
+    from trajdiffuser.compose.drag import drag_energy
+
+    problem, solution, sim_scaler, partner = _simulated_partner(model)
     drag = load_drag_model(drag_model_dir, partner)  # another scaled space, accepted: read through units
     x = sim_scaler.encode(solution.trajectory.z[None], np.array([solution.t_f])).repeat(2, 1, 1)
     x[1, 14:17] += 0.1
@@ -181,17 +188,8 @@ def test_constraints_beside_simulated_states_read_the_models_x0_estimate(model):
     a model that holds its states, at x_t itself, as the paper writes it."""
     from trajdiffuser.compose import ConstraintEnergy, OnEstimate, build, stc_aoa
     from trajdiffuser.diffusion.representation import N_CHANNELS
-    from trajdiffuser.diffusion.model import TrajDiffuser as Model
-    from trajdiffuser.optimizer import solve
-    from trajdiffuser.torch_dynamics import Dynamics6DoF
 
-    problem = sample_problem(2, 1)
-    solution = solve(problem)
-    sim_scaler = model.scaler.__class__(model.scaler.center, model.scaler.scale, model.scaler.limit_center,
-                                        model.scaler.limit_scale, model.scaler.lo, model.scaler.hi)
-    sim_scaler = sim_scaler.with_simulated_states(solution.trajectory.z[None], np.array([solution.t_f]),
-                                                  Dynamics6DoF(problem).constants().numpy())
-    partner = Model(model.net, sim_scaler, model.schedule)
+    problem, _, sim_scaler, partner = _simulated_partner(model)
     product = build(parse_spec("product:stc_aoa"), partner, problem, 2).energy
     leaf = product.terms[1]
     assert isinstance(leaf, OnEstimate) and isinstance(build(parse_spec("product:stc_aoa"), model, problem, 2)
