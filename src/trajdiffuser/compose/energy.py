@@ -36,6 +36,7 @@ from collections.abc import Callable, Sequence
 import torch
 
 from ..diffusion.representation import TrajectoryScaler
+from ..diffusion.samplers import predict_x0
 from ..diffusion.schedule import NoiseSchedule
 
 ConstraintFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
@@ -109,13 +110,12 @@ class ModelEnergy(Energy):
     def for_problem(cls, model, problem, n: int, guidance: float = 0.0) -> ModelEnergy:
         return cls(model, model.condition(problem, n), guidance)
 
-    def x0_estimate(self, x: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(x_0 = (x - sigma_t eps) / sqrt(alpha_bar_t), alpha_bar_t (N,)), eps this energy's
-        noise prediction at x, detached (the estimate is read, not differentiated through)."""
-        sigma = self.net.sigma.to(x)[t]
-        alpha_bar = 1 - sigma**2
-        shape = (-1, *([1] * (x.dim() - 1)))
-        return (x - sigma.view(shape) * self.eps(x, t)) / alpha_bar.sqrt().view(shape), alpha_bar
+    def x0_estimate(self, x: torch.Tensor, t: torch.Tensor,
+                    clip: Callable[[torch.Tensor], torch.Tensor] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """(x_0 estimate, clamped by `clip`; alpha_bar_t (N,)) from this energy's noise prediction
+        at x, detached (the estimate is read, not differentiated through)."""
+        alpha_bar = 1 - self.net.sigma.to(x)[t] ** 2
+        return predict_x0(x, self.eps(x, t), alpha_bar.view(-1, *([1] * (x.dim() - 1))), clip), alpha_bar
 
     def energy(self, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         cond = self.cond.to(dtype=x.dtype, device=x.device)
@@ -195,9 +195,7 @@ class OnEstimate(Energy):
         self.term, self.model, self.clip = term, model, clip
 
     def energy(self, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-        x0, alpha_bar = self.model.x0_estimate(x, t)
-        if self.clip is not None:
-            x0 = self.clip(x0)
+        x0, alpha_bar = self.model.x0_estimate(x, t, self.clip)
         return alpha_bar.to(x) * self.term.energy(x0, t)
 
 
