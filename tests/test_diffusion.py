@@ -270,7 +270,8 @@ def test_one_rule_resolves_every_sampling_plan():
     defaults, compositions and MCMC, with every default from one place."""
     from trajdiffuser.errors import UserError
     from trajdiffuser.sampling_plan import (COMPOSED_SAMPLER, DDIM_SPACING, DDIM_STEPS, DDIM_STEPS_UNGUIDED,
-                                            LAND_COMPOSED_STEPS, LAND_STEPS, MCMC_LEVELS, NEGATION_SAMPLER, REVERSE_STEPS,
+                                            LAND_COMPOSED_SPACING, LAND_COMPOSED_STEPS, LAND_STEPS, MCMC_LEVELS,
+                                            NEGATION_SAMPLER, REVERSE_STEPS,
                                             ModelFacts, SamplerSettings, composed_request, resolve_plan, timesteps)
 
     plain, student = ModelFacts(1000), ModelFacts(1000, has_student=True)
@@ -302,16 +303,21 @@ def test_one_rule_resolves_every_sampling_plan():
     plan = resolve_plan(plain, sampling=SamplerSettings("mala"))
     assert plan == resolve_plan(plain, "mala") and (plan.mcmc_steps, plan.step_size, plan.step_scale) == (4, 0.05, "sigma2")
     assert timesteps(cosine_schedule(1000), resolve_plan(plain, "ddpm")) == list(range(999, -1, -1))
-    # the model's own DDIM is spaced by DDIM_SPACING (or as asked); a composition's reverse steps evenly
+    # the model's own DDIM, a composition's reverse DDIM and the MCMC levels are spaced by
+    # DDIM_SPACING (or as asked); land's own DDIM and its composed steps by their measured values
     assert resolve_plan(plain, "ddim").spacing == DDIM_SPACING > 1
+    assert resolve_plan(plain, "reverse").spacing == resolve_plan(plain, "mala").spacing == DDIM_SPACING
+    assert resolve_plan(plain, "hmc", spacing=2).spacing == 2
     assert resolve_plan(plain, "ddim", for_land=True).spacing == 1  # land's warm starts were measured even
+    assert resolve_plan(student, compose=spec, for_land=True).spacing == LAND_COMPOSED_SPACING
+    assert timesteps(cosine_schedule(1000), resolve_plan(plain, "mala")) == [854, 716, 586, 465, 354, 253, 164, 89, 32, 0]
     with pytest.raises(UserError, match="spacing"):  # checked whatever the sampler
         resolve_plan(plain, "mala", spacing=0)
     assert resolve_plan(plain, "ddim").guidance > 0 == resolve_plan(plain, "ddim", conditioned=False).guidance
     assert DDIM_STEPS_UNGUIDED == 2 * DDIM_STEPS  # one evaluation a step against guidance's two
     assert timesteps(cosine_schedule(1000), resolve_plan(plain, "ddim", 4, spacing=2)) == [562, 250, 62, 0]
     assert timesteps(cosine_schedule(1000), resolve_plan(plain, "ddim", 4, spacing=1)) == [750, 500, 250, 0]
-    assert timesteps(cosine_schedule(1000), resolve_plan(plain, "reverse", 4)) == [750, 500, 250, 0]
+    assert timesteps(cosine_schedule(1000), resolve_plan(plain, "reverse", 4, spacing=1)) == [750, 500, 250, 0]
     with pytest.raises(UserError):
         resolve_plan(plain, "ddim", spacing=0.9)
     assert composed_request("ddim") is None and composed_request("ula", 3).steps == 3

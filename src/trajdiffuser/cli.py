@@ -313,8 +313,8 @@ def _add_compose_args(p: argparse.ArgumentParser,
                        help=f"classifier-free guidance of the model's energy on a conditioned draw, eps_c + W (eps_c - "
                             f"eps_u), by ddim / ddpm or as a composition's term (default {GUIDANCE}; 0: none)")
         p.add_argument("--spacing", type=float, metavar="P",
-                       help=f"the model's own ddim: step t_i = T (i / steps)^P, P in [1, 4], denser at low noise "
-                            f"for P > 1 (default {DDIM_SPACING}; 1: evenly spaced)")
+                       help=f"ddim, reverse ddim and the MCMC levels: step t_i = T (i / steps)^P, P in [1, 4], "
+                            f"denser at low noise for P > 1 (default {DDIM_SPACING}; 1: evenly spaced)")
 
 
 def _compose_from_args(args: argparse.Namespace):

@@ -33,9 +33,13 @@ from .errors import UserError
 DDIM_STEPS = 10
 DDIM_STEPS_UNGUIDED = 20
 DDIM_SPACING = 1.5
-# reverse diffusion of an energy (a composition): 20 evenly spaced steps, where the composition
-# defaults were measured (session 14)
-REVERSE_STEPS = 20
+# reverse diffusion of an energy (a composition): the model's own DDIM steps, 10 spaced by
+# DDIM_SPACING, and the annealed MCMC's levels spaced by it too: the model's low-noise
+# fine-tunes trained those levels. On 6 fresh seeds (100 unconditional samples, the STC by
+# product): reverse 0.0-0.55 % of nodes violating against 2.05-2.25 % over 20 even steps, at the
+# same dynamics; MALA 0.0-0.4 % at 0.69-0.73x the plain samples' dynamics against 0.1-0.65 %
+# at 0.78-0.83x over even levels (docs/journal.md, session 22). `--spacing 1`: even, as before.
+REVERSE_STEPS = 10
 # land and the warm-started generation: 8 warm starts x 5 DDIM steps need the SCvx iterations of 8 x 10
 # at half the sampling time; 3 steps cost an iteration (guidance.py, docs/journal.md)
 LAND_STEPS = 5
@@ -43,6 +47,7 @@ LAND_STEPS = 5
 # (V_alpha 2, 10 deg; 30 problems of seed 20261245) the product needed 8 SCvx iterations (median)
 # and the negation 7 against 9 and 9 over 5 steps (cold 20; docs/journal.md, session 16)
 LAND_COMPOSED_STEPS = 10
+LAND_COMPOSED_SPACING = 1.0
 # annealed MCMC: noise levels. 10, not more: with the STC composed by product, 10 levels left
 # 0.6 % of nodes violating, 20 levels 0.9 %, 50 levels 2.1 %, at the same dynamics and 5x the
 # time (4 fresh seeds; docs/journal.md, session 14, "composition defaults")
@@ -203,8 +208,9 @@ def resolve_plan(model, sampler: str | None = "auto", steps: int | None = None, 
     and its options (its steps, else `steps`). for_land: land's defaults (few DDIM steps).
     guidance None: GUIDANCE, for the model's own ddim / ddpm and for the model's term of a
     composition (compose.ModelEnergy), none for the distilled student (one pass); an
-    unconditioned draw (`conditioned` False) has none. spacing None: DDIM_SPACING for the model's own ddim
-    (ddim_timesteps' power; in land, and for the other samplers, even steps)."""
+    unconditioned draw (`conditioned` False) has none. spacing None: DDIM_SPACING (ddim_timesteps'
+    power) for the model's own ddim, reverse DDIM and the MCMC levels; land's own few ddim steps
+    are even, its composed reverse steps LAND_COMPOSED_SPACING; DDPM visits every level."""
     facts = facts_of(model)
     if sampling is None:
         sampling = composed_request(sampler, steps, compose)
@@ -214,6 +220,9 @@ def resolve_plan(model, sampler: str | None = "auto", steps: int | None = None, 
         name, method = sampling.sampler, sampling.method
         options = dict(mcmc_steps=sampling.mcmc_steps, step_size=sampling.step_size,
                        step_scale=sampling.step_scale, leapfrog=sampling.leapfrog)
+        if method == "ddim" or name in MCMC_SAMPLER_NAMES:  # DDPM visits every level
+            options["spacing"] = (_check_spacing(spacing) if spacing is not None
+                                  else LAND_COMPOSED_SPACING if for_land and name == "reverse" else DDIM_SPACING)
     else:
         name, options = sampler or "ddim", {}  # none named, nothing composed: the model's DDIM
         if name == "auto":
@@ -229,7 +238,7 @@ def resolve_plan(model, sampler: str | None = "auto", steps: int | None = None, 
     elif guidance is not None:
         _check_guidance(guidance)  # asked of the student: checked, and ignored
     if spacing is not None:
-        _check_spacing(spacing)  # asked of another sampler: checked, and ignored
+        _check_spacing(spacing)  # asked of DDPM or the student: checked, and ignored
     guided = bool(options.get("guidance"))
     return SamplingPlan(name, _steps(name, method, steps, facts, for_land, guided), method, **options)
 

@@ -54,7 +54,7 @@ def sample_composed(model, energy: Energy, problem: Problem | None, n: int,
     x = ENERGY_SAMPLERS[plan.sampler](energy, x, model.schedule, timesteps(model.schedule, plan), **common, **options)
     z, t_f = model.scaler.decode(x, problem)
     return SampleResult(z, t_f, time.perf_counter() - t0, plan.sampler, plan.steps, problem is not None,
-                        _json_stats(stats))
+                        _json_stats(stats), plan.guidance, plan.spacing)
 
 
 @limited()

@@ -39,8 +39,8 @@ class SampleResult:
     steps: int
     conditional: bool
     stats: dict = field(default_factory=dict)  # composed MCMC sampling: accept rates per level and sample
-    guidance: float = 0.0  # the classifier-free guidance weight the draw used (ddim / ddpm, conditioned)
-    spacing: float = 1.0  # the power of its steps' spacing (sampling_plan.ddim_timesteps; ddim only)
+    guidance: float = 0.0  # the classifier-free guidance weight the draw used (conditioned; of the model's term when composed)
+    spacing: float = 1.0  # the power of its steps' spacing (sampling_plan.ddim_timesteps; 1 for ddpm and the student)
 
 
 class TrajDiffuser:
