@@ -204,6 +204,35 @@ def test_constraints_beside_simulated_states_read_the_models_x0_estimate(model):
     assert not torch.allclose(leaf.energy(x, t), direct.energy(x, t))
 
 
+def test_a_constraint_read_at_the_estimate_has_its_gradient_capped_per_sample(model):
+    """OnEstimate's gradient is capped at an RMS of `cap` for each sample (the simulation of the
+    thrust made it large enough to throw samples off); below the cap, and in the energy, it is
+    unchanged."""
+    from trajdiffuser.compose import ConstraintEnergy, OnEstimate, stc_aoa
+    from trajdiffuser.compose.energy import ESTIMATE_GRADIENT_CAP
+    from trajdiffuser.diffusion.representation import N_CHANNELS
+
+    problem, _, sim_scaler, partner = _simulated_partner(model)
+    me = ModelEnergy(partner, partner.condition(problem, 3))
+    term = ConstraintEnergy(stc_aoa(alpha_max_deg=1.0), sim_scaler, lam=1e4)  # a violated, steep constraint
+    x = torch.randn(3, N_CHANNELS, partner.K, generator=torch.Generator().manual_seed(5))
+    t = torch.tensor([600, 200, 20])
+    free, capped = OnEstimate(term, me, sim_scaler.clip_x0(), cap=None), OnEstimate(term, me, sim_scaler.clip_x0())
+    assert capped.cap == ESTIMATE_GRADIENT_CAP
+    e_free, g_free = free.energy_and_eps(x, t)
+    e_cap, g_cap = capped.energy_and_eps(x, t)
+    torch.testing.assert_close(e_cap, e_free)  # the energy is the same
+    rms = lambda g: g.flatten(1).pow(2).mean(dim=1).sqrt()  # noqa: E731
+    assert torch.all(rms(g_free) > ESTIMATE_GRADIENT_CAP)  # the test's gradient needs the cap
+    torch.testing.assert_close(rms(g_cap), torch.full((3,), ESTIMATE_GRADIENT_CAP), rtol=1e-5, atol=0)
+    cosine = (g_cap * g_free).flatten(1).sum(1) / (rms(g_cap) * rms(g_free) * g_cap[0].numel())
+    torch.testing.assert_close(cosine, torch.ones(3), rtol=1e-5, atol=1e-5)  # scaled, not turned
+    gentle = OnEstimate(term, me, sim_scaler.clip_x0(), cap=1e9)
+    torch.testing.assert_close(gentle.energy_and_eps(x, t)[1], g_free)  # below the cap: as it was
+    with pytest.raises(ValueError, match="cap"):
+        OnEstimate(term, me, cap=0.0)
+
+
 def _shipped_dir():
     from trajdiffuser.diffusion.checkpoint import SHIPPED_MODEL
 

@@ -180,21 +180,53 @@ class Negation(Energy):
         return self.alpha0 * self.e0.energy(x, t) - self.alpha1 * self.e1.energy(x, t)
 
 
+# OnEstimate: the largest root-mean-square of its gradient per sample, in units of the noise
+# (the model's eps has RMS ~1). Through the simulation of the thrust the constraint's gradient
+# reached 1e3 and more, and its steps threw samples off (a candidate simulated-states model,
+# seed 20261315, 100 samples: the product by reverse DDIM and by MALA diverged, the negation
+# left 7.2 %); capped at 0.3 the product left 0.0 % by reverse and 0.25 % by MALA, the negation
+# 0.0 % (at 1: 2.85 / 5.0 / 0.3 %; docs/journal.md, session 22).
+ESTIMATE_GRADIENT_CAP = 0.3
+
+
+class _CapGradient(torch.autograd.Function):
+    """The identity, whose backward scales each sample's gradient down to an RMS of at most `cap`."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, cap: float) -> torch.Tensor:
+        ctx.cap = cap
+        return x.view_as(x)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        rms = grad.flatten(1).pow(2).mean(dim=1).sqrt().clamp(min=torch.finfo(grad.dtype).tiny)
+        scale = (ctx.cap / rms).clamp(max=1.0).view(-1, *([1] * (grad.dim() - 1)))
+        return grad * scale, None
+
+
 class OnEstimate(Energy):
     """alpha_bar_t * E(x_0(x_t), t): an energy of the trajectory read at a model's x_0 estimate
     of x_t (ModelEnergy.x0_estimate, clamped by `clip`) instead of at x_t, as diffusion
     posterior sampling reads a measurement (Chung et al. 2023); its gradient is
-    sqrt(alpha_bar_t) grad E at the estimate. For a model whose states are the simulation of
+    sqrt(alpha_bar_t) grad E at the estimate, each sample's capped at an RMS of `cap` (None: no
+    cap; ESTIMATE_GRADIENT_CAP). For a model whose states are the simulation of
     its thrust (representation.py): decoding a noisy x_t simulates the noise, whose effect
     grows along the trajectory (the product with the STC left 12.7 % of nodes violating, with
     samples whose simulation diverged; docs/journal.md, session 21), while the estimate
-    decodes to a trajectory. The weight fades the term out where the estimate is a blur."""
+    decodes to a trajectory. The weight fades the term out where the estimate is a blur. The
+    cap bounds each step's push as a trust region does; the energy itself is not changed, so
+    MALA's and HMC's tests still target it (the proposal takes the capped gradient, and the
+    test uses that proposal's density)."""
 
-    def __init__(self, term: Energy, model: ModelEnergy, clip: Callable[[torch.Tensor], torch.Tensor] | None = None
-                 ) -> None:
-        self.term, self.model, self.clip = term, model, clip
+    def __init__(self, term: Energy, model: ModelEnergy, clip: Callable[[torch.Tensor], torch.Tensor] | None = None,
+                 cap: float | None = ESTIMATE_GRADIENT_CAP) -> None:
+        if cap is not None and not cap > 0:
+            raise ValueError(f"OnEstimate cap must be > 0 or None, got {cap}")
+        self.term, self.model, self.clip, self.cap = term, model, clip, cap
 
     def energy(self, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        if self.cap is not None and x.requires_grad:
+            x = _CapGradient.apply(x, self.cap)
         x0, alpha_bar = self.model.x0_estimate(x, t, self.clip)
         return alpha_bar.to(x) * self.term.energy(x0, t)
 
