@@ -72,24 +72,20 @@ train_from = $(VENV)/bin/trajdiffuser train --data $(DATA) --out $(2) --init-fro
 # one fine-tune: $(call finetune,FROM,TO,ARGS), resumed when a run exists
 finetune = $(VENV)/bin/trajdiffuser distill --data $(DATA) --model $(MODEL_DIR) --init-from $(MODEL_DIR)/$(1) \
 	--out $(MODEL_DIR)/$(2) $(3) $$(test -f $(MODEL_DIR)/$(2)/train_state.json && echo --resume)
-# The candidate "held" model (docs/journal.md, sessions 20-22; not the default yet): from the
-# shipped network, the states simulated from the thrust (--states-from-thrust), t_f estimated in
-# the physics terms, and at last t_f drawn down to level 400 and held below it (~2 h on this CPU;
-# each step resumes). Every step takes the physics options of HELD_PHYSICS.
+# The "held" model (docs/journal.md, sessions 20-22): from the shipped network, the states
+# simulated from the thrust (--states-from-thrust) and t_f drawn down to diffusion step 400 and
+# held below it (--t-f-held-below), then the physics terms 3-fold; ~30 + ~25 min on this CPU,
+# each step resumes. Trained on the first 8,279 problems of the seed-1 store (generation was
+# stopped there in session 22; the same problems as `generate --n 8279 --seed 1`).
+HELD_DATA    := data/paper-seed1-first8279
 HELD_FROM    := src/trajdiffuser/models/default
 HELD_PHYSICS := --physics-t-max 200 --physics-chain 1 --physics-chain-guidance 1 --batch 100
-HELD1_DIR := data/models/held-1-states
-HELD2_DIR := data/models/held-2-estimate-t-f
-HELD3_DIR := data/models/held-3-t-f-weight
-HELD4_DIR := data/models/held-4-t-f-detached
-HELD5_DIR := data/models/held-5-hold400
+HELD1_DIR := data/models/held-1
 HELD_DIR  := data/models/held
-HELD1_ARGS := --states-from-thrust --physics 1 --steps 3000 --lr 2e-4 --seed 17
-HELD2_ARGS := --physics 3 --physics-estimate-t-f --steps 1000 --lr 2e-4 --seed 21
-HELD3_ARGS := --physics 3 --physics-estimate-t-f --t-f-weight 5 --steps 1500 --lr 2e-4 --seed 23
-HELD4_ARGS := --physics 3 --physics-estimate-t-f --physics-t-f-detached --t-f-weight 20 --steps 1000 --lr 1e-4 --seed 320
-HELD5_ARGS := --physics 3 --physics-estimate-t-f --t-f-weight 5 --t-f-held-below 400 --steps 1000 --lr 1e-4 --seed 4400
-HELD6_ARGS := --physics 3 --physics-estimate-t-f --t-f-weight 5 --steps 1500 --lr 1e-4 --seed 55
+HELD1_ARGS := --states-from-thrust --t-f-held-below 400 --t-f-weight 5 --physics 1 --steps 1500 --lr 2e-4 --seed 2201
+HELD2_ARGS := --t-f-weight 5 --physics 3 --steps 1000 --lr 1e-4 --seed 2202
+held_from = $(VENV)/bin/trajdiffuser train --data $(HELD_DATA) --out $(2) --init-from $(1) $(3) \
+	$$(test -f $(2)/train_state.json && echo --resume)
 
 # The shipped 3-DoF drag model (for --compose product:drag): minutes; trained in the shipped
 # model's scaled space (train's --scaler-from defaults to it).
@@ -152,13 +148,10 @@ model: dataset
 	cp $(MODEL_DIR)/distilled-opt6/student.json $(MODEL_DIR)/distilled-opt6/student.safetensors \
 		src/trajdiffuser/models/default/distilled/
 
-held-model: dataset
-	$(call train_from,$(HELD_FROM),$(HELD1_DIR),$(HELD1_ARGS) $(HELD_PHYSICS))
-	$(call train_from,$(HELD1_DIR),$(HELD2_DIR),$(HELD2_ARGS) $(HELD_PHYSICS))
-	$(call train_from,$(HELD2_DIR),$(HELD3_DIR),$(HELD3_ARGS) $(HELD_PHYSICS))
-	$(call train_from,$(HELD3_DIR),$(HELD4_DIR),$(HELD4_ARGS) $(HELD_PHYSICS))
-	$(call train_from,$(HELD4_DIR),$(HELD5_DIR),$(HELD5_ARGS) $(HELD_PHYSICS))
-	$(call train_from,$(HELD5_DIR),$(HELD_DIR),$(HELD6_ARGS) $(HELD_PHYSICS))
+held-model: install
+	$(VENV)/bin/trajdiffuser generate --n 8279 --seed 1 --out $(HELD_DATA) --workers 2
+	$(call held_from,$(HELD_FROM),$(HELD1_DIR),$(HELD1_ARGS) $(HELD_PHYSICS))
+	$(call held_from,$(HELD1_DIR),$(HELD_DIR),$(HELD2_ARGS) $(HELD_PHYSICS))
 
 drag-model: install
 	$(VENV)/bin/trajdiffuser generate --dynamics drag3dof --n 20000 --seed 1 --out $(DRAG_DATA) --workers 2

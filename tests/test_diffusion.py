@@ -538,7 +538,8 @@ def test_the_chain_physics_term_is_the_defect_of_the_samplers_last_steps(small_s
     drawn = sample_ddim(lambda x, t: run.net.eps(x, t, cond[chosen], guidance=guidance), start, run.schedule, steps,
                         inpaint=lambda x: torch.where(mask, values, x), clip_x0=run.clip)
     drawn = torch.cat([drawn[:, :TF_ROW], x0[chosen][:, TF_ROW:]], dim=1)
-    torch.testing.assert_close(term, run.defect.per_sample(drawn.detach()).mean())
+    # float32 through three network passes with and without a graph: equal to ~1e-6, not to the bit
+    torch.testing.assert_close(term, run.defect.per_sample(drawn.detach()).mean(), rtol=1e-5, atol=1e-5)
     grads = torch.autograd.grad(term, [p for p in run.net.parameters()], allow_unused=True)
     assert any(g is not None and float(g.abs().sum()) > 0 for g in grads)
     for bad in (-1.0, float("inf")):

@@ -35,7 +35,7 @@ DDIM_STEPS_UNGUIDED = 20
 DDIM_SPACING = 1.5
 # reverse diffusion of an energy (a composition): the model's own DDIM steps, 10 spaced by
 # DDIM_SPACING, and the annealed MCMC's levels spaced by it too: the model's low-noise
-# fine-tunes trained those levels. On 6 fresh seeds (100 unconditional samples, the STC by
+# fine-tunes trained those levels. On fresh seeds (100 unconditional samples, the STC by
 # product): reverse 0.0-0.55 % of nodes violating against 2.05-2.25 % over 20 even steps, at the
 # same dynamics; MALA 0.0-0.4 % at 0.69-0.73x the plain samples' dynamics against 0.1-0.65 %
 # at 0.78-0.83x over even levels (docs/journal.md, session 22). `--spacing 1`: even, as before.
@@ -47,6 +47,8 @@ LAND_STEPS = 5
 # (V_alpha 2, 10 deg; 30 problems of seed 20261245) the product needed 8 SCvx iterations (median)
 # and the negation 7 against 9 and 9 over 5 steps (cold 20; docs/journal.md, session 16)
 LAND_COMPOSED_STEPS = 10
+# ... and even: spaced by 1.5 / 2 the product's landings took 9 / 9 median iterations against 8
+# (47 STC problems of seed 20261318; docs/journal.md, session 22)
 LAND_COMPOSED_SPACING = 1.0
 # annealed MCMC: noise levels. 10, not more: with the STC composed by product, 10 levels left
 # 0.6 % of nodes violating, 20 levels 0.9 %, 50 levels 2.1 %, at the same dynamics and 5x the
