@@ -66,8 +66,8 @@ OPT5_ARGS    := --extra-data $(CORNER_DATA) --physics 10 --optimum-weight 3 --t-
 # and one with the t_f row 20-fold in the MSE to the optimum only (the teacher's t_f is the less
 # accurate one; the student's t_f error is a spread, not a bias, after OPT5; ~15 min)
 OPT6_ARGS    := --extra-data $(CORNER_DATA) --physics 10 --optimum-weight 3 --optimum-t-f-weight 20 --steps 3000 --batch 256 --lr 1e-4 --seed 0
-# one training step of the energy model: $(call train_from,FROM,TO,ARGS), resumed when a run exists
-train_from = $(VENV)/bin/trajdiffuser train --data $(DATA) --out $(2) --init-from $(1) $(3) \
+# one training step of the energy model: $(call train_from,FROM,TO,ARGS[,DATA]), resumed when a run exists
+train_from = $(VENV)/bin/trajdiffuser train --data $(or $(4),$(DATA)) --out $(2) --init-from $(1) $(3) \
 	$$(test -f $(2)/train_state.json && echo --resume)
 # one fine-tune: $(call finetune,FROM,TO,ARGS), resumed when a run exists
 finetune = $(VENV)/bin/trajdiffuser distill --data $(DATA) --model $(MODEL_DIR) --init-from $(MODEL_DIR)/$(1) \
@@ -84,8 +84,6 @@ HELD1_DIR := data/models/held-1
 HELD_DIR  := data/models/held
 HELD1_ARGS := --states-from-thrust --t-f-held-below 400 --t-f-weight 5 --physics 1 --steps 1500 --lr 2e-4 --seed 2201
 HELD2_ARGS := --t-f-weight 5 --physics 3 --steps 1000 --lr 1e-4 --seed 2202
-held_from = $(VENV)/bin/trajdiffuser train --data $(HELD_DATA) --out $(2) --init-from $(1) $(3) \
-	$$(test -f $(2)/train_state.json && echo --resume)
 
 # The shipped 3-DoF drag model (for --compose product:drag): minutes; trained in the shipped
 # model's scaled space (train's --scaler-from defaults to it).
@@ -150,8 +148,10 @@ model: dataset
 
 held-model: install
 	$(VENV)/bin/trajdiffuser generate --n 8279 --seed 1 --out $(HELD_DATA) --workers 2
-	$(call held_from,$(HELD_FROM),$(HELD1_DIR),$(HELD1_ARGS) $(HELD_PHYSICS))
-	$(call held_from,$(HELD1_DIR),$(HELD_DIR),$(HELD2_ARGS) $(HELD_PHYSICS))
+	$(call train_from,$(HELD_FROM),$(HELD1_DIR),$(HELD1_ARGS) $(HELD_PHYSICS),$(HELD_DATA))
+	$(call train_from,$(HELD1_DIR),$(HELD_DIR),$(HELD2_ARGS) $(HELD_PHYSICS),$(HELD_DATA))
+	mkdir -p candidates/held
+	cp $(HELD_DIR)/model.json $(HELD_DIR)/model.safetensors candidates/held/
 
 drag-model: install
 	$(VENV)/bin/trajdiffuser generate --dynamics drag3dof --n 20000 --seed 1 --out $(DRAG_DATA) --workers 2
