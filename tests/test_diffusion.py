@@ -702,6 +702,74 @@ def test_a_fine_tune_into_simulated_states_keeps_its_space_and_draws_dynamical_s
                         omega_from_torque=True))
 
 
+def test_the_terminal_miss_is_what_the_simulation_of_the_thrust_misses_of_the_final_conditions(small_store):
+    """TrajectoryScaler.terminal_miss: zero on optimizer solutions (they land), the last
+    interval's r, v, q, omega defect of the decoded image (asinh-scaled) otherwise, finite on
+    pure noise; refused where the states are drawn."""
+    from trajdiffuser.diffusion.representation import MISS_SCALE, N_MISS
+    from trajdiffuser.optimizer.discretize import node_defects
+    from trajdiffuser.torch_dynamics import Dynamics6DoF
+
+    rec = small_store.read()
+    problems = small_store.problems("converged")
+    vehicle = Dynamics6DoF(problems[0]).constants().numpy()
+    plain = TrajectoryScaler.fit(rec["z"], rec["t_f"], rec["problem"][:, 14:18])
+    sc = plain.with_simulated_states(rec["z"], rec["t_f"], vehicle)
+    x = sc.encode(rec["z"], rec["t_f"])
+    assert sc.terminal_miss(x).shape == (len(x), N_MISS)
+    assert sc.terminal_miss(x).abs().max() < 1e-3  # the optimizer's tolerance, in units of MISS_SCALE
+    bent = x.clone()
+    bent[:, 14, 3:8] += 0.5  # a thrust that no longer lands
+    z, t_f = sc.decode(bent)
+    for miss, zi, ti, p in zip(sc.terminal_miss(bent), z, t_f, problems):
+        expected = np.arcsinh(node_defects(zi, ti, p)[-1, :N_MISS] / MISS_SCALE)
+        np.testing.assert_allclose(miss.numpy(), expected, rtol=1e-4, atol=1e-4)
+        assert np.abs(expected).max() > 1
+    assert torch.isfinite(sc.terminal_miss(100 * torch.randn(4, N_CHANNELS, sc.K))).all()
+    with pytest.raises(ValueError, match="only where the states are simulated"):
+        plain.terminal_miss(x)
+
+
+def test_a_fine_tune_with_the_miss_input_starts_as_its_initial_model_and_reads_the_miss(small_store, trained,
+                                                                                       tmp_path):
+    """`train --miss-input`: refused with drawn states; from a simulated-states model its
+    widened network computes at step 0 what the initial one did; the checkpoint says so and a
+    loaded model reads the miss (a network without its scaler's miss refuses to run)."""
+    from dataclasses import replace
+
+    from trajdiffuser.diffusion.checkpoint import load_model
+    from trajdiffuser.diffusion.representation import condition_of
+    from trajdiffuser.diffusion.train import widened
+
+    with pytest.raises(UserError, match="--miss-input"):
+        Trainer(_config(small_store, tmp_path / "drawn", steps=2, init_from=str(trained[0]), miss_input=True))
+    Trainer(_config(small_store, tmp_path / "st", steps=10, init_from=str(trained[0]), states_from_thrust=True,
+                    physics=0.3)).run()
+    initial = load_model(tmp_path / "st")
+    assert not initial.config.miss_input
+    start = Trainer(_config(small_store, tmp_path / "miss", steps=10, init_from=str(tmp_path / "st"),
+                            miss_input=True))
+    assert start.net.cfg.miss_input and start.net.cfg.n_cond == initial.config.n_cond + 13
+    problems = small_store.problems("converged")[:4]
+    x = initial.scaler.encode(*(lambda r: (r["z"][:4], r["t_f"][:4]))(small_store.read()))
+    x = x + 0.5 * torch.randn(x.shape, generator=torch.Generator().manual_seed(1))
+    t, c = torch.full((4,), 50), condition_of(initial.scaler, problems, initial.config.cond_state)
+    torch.testing.assert_close(start.net.energy(x, t, c, 1.0), initial.net.energy(x, t, c, 1.0))
+    start.run()
+    model = load_model(tmp_path / "miss")
+    assert model.config.miss_input and model.net.miss is not None
+    # the trained miss weights are read: the energy depends on the miss input
+    moved = model.net.energy(x, t, c)
+    model.net.use_miss(lambda v: torch.zeros(len(v), 13))
+    assert not torch.allclose(moved, model.net.energy(x, t, c))
+    bare = EnergyModel(model.config)
+    with pytest.raises(ValueError, match="use_miss"):
+        bare.energy(x, t, c)
+    with pytest.raises(UserError, match="not a widened input"):
+        widened({"w": torch.zeros(3, 4)}, {"w": torch.zeros(4, 4)})
+    assert replace(model.config, miss_input=False).n_cond == initial.config.n_cond
+
+
 def test_physics_at_the_estimates_t_f_and_the_t_f_weight_change_the_training_loss_only(small_store, trained,
                                                                                        tmp_path):
     """--physics-estimate-t-f propagates the estimate at its own t_f (not the example's), and

@@ -73,6 +73,14 @@ RESIDUAL_TOLERANCE = 1e-6
 # the largest residual of a node to its propagated predecessor on the data that lets the states
 # be simulated instead of drawn (the optimizer's solutions: 1e-6, its convergence tolerance)
 STATE_RESIDUAL_TOLERANCE = 1e-5
+# The terminal miss as a network input (NetConfig.miss_input, `train --miss-input`): where the
+# states are simulated, the last interval's defect of x's own simulation (r, v, q, omega: 13
+# numbers, non-dimensional) enters the network beside the condition, as asinh(miss / MISS_SCALE):
+# linear where a sample nearly lands, logarithmic where a noisy thrust's simulation runs far off.
+N_MISS = 13
+MISS_SCALE = 0.05
+MISS_LIMIT = 1e6  # a simulation that overflowed reads as this far off
+T_F_FLOOR = 1e-2  # the t_f a noisy image's simulation runs with, at least (non-dimensional)
 
 
 @dataclass(frozen=True)
@@ -240,6 +248,27 @@ class TrajectoryScaler:
             with torch.no_grad():
                 z = simulate_states(torch.as_tensor(z), torch.as_tensor(t_f), self.vehicle).numpy()
         return z, t_f
+
+    def terminal_miss(self, x: torch.Tensor) -> torch.Tensor:
+        """(N, 18, K) scaled images of a simulated-states space -> (N, N_MISS) the network's
+        miss input (module constants above): what the simulation of each image's thrust from
+        its node 0 misses of its node K-1's r, v, q and omega. No gradient: the network reads it
+        as an input, as self-conditioning reads the previous estimate."""
+        if self.vehicle is None:
+            raise ValueError("the terminal miss is an input only where the states are simulated from the thrust")
+        from ..optimizer.discretize import DEFAULT_SUBSTEPS
+        from ..torch_dynamics import Dynamics6DoF, propagate
+
+        with torch.no_grad():
+            img = x.detach().cpu().double() * torch.as_tensor(self.scale) + torch.as_tensor(self.center)
+            z, t_f = img[:, :N_ROWS, :], img[:, TF_ROW, :].mean(dim=1).clamp(min=T_F_FLOOR)
+            f = Dynamics6DoF.from_constants(self.vehicle)
+            z = simulate_states(z, t_f, self.vehicle)
+            dt = (t_f / (self.K - 1)).view(-1, 1, 1)
+            end = propagate(z[:, :N_STATE, -2:-1], z[:, N_STATE:, -2:-1], z[:, N_STATE:, -1:], dt, f)
+            miss = (z[:, :N_MISS, -1] - end[:, :N_MISS, 0]).nan_to_num(MISS_LIMIT, MISS_LIMIT, -MISS_LIMIT)
+            miss = torch.asinh(miss.clamp(-MISS_LIMIT, MISS_LIMIT) / MISS_SCALE)
+        return miss.to(dtype=x.dtype, device=x.device)
 
     # --- conditions --------------------------------------------------------------------
     def condition(self, limits: np.ndarray, present: np.ndarray | None = None,
