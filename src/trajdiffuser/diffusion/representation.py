@@ -256,18 +256,20 @@ class TrajectoryScaler:
         as an input, as self-conditioning reads the previous estimate."""
         if self.vehicle is None:
             raise ValueError("the terminal miss is an input only where the states are simulated from the thrust")
-        from ..optimizer.discretize import DEFAULT_SUBSTEPS
-        from ..torch_dynamics import Dynamics6DoF, propagate
+        from ..optimizer.discretize import DEFAULT_SUBSTEPS, propagate_intervals, rollout_states
+        from ..torch_dynamics import Dynamics6DoF, kernel_vehicle
 
-        with torch.no_grad():
-            img = x.detach().cpu().double() * torch.as_tensor(self.scale) + torch.as_tensor(self.center)
-            z, t_f = img[:, :N_ROWS, :], img[:, TF_ROW, :].mean(dim=1).clamp(min=T_F_FLOOR)
-            f = Dynamics6DoF.from_constants(self.vehicle)
-            z = simulate_states(z, t_f, self.vehicle)
-            dt = (t_f / (self.K - 1)).view(-1, 1, 1)
-            end = propagate(z[:, :N_STATE, -2:-1], z[:, N_STATE:, -2:-1], z[:, N_STATE:, -1:], dt, f)
-            miss = (z[:, :N_MISS, -1] - end[:, :N_MISS, 0]).nan_to_num(MISS_LIMIT, MISS_LIMIT, -MISS_LIMIT)
-            miss = torch.asinh(miss.clamp(-MISS_LIMIT, MISS_LIMIT) / MISS_SCALE)
+        img = x.detach().cpu().double().numpy() * self.scale + self.center
+        z, t_f = img[:, :N_ROWS, :], np.maximum(img[:, TF_ROW, :].mean(axis=1), T_F_FLOOR)
+        veh = kernel_vehicle(Dynamics6DoF.from_constants(self.vehicle))
+        miss = np.empty((len(z), N_MISS))
+        with np.errstate(all="ignore"):  # a noisy image's simulation may overflow: read as MISS_LIMIT
+            for i, (zi, ti) in enumerate(zip(z, t_f)):
+                states, thrust = rollout_states(zi[:N_STATE], zi[N_STATE:], ti, veh, DEFAULT_SUBSTEPS), zi[N_STATE:]
+                end = propagate_intervals(states[:, -2:], thrust[:, -2:], ti / (self.K - 1), veh, DEFAULT_SUBSTEPS)
+                miss[i] = zi[:N_MISS, -1] - end[0, :N_MISS]
+        miss = np.arcsinh(np.clip(np.nan_to_num(miss, nan=MISS_LIMIT), -MISS_LIMIT, MISS_LIMIT) / MISS_SCALE)
+        miss = torch.as_tensor(miss)
         return miss.to(dtype=x.dtype, device=x.device)
 
     # --- conditions --------------------------------------------------------------------
