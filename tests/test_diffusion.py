@@ -762,6 +762,14 @@ def test_a_fine_tune_with_the_miss_input_starts_as_its_initial_model_and_reads_t
     moved = model.net.energy(x, t, c)
     model.net.use_miss(lambda v: torch.zeros(len(v), 13))
     assert not torch.allclose(moved, model.net.energy(x, t, c))
+    moved_high = model.net.energy(x, torch.full((4,), 500), c)  # the miss input zero, as a held model's up there
+    # where t_f is still drawn (at and above its hold) the miss input is zero
+    held = EnergyModel(replace(model.config, t_f_held_below=100))
+    held.load_state_dict(model.net.state_dict())
+    high = torch.full((4,), 500)
+    for miss in (model.scaler.terminal_miss, lambda v: torch.full((len(v), 13), 3.0)):
+        held.use_miss(miss)
+        torch.testing.assert_close(held.energy(x, high, c), moved_high)
     bare = EnergyModel(model.config)
     with pytest.raises(ValueError, match="use_miss"):
         bare.energy(x, t, c)

@@ -292,7 +292,7 @@ class EnergyModel(nn.Module):
         training's condition dropout taught the network both. Rows with c = 0 are unchanged."""
         if self.rows is not None:
             x = x[:, self.rows]
-        miss = self._miss_input(x)
+        miss = self._miss_input(x, t)
         if self.guided(guidance, c):
             n = x.shape[0]
             both = self._plain_energy(torch.cat([x, x]), torch.cat([t, t]), torch.cat([c, torch.zeros_like(c)]),
@@ -305,14 +305,20 @@ class EnergyModel(nn.Module):
         """Whether energy(guidance, c) evaluates the network twice (conditioned and not)."""
         return bool(guidance) and bool(c.any())
 
-    def _miss_input(self, x: torch.Tensor) -> torch.Tensor | None:
+    def _miss_input(self, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor | None:
         """The terminal miss of x (an input of the network, not of the condition: an
-        unconditioned row reads it too), or None for a network without it."""
+        unconditioned row reads it too), or None for a network without it. Zero at levels
+        where t_f is still drawn (>= t_f_held_below): there the simulation of a noisy thrust
+        at a noisy t_f says nothing of where the sample will land."""
         if not self.cfg.miss_input:
             return None
         if self.miss is None:
             raise ValueError("this network reads the terminal miss of its images: give it its scaler's (use_miss)")
-        return self.miss(x)
+        below = t < self.cfg.t_f_held_below if self.cfg.t_f_held_below else torch.ones_like(t, dtype=torch.bool)
+        miss = torch.zeros(x.shape[0], N_MISS, dtype=x.dtype, device=x.device)
+        if below.any():
+            miss[below] = self.miss(x[below])
+        return miss
 
     def _plain_energy(self, x: torch.Tensor, t: torch.Tensor, c: torch.Tensor,
                       miss: torch.Tensor | None = None) -> torch.Tensor:
