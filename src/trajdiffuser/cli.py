@@ -588,10 +588,6 @@ def _add_train(sub, fmt) -> None:
                    help="t_f drawn down to diffusion step T and then held by the samplers: trained with t_f "
                         "clean below T, so the low-noise steps refine the thrust for it (default: the "
                         "--init-from model's, else 0, never held)")
-    p.add_argument("--miss-input", action="store_const", const=True,
-                   help="with the states simulated from the thrust: the network also reads what the simulation "
-                        "of its input's thrust misses of the final conditions (a fine-tune widens the initial "
-                        "network's input)")
     p.add_argument("--json", action="store_true", help="print the final summary as one JSON object")
     p.set_defaults(func=cmd_train)
 
@@ -618,8 +614,7 @@ def cmd_train(args: argparse.Namespace) -> int:
              "physics_chain_guidance": args.physics_chain_guidance, "init_from": args.init_from,
              "omega_from_torque": args.omega_from_torque, "states_from_thrust": args.states_from_thrust,
              "physics_estimate_t_f": args.physics_estimate_t_f, "t_f_weight": args.t_f_weight,
-             "physics_t_f_detached": args.physics_t_f_detached, "t_f_held_below": args.t_f_held_below,
-             "miss_input": args.miss_input}
+             "physics_t_f_detached": args.physics_t_f_detached, "t_f_held_below": args.t_f_held_below}
     # on --resume an option left out is the run's own (one given differently is refused, but --steps)
     saved = saved_settings(args.out, RESUME_TAKES) if args.resume else {}
     config = TrainConfig(data=args.data, out=args.out, device=args.device,

@@ -130,7 +130,7 @@ def rollout_reference(z: torch.Tensor, t_f: torch.Tensor, f: Dynamics6DoF,
     return torch.cat([torch.cat(nodes[:-1] + [final], dim=2), u], dim=1)
 
 
-def kernel_vehicle(f: Dynamics6DoF):
+def _kernel_vehicle(f: Dynamics6DoF):
     """The constants as the compiled kernels take them (dynamics.Vehicle)."""
     from .dynamics import Vehicle
 
@@ -144,7 +144,7 @@ class _Rollout(torch.autograd.Function):
 
         from .optimizer.discretize import rollout_states
 
-        veh = kernel_vehicle(f)
+        veh = _kernel_vehicle(f)
         zn, tn = z.detach().cpu().double().numpy(), t_f.detach().cpu().double().numpy()
         states = np.stack([rollout_states(zi[:N_STATE], zi[N_STATE:], ti, veh, substeps) for zi, ti in zip(zn, tn)])
         if ctx.needs_input_grad[0] or ctx.needs_input_grad[1]:

@@ -45,7 +45,7 @@ must fit; a non-finite loss, gradient or weight stops the run and keeps the last
 from __future__ import annotations
 
 import json
-from dataclasses import KW_ONLY, dataclass, fields, replace
+from dataclasses import KW_ONLY, dataclass, fields
 from pathlib import Path
 from typing import Any, Callable
 
@@ -203,8 +203,7 @@ class Distiller(TrainingRun):
         self.cache.select_problems()
         self.index, self.problems = self.sources[0].index, self.sources[0].problems
         self.device = torch_device(config.device)
-        # the teacher's network, less a terminal-miss input (one pass from noise has no thrust to simulate)
-        self.cfg = replace(self.teacher.config, miss_input=False)
+        self.cfg = self.teacher.config
         self._build(lambda: self._student(state is None), state)
         self.mask = torch.as_tensor(self.teacher.scaler.boundary(self.problems[:1])[0], device=self.device)
         self.defects = DefectLoss(self.teacher.scaler, self.problems, self.device) if config.physics > 0 else None

@@ -47,8 +47,6 @@ class TrajDiffuser:
     def __init__(self, net: EnergyModel, scaler: TrajectoryScaler, schedule: NoiseSchedule,
                  meta: dict | None = None, student=None) -> None:
         self.net = net.eval().use_schedule(schedule)  # the network's sigma_t is this schedule's
-        if net.cfg.miss_input:  # its terminal-miss input is read in this scaled space
-            net.use_miss(scaler.terminal_miss)
         self.scaler = scaler
         self.schedule = schedule
         self.meta = meta or {}

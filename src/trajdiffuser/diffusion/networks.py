@@ -30,13 +30,12 @@ from __future__ import annotations
 import contextlib
 import math
 from dataclasses import asdict, dataclass
-from typing import Callable
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .representation import N_CHANNELS, N_COND, N_COND_STATE, N_MISS
+from .representation import N_CHANNELS, N_COND, N_COND_STATE
 from .schedule import NoiseSchedule, cosine_schedule
 
 
@@ -59,14 +58,10 @@ class NetConfig:
     # t_f row clean below it, so its low-noise steps refine the thrust for the t_f drawn above
     # instead of moving t_f to fit an imperfect thrust (0: never held; checkpoints before it)
     t_f_held_below: int = 0
-    # the terminal miss of the image's own simulation enters beside the condition
-    # (representation.TrajectoryScaler.terminal_miss; simulated states only): the network sees
-    # where its thrust lands instead of integrating it itself (False: checkpoints before it)
-    miss_input: bool = False
 
     @property
     def n_cond(self) -> int:
-        return N_COND + (N_COND_STATE if self.cond_state else 0) + (N_MISS if self.miss_input else 0)
+        return N_COND + (N_COND_STATE if self.cond_state else 0)
 
     @property
     def channels(self) -> int:
@@ -271,13 +266,6 @@ class EnergyModel(nn.Module):
         # a constant of the schedule: not in the state dict
         self.register_buffer("sigma", (schedule or cosine_schedule()).sigma, persistent=False)
         self.rows = None if cfg.rows is None else list(cfg.rows)
-        self.miss = None  # cfg.miss_input: images (N, 18, K) -> (N, N_MISS), the scaler's terminal_miss
-
-    def use_miss(self, miss: Callable[[torch.Tensor], torch.Tensor]) -> "EnergyModel":
-        """Read the terminal-miss input (NetConfig.miss_input) by `miss` (a scaled space's
-        TrajectoryScaler.terminal_miss); returns self."""
-        self.miss = miss
-        return self
 
     def use_schedule(self, schedule: NoiseSchedule) -> "EnergyModel":
         """Take sigma_t from `schedule` (keeping the buffer's dtype and device); returns self."""
@@ -292,38 +280,18 @@ class EnergyModel(nn.Module):
         training's condition dropout taught the network both. Rows with c = 0 are unchanged."""
         if self.rows is not None:
             x = x[:, self.rows]
-        miss = self._miss_input(x, t)
         if self.guided(guidance, c):
             n = x.shape[0]
-            both = self._plain_energy(torch.cat([x, x]), torch.cat([t, t]), torch.cat([c, torch.zeros_like(c)]),
-                                      None if miss is None else torch.cat([miss, miss]))
+            both = self._plain_energy(torch.cat([x, x]), torch.cat([t, t]), torch.cat([c, torch.zeros_like(c)]))
             return (1 + guidance) * both[:n] - guidance * both[n:]
-        return self._plain_energy(x, t, c, miss)
+        return self._plain_energy(x, t, c)
 
     @staticmethod
     def guided(guidance: float, c: torch.Tensor) -> bool:
         """Whether energy(guidance, c) evaluates the network twice (conditioned and not)."""
         return bool(guidance) and bool(c.any())
 
-    def _miss_input(self, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor | None:
-        """The terminal miss of x (an input of the network, not of the condition: an
-        unconditioned row reads it too), or None for a network without it. Zero at levels
-        where t_f is still drawn (>= t_f_held_below): there the simulation of a noisy thrust
-        at a noisy t_f says nothing of where the sample will land."""
-        if not self.cfg.miss_input:
-            return None
-        if self.miss is None:
-            raise ValueError("this network reads the terminal miss of its images: give it its scaler's (use_miss)")
-        below = t < self.cfg.t_f_held_below if self.cfg.t_f_held_below else torch.ones_like(t, dtype=torch.bool)
-        miss = torch.zeros(x.shape[0], N_MISS, dtype=x.dtype, device=x.device)
-        if below.any():
-            miss[below] = self.miss(x[below])
-        return miss
-
-    def _plain_energy(self, x: torch.Tensor, t: torch.Tensor, c: torch.Tensor,
-                      miss: torch.Tensor | None = None) -> torch.Tensor:
-        if miss is not None:
-            c = torch.cat([c, miss], dim=1)
+    def _plain_energy(self, x: torch.Tensor, t: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
         return 0.5 * self.backbone(x, t, c).pow(2).flatten(1).sum(1)
 
     def eps(self, x: torch.Tensor, t: torch.Tensor, c: torch.Tensor, create_graph: bool = False,

@@ -73,14 +73,6 @@ RESIDUAL_TOLERANCE = 1e-6
 # the largest residual of a node to its propagated predecessor on the data that lets the states
 # be simulated instead of drawn (the optimizer's solutions: 1e-6, its convergence tolerance)
 STATE_RESIDUAL_TOLERANCE = 1e-5
-# The terminal miss as a network input (NetConfig.miss_input, `train --miss-input`): where the
-# states are simulated, the last interval's defect of x's own simulation (r, v, q, omega: 13
-# numbers, non-dimensional) enters the network beside the condition, as asinh(miss / MISS_SCALE):
-# linear where a sample nearly lands, logarithmic where a noisy thrust's simulation runs far off.
-N_MISS = 13
-MISS_SCALE = 0.05
-MISS_LIMIT = 1e6  # a simulation that overflowed reads as this far off
-T_F_FLOOR = 1e-2  # the t_f a noisy image's simulation runs with, at least (non-dimensional)
 
 
 @dataclass(frozen=True)
@@ -248,29 +240,6 @@ class TrajectoryScaler:
             with torch.no_grad():
                 z = simulate_states(torch.as_tensor(z), torch.as_tensor(t_f), self.vehicle).numpy()
         return z, t_f
-
-    def terminal_miss(self, x: torch.Tensor) -> torch.Tensor:
-        """(N, 18, K) scaled images of a simulated-states space -> (N, N_MISS) the network's
-        miss input (module constants above): what the simulation of each image's thrust from
-        its node 0 misses of its node K-1's r, v, q and omega. No gradient: the network reads it
-        as an input, as self-conditioning reads the previous estimate."""
-        if self.vehicle is None:
-            raise ValueError("the terminal miss is an input only where the states are simulated from the thrust")
-        from ..optimizer.discretize import DEFAULT_SUBSTEPS, propagate_intervals, rollout_states
-        from ..torch_dynamics import Dynamics6DoF, kernel_vehicle
-
-        img = x.detach().cpu().double().numpy() * self.scale + self.center
-        z, t_f = img[:, :N_ROWS, :], np.maximum(img[:, TF_ROW, :].mean(axis=1), T_F_FLOOR)
-        veh = kernel_vehicle(Dynamics6DoF.from_constants(self.vehicle))
-        miss = np.empty((len(z), N_MISS))
-        with np.errstate(all="ignore"):  # a noisy image's simulation may overflow: read as MISS_LIMIT
-            for i, (zi, ti) in enumerate(zip(z, t_f)):
-                states, thrust = rollout_states(zi[:N_STATE], zi[N_STATE:], ti, veh, DEFAULT_SUBSTEPS), zi[N_STATE:]
-                end = propagate_intervals(states[:, -2:], thrust[:, -2:], ti / (self.K - 1), veh, DEFAULT_SUBSTEPS)
-                miss[i] = zi[:N_MISS, -1] - end[0, :N_MISS]
-        miss = np.arcsinh(np.clip(np.nan_to_num(miss, nan=MISS_LIMIT), -MISS_LIMIT, MISS_LIMIT) / MISS_SCALE)
-        miss = torch.as_tensor(miss)
-        return miss.to(dtype=x.dtype, device=x.device)
 
     # --- conditions --------------------------------------------------------------------
     def condition(self, limits: np.ndarray, present: np.ndarray | None = None,

@@ -103,10 +103,6 @@ class TrainConfig(RunConfig):
     # drawn below it see their t_f clean, a known entry, as the samplers hold it there. None:
     # the initial model's (a new one: 0, never held)
     t_f_held_below: int | None = None
-    # the network also reads the terminal miss of its input's simulation (NetConfig.miss_input;
-    # simulated states only): a fine-tune widens the initial network's condition input, the
-    # new weights starting at zero so that it starts as the initial model
-    miss_input: bool = False
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -265,21 +261,12 @@ class Trainer(TrainingRun):
             raise UserError("--t-f-held-below: a partial model draws no t_f")
         if state is None and config.t_f_held_below is not None:
             self.net_cfg = replace(self.net_cfg, t_f_held_below=config.t_f_held_below)
-        if config.miss_input and self.scaler.vehicle is None:
-            raise UserError("--miss-input: the terminal miss is an input only with the states simulated from the "
-                            "thrust (--states-from-thrust, or an --init-from model trained with it)")
-        if state is None and config.miss_input:
-            self.net_cfg = replace(self.net_cfg, miss_input=True)
         self.train, self.val = (_tensors(split, self.scaler, self.device, self.net_cfg.cond_state) for split in (train, val))
         self.schedule = cosine_schedule(1000)  # the one the checkpoint records and the samplers read
         self._build(lambda: EnergyModel(self.net_cfg, self.schedule).to(self.device), state)
         if initial is not None:  # the EMA starts from the same weights
-            weights = widened(initial.net.state_dict(), self.net.state_dict())
-            self.net.load_state_dict(weights)
-            self.ema.module.load_state_dict(weights)
-        if self.net_cfg.miss_input:
-            for net in (self.net, self.ema.module):
-                net.use_miss(self.scaler.terminal_miss)
+            self.net.load_state_dict(initial.net.state_dict())
+            self.ema.module.load_state_dict(initial.net.state_dict())
         if self.rows is not None and config.physics_chain > 0:
             raise UserError("--physics-chain draws conditioned samples; a partial model has no condition")
         self.defect = None
@@ -415,20 +402,3 @@ class Trainer(TrainingRun):
                 "train": train_meta}
         save_model(self.out, self.ema.module, self.scaler, meta)
         return {"dataset_fingerprint": self.fingerprint, "net": self.net_cfg.to_dict()}
-
-
-def widened(initial: dict[str, torch.Tensor], target: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-    """The initial network's weights for a network whose inputs were widened (a condition input
-    with the terminal miss added, NetConfig.miss_input): a weight with more input columns gets
-    the initial ones and zeros after them, so the widened network computes what the initial one
-    did; every other weight must match in shape."""
-    out = {}
-    for name, value in target.items():
-        old = initial[name]
-        if old.shape != value.shape:
-            if old.dim() != 2 or old.shape[0] != value.shape[0] or old.shape[1] > value.shape[1]:
-                raise UserError(f"--init-from: weight {name} is {tuple(old.shape)}, this network's "
-                                f"{tuple(value.shape)}: not a widened input")
-            old = torch.cat([old, old.new_zeros(old.shape[0], value.shape[1] - old.shape[1])], dim=1)
-        out[name] = old
-    return out
