@@ -510,28 +510,29 @@ def test_a_physics_fine_tune_starts_from_the_model_and_pays_the_defect(small_sto
         assert torch.allclose(a, b, atol=1e-6)
 
 
-@pytest.mark.parametrize("guidance", [0.0, 1.0])
-def test_the_chain_physics_term_is_the_defect_of_the_samplers_last_steps(small_store, tmp_path, guidance):
+@pytest.mark.parametrize("guidance, chain_steps", [(0.0, None), (1.0, None), (1.0, 5)])
+def test_the_chain_physics_term_is_the_defect_of_the_samplers_last_steps(small_store, tmp_path, guidance,
+                                                                          chain_steps):
     """`--physics-chain W`: the term is the dynamics defect of what the default DDIM's last
-    CHAIN_STEPS steps draw (samplers.sample_ddim, inpainted, clipped, with the run's
-    `--physics-chain-guidance`) from the noised examples, at their own t_f; it reaches the
-    weights through every step and is refused out of range."""
+    CHAIN_STEPS steps (or `--physics-chain-steps N`) draw (samplers.sample_ddim, inpainted,
+    clipped, with the run's `--physics-chain-guidance`) from the noised examples, at their own
+    t_f; it reaches the weights through every step and is refused out of range."""
     from trajdiffuser.diffusion.samplers import sample_ddim
-    from trajdiffuser.diffusion.train import CHAIN_STEPS
     from trajdiffuser.errors import UserError
-    from trajdiffuser.sampling_plan import DDIM_SPACING, DDIM_STEPS
+    from trajdiffuser.sampling_plan import CHAIN_STEPS, DDIM_SPACING, DDIM_STEPS
 
     base = tmp_path / "base"
     Trainer(TrainConfig(data=str(small_store.path), out=str(base), steps=2, batch=4, net=TINY_NET)).run()
     run = Trainer(TrainConfig(data=str(small_store.path), out=str(tmp_path / "chain"), steps=1, batch=4, lr=1e-9,
-                              init_from=str(base), physics_chain=1.0, physics_chain_guidance=guidance))
+                              init_from=str(base), physics_chain=1.0, physics_chain_guidance=guidance,
+                              **({} if chain_steps is None else {"physics_chain_steps": chain_steps})))
     x0, cond = run.train.x[:4], run.train.cond[:4]
     noise = torch.randn(x0.shape, generator=torch.Generator().manual_seed(3))
     known = run.mask[None].expand(4, -1, -1)
     inpainted = torch.tensor([False, True, True, True])
     term = run._chain_defect(run.net, x0, cond, noise, known, inpainted)
     chosen = [1]  # CHAIN_FRACTION of 4 examples: the first inpainted one
-    steps = ddim_timesteps(1000, DDIM_STEPS, DDIM_SPACING)[-CHAIN_STEPS:]
+    steps = ddim_timesteps(1000, DDIM_STEPS, DDIM_SPACING)[-(chain_steps or CHAIN_STEPS):]
     ab = run.schedule.alpha_bar[steps[0]]
     start = ab.sqrt() * x0[chosen] + (1 - ab).sqrt() * noise[chosen]
     mask, values = known[chosen], x0[chosen]
@@ -547,6 +548,9 @@ def test_the_chain_physics_term_is_the_defect_of_the_samplers_last_steps(small_s
             TrainConfig(data=str(small_store.path), out=str(tmp_path / "x"), physics_chain=bad)
         with pytest.raises(UserError, match="physics_chain_guidance"):
             TrainConfig(data=str(small_store.path), out=str(tmp_path / "x"), physics_chain_guidance=bad)
+    for bad in (0, DDIM_STEPS + 1, 2.5):
+        with pytest.raises(UserError, match="physics_chain_steps"):
+            TrainConfig(data=str(small_store.path), out=str(tmp_path / "x"), physics_chain_steps=bad)
 
 
 def test_classifier_free_guidance_is_the_guided_energys_gradient(trained):

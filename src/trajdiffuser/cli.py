@@ -18,7 +18,7 @@ import numpy as np
 from . import __version__
 from .errors import UserError
 from .jsonio import dumps as _dumps
-from .sampling_plan import (COMPOSED_SAMPLER, DDIM_SPACING, DDIM_STEPS, DDIM_STEPS_UNGUIDED, GUIDANCE,
+from .sampling_plan import (CHAIN_STEPS, COMPOSED_SAMPLER, DDIM_SPACING, DDIM_STEPS, DDIM_STEPS_UNGUIDED, GUIDANCE,
                             LAND_COMPOSED_STEPS, LAND_STEPS, LEAPFROG, MCMC_LEVELS, MCMC_STEPS, MODEL_SAMPLER_NAMES,
                             NEGATION_SAMPLER, REVERSE_STEPS, SAMPLER_NAMES, STEP_SCALE, STEP_SCALES, STEP_SIZE)
 
@@ -568,6 +568,9 @@ def _add_train(sub, fmt) -> None:
     p.add_argument("--physics-chain-guidance", type=_nonneg_float, metavar="W",
                    help="classifier-free guidance of those steps (default 0: unguided; the draws' default "
                         "is 1, at twice the steps' cost)")
+    p.add_argument("--physics-chain-steps", type=_int_in(1, DDIM_STEPS), metavar="N",
+                   help=f"how many of the default DDIM's last steps the chain term runs (default {CHAIN_STEPS}; "
+                        "each costs a network pass of a quarter of the batch)")
     p.add_argument("--init-from", type=_nonempty, metavar="MODEL_DIR",
                    help="start from this model's weights and scaler (a fine-tune; its architecture is kept)")
     p.add_argument("--omega-from-torque", action="store_const", const=True,
@@ -611,7 +614,8 @@ def cmd_train(args: argparse.Namespace) -> int:
              "scaler_from": args.scaler_from, "net": {"dims": list(args.dims)} if args.dims else None,
              "physics": args.physics, "physics_t_max": args.physics_t_max,
              "physics_first_interval": args.physics_first_interval, "physics_chain": args.physics_chain,
-             "physics_chain_guidance": args.physics_chain_guidance, "init_from": args.init_from,
+             "physics_chain_guidance": args.physics_chain_guidance,
+             "physics_chain_steps": args.physics_chain_steps, "init_from": args.init_from,
              "omega_from_torque": args.omega_from_torque, "states_from_thrust": args.states_from_thrust,
              "physics_estimate_t_f": args.physics_estimate_t_f, "t_f_weight": args.t_f_weight,
              "physics_t_f_detached": args.physics_t_f_detached, "t_f_held_below": args.t_f_held_below}

@@ -33,6 +33,9 @@ from .errors import UserError
 DDIM_STEPS = 10
 DDIM_STEPS_UNGUIDED = 20
 DDIM_SPACING = 1.5
+# training's chain term (train --physics-chain) runs the last this many steps of that plan by
+# default (89, 32, 0 of 1000)
+CHAIN_STEPS = 3
 # reverse diffusion of an energy (a composition): the model's own DDIM steps, 10 spaced by
 # DDIM_SPACING, and the annealed MCMC's levels spaced by it too: the model's low-noise
 # fine-tunes trained those levels. On fresh seeds (100 unconditional samples, the STC by

@@ -31,6 +31,7 @@ from ..checks import is_finite, is_int
 from ..errors import UserError
 from ..layout import GROUPS, N_STATE
 from ..models import MODEL_JSON, MODEL_WEIGHTS
+from ..sampling_plan import CHAIN_STEPS, DDIM_STEPS
 from .checkpoint import load_model, save_model
 from .loop import (LOSS_PLOT, TRAIN_JSON, TRAIN_WEIGHTS, RunConfig, TrainingRun, mean_over_chunks,
                    read_training_state, torch_device)
@@ -74,7 +75,7 @@ class TrainConfig(RunConfig):
     # interval the network's output must join to a state it did not draw
     physics_first_interval: float = 1.0
     # Physics on the sampler's own output: weight of the dynamics defect of the sample that the
-    # default DDIM's last CHAIN_STEPS steps make, unguided, from a noised training example
+    # default DDIM's last physics_chain_steps steps make, unguided, from a noised training example
     # (differentiated through every step), on up to CHAIN_FRACTION of the batch: its first
     # inpainted examples. The x0 term above
     # sees estimates of forward-noised data; the sampler's last steps start from its own
@@ -83,6 +84,8 @@ class TrainConfig(RunConfig):
     # the guidance of those steps: 0 unguided (one network pass a step); the draws' default
     # (sampling_plan.GUIDANCE) makes the term see what a draw keeps, at two passes a step
     physics_chain_guidance: float = 0.0
+    # how many of the default DDIM's last steps the chain term runs (default CHAIN_STEPS)
+    physics_chain_steps: int = CHAIN_STEPS
     init_from: str | None = None
     # the omega rows of nodes 1..K-1 as residuals to the integral of the torque
     # (representation.py): a new scaled space for those rows, the others kept (init_from's too)
@@ -120,6 +123,9 @@ class TrainConfig(RunConfig):
             raise UserError(f"physics_first_interval must be a finite number >= 0, got {str(w0)[:40]}")
         if not is_finite(self.physics_chain, 0):
             raise UserError(f"physics_chain must be a finite number >= 0, got {str(self.physics_chain)[:40]}")
+        if not is_int(self.physics_chain_steps, 1, DDIM_STEPS):
+            raise UserError(f"physics_chain_steps must be an integer in [1, {DDIM_STEPS}], "
+                            f"got {str(self.physics_chain_steps)[:40]}")
         if not is_finite(self.physics_chain_guidance, 0):
             raise UserError("physics_chain_guidance must be a finite number >= 0, "
                             f"got {str(self.physics_chain_guidance)[:40]}")
@@ -140,8 +146,7 @@ class TrainConfig(RunConfig):
         return cfg
 
 
-CHAIN_STEPS = 3  # the default DDIM's last steps (89, 32, 0 of 1000) that physics_chain runs
-CHAIN_FRACTION = 0.25  # of a batch's examples (the term costs CHAIN_STEPS network passes each)
+CHAIN_FRACTION = 0.25  # of a batch's examples (the term costs physics_chain_steps network passes each)
 
 # what a resumed run takes from the saved run where it is not told otherwise (loop.saved_settings)
 RESUME_TAKES = tuple(f.name for f in fields(TrainConfig) if f.name not in ("data", "out", "device"))
@@ -349,17 +354,17 @@ class Trainer(TrainingRun):
 
     def _chain_defect(self, net: EnergyModel, x0: torch.Tensor, c: torch.Tensor, noise: torch.Tensor,
                       known: torch.Tensor, inpainted: torch.Tensor) -> torch.Tensor:
-        """Mean dynamics defect of the samples the default DDIM's last CHAIN_STEPS steps draw
+        """Mean dynamics defect of the samples the default DDIM's last physics_chain_steps steps draw
         (with the guidance physics_chain_guidance), from the batch's first inpainted
         examples, at most CHAIN_FRACTION of the batch, noised to the first of those steps (at
         each example's own t_f, as the x0 term)."""
-        from ..sampling_plan import DDIM_SPACING, DDIM_STEPS, ddim_timesteps
+        from ..sampling_plan import DDIM_SPACING, ddim_timesteps
         from .samplers import ddim_step, steps_of
 
         chosen = torch.nonzero(inpainted).view(-1)[: max(1, int(CHAIN_FRACTION * len(x0)))]
         if not len(chosen):
             return x0.new_zeros(())
-        steps = ddim_timesteps(self.schedule.T, DDIM_STEPS, DDIM_SPACING)[-CHAIN_STEPS:]
+        steps = ddim_timesteps(self.schedule.T, DDIM_STEPS, DDIM_SPACING)[-self.config.physics_chain_steps:]
         x0c, cc, kc = x0[chosen], c[chosen], known[chosen]
         if self.net_cfg.t_f_held_below > steps[0]:  # the samplers hold t_f over these steps
             kc = kc | self.t_f_entries[None]
