@@ -72,18 +72,23 @@ train_from = $(VENV)/bin/trajdiffuser train --data $(or $(4),$(DATA)) --out $(2)
 # one fine-tune: $(call finetune,FROM,TO,ARGS), resumed when a run exists
 finetune = $(VENV)/bin/trajdiffuser distill --data $(DATA) --model $(MODEL_DIR) --init-from $(MODEL_DIR)/$(1) \
 	--out $(MODEL_DIR)/$(2) $(3) $$(test -f $(MODEL_DIR)/$(2)/train_state.json && echo --resume)
-# The "held" model (docs/journal.md, sessions 20-22): from the shipped network, the states
+# The "held" model (docs/journal.md, sessions 20-23): from the shipped network, the states
 # simulated from the thrust (--states-from-thrust) and t_f drawn down to diffusion step 400 and
-# held below it (--t-f-held-below), then the physics terms 3-fold; ~30 + ~25 min on this CPU,
-# each step resumes. Trained on the first 8,279 problems of the seed-1 store (generation was
-# stopped there in session 22; the same problems as `generate --n 8279 --seed 1`).
+# held below it (--t-f-held-below), then the physics terms 3-fold, then the chain term over every
+# DDIM step below the hold (--physics-chain-steps 6: 354 ... 0); ~30 + ~25 + ~35 min on this CPU,
+# each step resumes. The first two steps were trained on the first 8,279 problems of the seed-1
+# store, the third on its first 9,106 (generation was stopped there in sessions 22 and 23; the
+# same problems as `generate --n N --seed 1`).
 HELD_DATA    := data/paper-seed1-first8279
+HELD3_DATA   := data/paper-seed1-first9106
 HELD_FROM    := src/trajdiffuser/models/default
 HELD_PHYSICS := --physics-t-max 200 --physics-chain 1 --physics-chain-guidance 1 --batch 100
 HELD1_DIR := data/models/held-1
+HELD2_DIR := data/models/held-2
 HELD_DIR  := data/models/held
 HELD1_ARGS := --states-from-thrust --t-f-held-below 400 --t-f-weight 5 --physics 1 --steps 1500 --lr 2e-4 --seed 2201
 HELD2_ARGS := --t-f-weight 5 --physics 3 --steps 1000 --lr 1e-4 --seed 2202
+HELD3_ARGS := --physics-chain-steps 6 --t-f-weight 5 --physics 3 --steps 1000 --lr 1e-4 --seed 2304
 
 # The shipped 3-DoF drag model (for --compose product:drag): minutes; trained in the shipped
 # model's scaled space (train's --scaler-from defaults to it).
@@ -148,8 +153,10 @@ model: dataset
 
 held-model: install
 	$(VENV)/bin/trajdiffuser generate --n 8279 --seed 1 --out $(HELD_DATA) --workers 2
+	$(VENV)/bin/trajdiffuser generate --n 9106 --seed 1 --out $(HELD3_DATA) --workers 2
 	$(call train_from,$(HELD_FROM),$(HELD1_DIR),$(HELD1_ARGS) $(HELD_PHYSICS),$(HELD_DATA))
-	$(call train_from,$(HELD1_DIR),$(HELD_DIR),$(HELD2_ARGS) $(HELD_PHYSICS),$(HELD_DATA))
+	$(call train_from,$(HELD1_DIR),$(HELD2_DIR),$(HELD2_ARGS) $(HELD_PHYSICS),$(HELD_DATA))
+	$(call train_from,$(HELD2_DIR),$(HELD_DIR),$(HELD3_ARGS) $(HELD_PHYSICS),$(HELD3_DATA))
 	mkdir -p candidates/held
 	cp $(HELD_DIR)/model.json $(HELD_DIR)/model.safetensors candidates/held/
 
