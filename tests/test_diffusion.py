@@ -799,3 +799,63 @@ def test_a_fine_tune_into_the_torque_integral_keeps_its_scaled_space_on_resume(s
     other.run(stop_after=10)
     assert Trainer(_config(small_store, tmp_path / "ft", steps=20, init_from=str(tmp_path / "om")),
                    resume=True).scaler.sha256() == first.scaler.sha256()
+
+
+def test_a_t_f_head_owns_t_f_s_noise_prediction_and_is_not_guided():
+    """With NetConfig.t_f_head the t_f row's eps is (x - sqrt(alpha_bar) g(c)) / sigma whatever
+    the backbone and the guidance, so its x_0 estimate is the head's regression g(c); the
+    other rows still read the t_f row."""
+    from trajdiffuser.diffusion.samplers import predict_x0
+
+    torch.manual_seed(0)
+    cfg = NetConfig(**{**TINY_NET, "dims": tuple(TINY_NET["dims"])}, cond_state=True, t_f_head=True)
+    net = EnergyModel(cfg)
+    x = torch.randn(3, N_CHANNELS, cfg.K)
+    t = torch.tensor([800, 500, 420])
+    c = torch.randn(3, cfg.n_cond)
+    ab = cosine_schedule(1000).alpha_bar[t].view(-1, 1)
+    g = net.t_f_head(c)
+    for guidance in (0.0, 1.0, 3.0):
+        eps = net.eps(x, t, c, guidance=guidance)
+        torch.testing.assert_close(eps[:, TF_ROW], (x[:, TF_ROW] - ab.sqrt() * g) / (1 - ab).sqrt())
+        x0 = predict_x0(x, eps, ab.view(-1, 1, 1), None)
+        torch.testing.assert_close(x0[:, TF_ROW], g.detach(), atol=1e-5, rtol=1e-5)
+    moved = x.clone()
+    moved[:, TF_ROW] += 1.0
+    assert not torch.allclose(net.eps(moved, t, c)[:, :TF_ROW], net.eps(x, t, c)[:, :TF_ROW])
+    with pytest.raises(ValueError, match="whole image"):
+        EnergyModel(NetConfig(**{**TINY_NET, "dims": tuple(TINY_NET["dims"])}, rows=(0, 1, 2), t_f_head=True))
+
+
+def test_a_t_f_head_added_in_a_fine_tune_starts_from_a_fit_of_the_data_s_t_f(small_store, trained, tmp_path):
+    """`train --init-from M --t-f-head`: M's weights, and a new head fitted to the examples'
+    scaled t_f (closer than their mean); the checkpoint keeps it, every draw of a problem then
+    has the head's t_f, and a fine-tune of that model keeps the head as it is."""
+    from trajdiffuser.diffusion.checkpoint import load_model
+
+    trainer = Trainer(_config(small_store, tmp_path / "head", steps=2, init_from=str(trained[0]), t_f_head=True,
+                              head_fit_steps=300))
+    before = load_model(trained[0]).net.state_dict()
+    after = trainer.net.state_dict()
+    assert all(torch.equal(before[k], after[k]) for k in before)
+    c, t_f = trainer.train.cond, trainer.train.x[:, TF_ROW]
+    with torch.no_grad():
+        fit = (trainer.net.t_f_head(c) - t_f).pow(2).mean()
+    assert fit < 0.5 * (t_f - t_f.mean()).pow(2).mean()
+    torch.testing.assert_close(trainer.ema.module.t_f_head(c), trainer.net.t_f_head(c))
+    trainer.run()
+    model = load_model(tmp_path / "head")
+    assert model.config.t_f_head
+    problem = small_store.problems("converged")[0]
+    draws = model.sample(problem, n=3, seed=2)
+    cond = model.condition(problem, 1)
+    with torch.no_grad():
+        g = model.net.t_f_head(cond).double().numpy()[0]  # clamped as the samplers clamp x_0
+    g = np.clip(g, model.scaler.lo[TF_ROW], model.scaler.hi[TF_ROW])
+    expected = float((g * model.scaler.scale[TF_ROW] + model.scaler.center[TF_ROW]).mean())
+    np.testing.assert_allclose(draws.t_f, np.repeat(expected, 3), rtol=1e-4)
+    again = Trainer(_config(small_store, tmp_path / "again", steps=2, init_from=str(tmp_path / "head")))
+    with torch.no_grad():
+        torch.testing.assert_close(again.net.t_f_head(c), model.net.t_f_head(c))
+    with pytest.raises(UserError, match="head_fit_steps"):
+        _config(small_store, tmp_path / "bad", head_fit_steps=-1)

@@ -591,6 +591,9 @@ def _add_train(sub, fmt) -> None:
                    help="t_f drawn down to diffusion step T and then held by the samplers: trained with t_f "
                         "clean below T, so the low-noise steps refine the thrust for it (default: the "
                         "--init-from model's, else 0, never held)")
+    p.add_argument("--t-f-head", action="store_const", const=True,
+                   help="t_f's energy from a regression of t_f onto the problem (an MLP head) instead of the "
+                        "U-Net; a head the --init-from model lacks starts from a fit of the data's t_f (~1 min)")
     p.add_argument("--json", action="store_true", help="print the final summary as one JSON object")
     p.set_defaults(func=cmd_train)
 
@@ -618,7 +621,8 @@ def cmd_train(args: argparse.Namespace) -> int:
              "physics_chain_steps": args.physics_chain_steps, "init_from": args.init_from,
              "omega_from_torque": args.omega_from_torque, "states_from_thrust": args.states_from_thrust,
              "physics_estimate_t_f": args.physics_estimate_t_f, "t_f_weight": args.t_f_weight,
-             "physics_t_f_detached": args.physics_t_f_detached, "t_f_held_below": args.t_f_held_below}
+             "physics_t_f_detached": args.physics_t_f_detached, "t_f_held_below": args.t_f_held_below,
+             "t_f_head": args.t_f_head}
     # on --resume an option left out is the run's own (one given differently is refused, but --steps)
     saved = saved_settings(args.out, RESUME_TAKES) if args.resume else {}
     config = TrainConfig(data=args.data, out=args.out, device=args.device,

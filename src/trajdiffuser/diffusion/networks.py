@@ -35,7 +35,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .representation import N_CHANNELS, N_COND, N_COND_STATE
+from .representation import N_CHANNELS, N_COND, N_COND_STATE, TF_ROW
 from .schedule import NoiseSchedule, cosine_schedule
 
 
@@ -58,6 +58,10 @@ class NetConfig:
     # t_f row clean below it, so its low-noise steps refine the thrust for the t_f drawn above
     # instead of moving t_f to fit an imperfect thrust (0: never held; checkpoints before it)
     t_f_held_below: int = 0
+    # t_f's energy from a regression of t_f onto the condition (TFHead) instead of the backbone:
+    # a three-layer MLP regresses t_f from the condition to ~1 % (median) where the U-Net's t_f,
+    # drawn above the hold, missed by 4-7 % (docs/journal.md, session 24). False: the backbone's
+    t_f_head: bool = False
 
     @property
     def n_cond(self) -> int:
@@ -249,6 +253,27 @@ def cpu_kernels_for(x: torch.Tensor, rows: int | None = None):
         mkldnn.set_flags(_enabled=was_enabled, _fp32_precision=None)
 
 
+class TFHead(nn.Module):
+    """t_f's part of the energy, 1/2 sum_k (x_t,k - sqrt(alpha_bar_t) g(c)_k)^2 over the t_f row:
+    a Gaussian around the scaled t_f g(c) that an MLP regresses from the condition. Its gradient,
+    x_t - sqrt(alpha_bar_t) g, is the ideal one where t_f is a function of the condition (it is,
+    of the problem), so the x_0 estimate of t_f is g(c) at every level. Its denoising loss is a
+    regression of g onto the example's t_f, weighted alpha_bar_t / (1 - alpha_bar_t)."""
+
+    def __init__(self, cfg: NetConfig, width: int = 256) -> None:
+        super().__init__()
+        self.mlp = nn.Sequential(nn.Linear(cfg.n_cond, width), nn.SiLU(), nn.Linear(width, width), nn.SiLU(),
+                                 nn.Linear(width, width), nn.SiLU(), nn.Linear(width, cfg.K))
+
+    def forward(self, c: torch.Tensor) -> torch.Tensor:
+        """(N, K) the scaled t_f row g(c)."""
+        return self.mlp(c)
+
+    def energy(self, x: torch.Tensor, root_alpha_bar: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+        """(N,) given root_alpha_bar (N,) at each sample's level."""
+        return 0.5 * (x[:, TF_ROW] - root_alpha_bar[:, None] * self(c)).pow(2).sum(1)
+
+
 class EnergyModel(nn.Module):
     """E_theta(x, t, c) = 1/2 |h_theta(x, t, c)|^2 and eps_theta = grad E / sigma_t.
 
@@ -266,6 +291,9 @@ class EnergyModel(nn.Module):
         # a constant of the schedule: not in the state dict
         self.register_buffer("sigma", (schedule or cosine_schedule()).sigma, persistent=False)
         self.rows = None if cfg.rows is None else list(cfg.rows)
+        if cfg.t_f_head and cfg.rows is not None:
+            raise ValueError("a t_f head needs the whole image (a partial model draws no t_f)")
+        self.t_f_head = TFHead(cfg) if cfg.t_f_head else None
 
     def use_schedule(self, schedule: NoiseSchedule) -> "EnergyModel":
         """Take sigma_t from `schedule` (keeping the buffer's dtype and device); returns self."""
@@ -277,14 +305,21 @@ class EnergyModel(nn.Module):
 
         guidance w > 0: classifier-free guidance (Ho & Salimans 2022) of the conditioned rows,
         (1 + w) E(x, t, c) - w E(x, t, 0), whose gradient is eps_c + w (eps_c - eps_u); the
-        training's condition dropout taught the network both. Rows with c = 0 are unchanged."""
+        training's condition dropout taught the network both. Rows with c = 0 are unchanged.
+
+        With a t_f head, the backbone reads the t_f row but its gradient there is the head's alone,
+        and the head is not guided: guidance would push t_f past the regression, by w (g(c) - g(0))."""
         if self.rows is not None:
             x = x[:, self.rows]
+        head = 0.0
+        if self.t_f_head is not None:
+            head = self.t_f_head.energy(x, (1 - self.sigma.to(x)[t] ** 2).sqrt(), c)
+            x = torch.cat([x[:, :TF_ROW], x[:, TF_ROW:].detach()], dim=1)
         if self.guided(guidance, c):
             n = x.shape[0]
             both = self._plain_energy(torch.cat([x, x]), torch.cat([t, t]), torch.cat([c, torch.zeros_like(c)]))
-            return (1 + guidance) * both[:n] - guidance * both[n:]
-        return self._plain_energy(x, t, c)
+            return (1 + guidance) * both[:n] - guidance * both[n:] + head
+        return self._plain_energy(x, t, c) + head
 
     @staticmethod
     def guided(guidance: float, c: torch.Tensor) -> bool:

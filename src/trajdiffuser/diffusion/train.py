@@ -32,6 +32,7 @@ from ..errors import UserError
 from ..layout import GROUPS, N_STATE
 from ..models import MODEL_JSON, MODEL_WEIGHTS
 from ..sampling_plan import CHAIN_STEPS, DDIM_STEPS
+from ..threads import limited
 from .checkpoint import load_model, save_model
 from .loop import (LOSS_PLOT, TRAIN_JSON, TRAIN_WEIGHTS, RunConfig, TrainingRun, mean_over_chunks,
                    read_training_state, torch_device)
@@ -40,6 +41,7 @@ from .representation import LIMIT_FIELDS, N_COND, TF_ROW, TrajectoryScaler, boun
 from .schedule import cosine_schedule
 
 MAX_CHANNELS = 1024  # per U-Net level; the shipped unet1d has 128
+HEAD_FIT_STEPS = 8000  # Adam steps of a new t_f head's regression (Trainer._fit_t_f_head; ~2 min here)
 
 TRAIN_OUTPUTS = (MODEL_JSON, MODEL_WEIGHTS, TRAIN_JSON, TRAIN_WEIGHTS, LOSS_PLOT)  # what save() writes
 
@@ -106,9 +108,16 @@ class TrainConfig(RunConfig):
     # drawn below it see their t_f clean, a known entry, as the samplers hold it there. None:
     # the initial model's (a new one: 0, never held)
     t_f_held_below: int | None = None
+    # t_f's energy from a regression head on the condition (networks.TFHead); one the initial
+    # model lacks starts from a fit of the examples' t_f (Trainer._fit_t_f_head). None: the
+    # initial model's (a new one: none)
+    t_f_head: bool | None = None
+    head_fit_steps: int = HEAD_FIT_STEPS  # that fit's Adam steps
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        if not is_int(self.head_fit_steps, 0):
+            raise UserError(f"head_fit_steps must be an integer >= 0, got {str(self.head_fit_steps)[:40]}")
         if not is_finite(self.t_f_weight, 0):
             raise UserError(f"t_f_weight must be a finite number >= 0, got {str(self.t_f_weight)[:40]}")
         if self.t_f_held_below is not None and not is_int(self.t_f_held_below, 0, 1000):
@@ -266,12 +275,22 @@ class Trainer(TrainingRun):
             raise UserError("--t-f-held-below: a partial model draws no t_f")
         if state is None and config.t_f_held_below is not None:
             self.net_cfg = replace(self.net_cfg, t_f_held_below=config.t_f_held_below)
+        if state is None and config.t_f_head is not None:
+            if self.rows is not None and config.t_f_head:
+                raise UserError("--t-f-head: a partial model draws no t_f")
+            self.net_cfg = replace(self.net_cfg, t_f_head=config.t_f_head)
         self.train, self.val = (_tensors(split, self.scaler, self.device, self.net_cfg.cond_state) for split in (train, val))
         self.schedule = cosine_schedule(1000)  # the one the checkpoint records and the samplers read
         self._build(lambda: EnergyModel(self.net_cfg, self.schedule).to(self.device), state)
-        if initial is not None:  # the EMA starts from the same weights
-            self.net.load_state_dict(initial.net.state_dict())
-            self.ema.module.load_state_dict(initial.net.state_dict())
+        if initial is not None:  # the EMA starts from the same weights (a head added or dropped: the rest)
+            weights = {k: v for k, v in initial.net.state_dict().items()
+                       if self.net_cfg.t_f_head or not k.startswith("t_f_head.")}
+            for net in (self.net, self.ema.module):
+                missing = net.load_state_dict(weights, strict=False).missing_keys
+                if any(not k.startswith("t_f_head.") for k in missing):
+                    raise UserError(f"--init-from {config.init_from}: its weights lack {missing[0]}")
+        if state is None and self.net_cfg.t_f_head and not (initial is not None and initial.config.t_f_head):
+            self._fit_t_f_head()
         if self.rows is not None and config.physics_chain > 0:
             raise UserError("--physics-chain draws conditioned samples; a partial model has no condition")
         self.defect = None
@@ -309,14 +328,7 @@ class Trainer(TrainingRun):
         n = x0.shape[0]
         t = torch.randint(0, self.schedule.T, (n,), generator=g).to(self.device)
         noise = torch.randn(x0.shape, generator=g).to(self.device)
-        conditioned = (torch.rand(n, generator=g) >= self.config.cond_dropout).to(self.device)
-        if self.rows is not None:  # a partial model has no problem condition
-            conditioned = torch.zeros_like(conditioned)
-        c = cond * conditioned.view(-1, 1).float()
-        inpainted = conditioned
-        if self.net_cfg.cond_state:  # vehicle-only examples: limits only, nothing inpainted
-            inpainted = conditioned & (torch.rand(n, generator=g) >= self.config.state_dropout).to(self.device)
-            c = torch.cat([c[:, :N_COND], c[:, N_COND:] * inpainted.view(-1, 1).float()], dim=1)
+        c, inpainted = self._dropped(cond, g)
         sched = self.schedule
         ab = sched.alpha_bar.to(self.device)[t].view(-1, 1, 1)
         x_t = ab.sqrt() * x0 + (1 - ab).sqrt() * noise
@@ -340,6 +352,41 @@ class Trainer(TrainingRun):
         if self.config.physics_chain > 0 and create_graph:
             loss = loss + self.config.physics_chain * self._chain_defect(net, x0, c, noise, known, inpainted)
         return loss
+
+    def _dropped(self, cond: torch.Tensor, g: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+        """The condition with the training's dropout (classifier-free guidance's unconditional
+        examples, and vehicle-only ones: limits only) and which examples are inpainted."""
+        n = cond.shape[0]
+        conditioned = (torch.rand(n, generator=g) >= self.config.cond_dropout).to(self.device)
+        if self.rows is not None:  # a partial model has no problem condition
+            conditioned = torch.zeros_like(conditioned)
+        c = cond * conditioned.view(-1, 1).float()
+        inpainted = conditioned
+        if self.net_cfg.cond_state:  # vehicle-only examples: limits only, nothing inpainted
+            inpainted = conditioned & (torch.rand(n, generator=g) >= self.config.state_dropout).to(self.device)
+            c = torch.cat([c[:, :N_COND], c[:, N_COND:] * inpainted.view(-1, 1).float()], dim=1)
+        return c, inpainted
+
+    @limited()  # a small MLP: one thread unless asked (threads.py), as the CLI runs the whole run
+    def _fit_t_f_head(self, batch: int = 256, lr: float = 1e-3) -> None:
+        """A new t_f head starts from the least-squares regression of the examples' scaled t_f
+        row onto their condition (with the training's dropout), by Adam with a cosine decay. Its
+        denoising loss is the same regression weighted by alpha_bar / (1 - alpha_bar), but at
+        the run's learning rate it would take thousands of steps of the whole network; this
+        takes ~1 min (measured: 1.0-1.3 % median t_f error on held-out problems)."""
+        head, steps = self.net.t_f_head, self.config.head_fit_steps
+        g = torch.Generator().manual_seed(self.config.seed)
+        opt = torch.optim.Adam(head.parameters(), lr=lr)
+        sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, max(steps, 1), eta_min=lr * 0.01)
+        for _ in range(steps):
+            idx = torch.randint(0, self.n_train, (batch,), generator=g).to(self.device)
+            c, _ = self._dropped(self.train.cond[idx], g)
+            loss = (head(c) - self.train.x[idx, TF_ROW]).pow(2).mean()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            sched.step()
+        self.ema.module.t_f_head.load_state_dict(head.state_dict())
 
     def _physics_t_f(self, estimate: torch.Tensor, x0: torch.Tensor) -> torch.Tensor:
         """The estimate as the physics terms propagate it: at the example's own t_f (with drawn
