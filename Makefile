@@ -7,7 +7,9 @@ PIP_FLAGS := --disable-pip-version-check -q
 
 .PHONY: install demo test test-fast bench dataset model held-model drag-model clean
 
-# The shipped model, reproduced from scratch (hours on this 2-core CPU; both steps resume).
+# The shipped models, reproduced from scratch (hours on this 2-core CPU; every step resumes):
+# the model whose image holds its states (models/drawn, MODEL_DIR) and its student, then the
+# default fine-tuned from it (`held-model`, models/default).
 DATA       := data/paper-seed1
 BASE_DIR   := data/models/unet1d-seed1
 LOWNOISE_DIR := data/models/unet1d-seed1-lownoise
@@ -20,7 +22,7 @@ OMEGA_DIR  := data/models/unet1d-seed1-omega
 MODEL_DIR  := data/models/unet1d-seed1-omega2
 # --scaler-from keeps the scaled space the shipped drag model was trained in (fitted on the first
 # seed-1 dataset), so a retrained default still composes with it.
-TRAIN_ARGS := --arch unet1d --batch 100 --steps 14000 --seed 0 --scaler-from src/trajdiffuser/models/default
+TRAIN_ARGS := --arch unet1d --batch 100 --steps 14000 --seed 0 --scaler-from src/trajdiffuser/models/drawn
 # then a fine-tune in which the denoised estimate below step 200 (where DDIM takes its last
 # ones) also pays its dynamics defect, the first interval 5-fold (~26 min; docs/journal.md)
 FINETUNE_ARGS := --physics 0.3 --physics-t-max 200 --physics-first-interval 5 --steps 8000 --lr 2e-4 --batch 100 --seed 3
@@ -72,23 +74,29 @@ train_from = $(VENV)/bin/trajdiffuser train --data $(or $(4),$(DATA)) --out $(2)
 # one fine-tune: $(call finetune,FROM,TO,ARGS), resumed when a run exists
 finetune = $(VENV)/bin/trajdiffuser distill --data $(DATA) --model $(MODEL_DIR) --init-from $(MODEL_DIR)/$(1) \
 	--out $(MODEL_DIR)/$(2) $(3) $$(test -f $(MODEL_DIR)/$(2)/train_state.json && echo --resume)
-# The "held" model (docs/journal.md, sessions 20-23): from the shipped network, the states
-# simulated from the thrust (--states-from-thrust) and t_f drawn down to diffusion step 400 and
-# held below it (--t-f-held-below), then the physics terms 3-fold, then the chain term over every
-# DDIM step below the hold (--physics-chain-steps 6: 354 ... 0); ~30 + ~25 + ~35 min on this CPU,
-# each step resumes. The first two steps were trained on the first 8,279 problems of the seed-1
-# store, the third on its first 9,106 (generation was stopped there in sessions 22 and 23; the
-# same problems as `generate --n N --seed 1`).
+# The default model ("held"; docs/journal.md, sessions 20-24): from the drawn-states network,
+# the states simulated from the thrust (--states-from-thrust) and t_f drawn down to diffusion
+# step 400 and held below it (--t-f-held-below), then the physics terms 3-fold, then the chain
+# term over every DDIM step below the hold (--physics-chain-steps 6: 354 ... 0), then t_f's
+# energy from a regression head (--t-f-head: its fit and one step, then 1,000 steps as the
+# third); ~30 + ~25 + ~35 + ~2 + ~37 min on this CPU, each step resumes. The first two steps
+# were trained on the first 8,279 problems of the seed-1 store, the others on its first 9,106
+# (generation was stopped there in sessions 22 and 23; the same problems as `generate --n N
+# --seed 1`).
 HELD_DATA    := data/paper-seed1-first8279
 HELD3_DATA   := data/paper-seed1-first9106
-HELD_FROM    := src/trajdiffuser/models/default
+HELD_FROM    := src/trajdiffuser/models/drawn
 HELD_PHYSICS := --physics-t-max 200 --physics-chain 1 --physics-chain-guidance 1 --batch 100
 HELD1_DIR := data/models/held-1
 HELD2_DIR := data/models/held-2
 HELD_DIR  := data/models/held
+HEAD0_DIR := data/models/held-head0
+HEAD_DIR  := data/models/held-head
 HELD1_ARGS := --states-from-thrust --t-f-held-below 400 --t-f-weight 5 --physics 1 --steps 1500 --lr 2e-4 --seed 2201
 HELD2_ARGS := --t-f-weight 5 --physics 3 --steps 1000 --lr 1e-4 --seed 2202
 HELD3_ARGS := --physics-chain-steps 6 --t-f-weight 5 --physics 3 --steps 1000 --lr 1e-4 --seed 2304
+HEAD0_ARGS := --t-f-head --steps 1 --batch 100 --lr 1e-4 --seed 2401
+HEAD_ARGS  := --physics-chain-steps 6 --t-f-weight 5 --physics 3 --steps 1000 --lr 1e-4 --seed 2402
 
 # The shipped 3-DoF drag model (for --compose product:drag): minutes; trained in the shipped
 # model's scaled space (train's --scaler-from defaults to it).
@@ -135,7 +143,7 @@ model: dataset
 	$(call train_from,$(GUIDED3_DIR),$(GUIDED4_DIR),$(GUIDED4_ARGS))
 	$(call train_from,$(GUIDED4_DIR),$(OMEGA_DIR),$(OMEGA_ARGS))
 	$(call train_from,$(OMEGA_DIR),$(MODEL_DIR),$(OMEGA2_ARGS))
-	cp $(MODEL_DIR)/model.json $(MODEL_DIR)/model.safetensors src/trajdiffuser/models/default/
+	cp $(MODEL_DIR)/model.json $(MODEL_DIR)/model.safetensors src/trajdiffuser/models/drawn/
 	$(VENV)/bin/trajdiffuser distill --data $(DATA) --model $(MODEL_DIR) $(DISTILL_ARGS) \
 		$$(test -f $(MODEL_DIR)/distilled/train_state.json && echo --resume)
 	$(call finetune,distilled,distilled-physics,$(PHYSICS_ARGS))
@@ -150,6 +158,7 @@ model: dataset
 	mkdir -p src/trajdiffuser/models/default/distilled
 	cp $(MODEL_DIR)/distilled-opt6/student.json $(MODEL_DIR)/distilled-opt6/student.safetensors \
 		src/trajdiffuser/models/default/distilled/
+	$(MAKE) held-model HELD_FROM=$(MODEL_DIR)
 
 held-model: install
 	$(VENV)/bin/trajdiffuser generate --n 8279 --seed 1 --out $(HELD_DATA) --workers 2
@@ -157,8 +166,9 @@ held-model: install
 	$(call train_from,$(HELD_FROM),$(HELD1_DIR),$(HELD1_ARGS) $(HELD_PHYSICS),$(HELD_DATA))
 	$(call train_from,$(HELD1_DIR),$(HELD2_DIR),$(HELD2_ARGS) $(HELD_PHYSICS),$(HELD_DATA))
 	$(call train_from,$(HELD2_DIR),$(HELD_DIR),$(HELD3_ARGS) $(HELD_PHYSICS),$(HELD3_DATA))
-	mkdir -p candidates/held
-	cp $(HELD_DIR)/model.json $(HELD_DIR)/model.safetensors candidates/held/
+	$(call train_from,$(HELD_DIR),$(HEAD0_DIR),$(HEAD0_ARGS),$(HELD3_DATA))
+	$(call train_from,$(HEAD0_DIR),$(HEAD_DIR),$(HEAD_ARGS) $(HELD_PHYSICS),$(HELD3_DATA))
+	cp $(HEAD_DIR)/model.json $(HEAD_DIR)/model.safetensors src/trajdiffuser/models/default/
 
 drag-model: install
 	$(VENV)/bin/trajdiffuser generate --dynamics drag3dof --n 20000 --seed 1 --out $(DRAG_DATA) --workers 2

@@ -21,7 +21,11 @@ from trajdiffuser.problem import StcAoa, sample_problem
 
 @pytest.fixture(scope="module")
 def model():
-    return TrajDiffuser.load()
+    """The shipped model whose image holds its states (the composition machinery's plain case;
+    the tests below build the simulated-states partner from it, as the default is)."""
+    from trajdiffuser.models import SHIPPED_DRAWN_MODEL
+
+    return TrajDiffuser.load(SHIPPED_DRAWN_MODEL)
 
 
 # ---------------------------------------------------------------------------------------

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -801,10 +802,11 @@ def test_a_fine_tune_into_the_torque_integral_keeps_its_scaled_space_on_resume(s
                    resume=True).scaler.sha256() == first.scaler.sha256()
 
 
-def test_a_t_f_head_owns_t_f_s_noise_prediction_and_is_not_guided():
-    """With NetConfig.t_f_head the t_f row's eps is (x - sqrt(alpha_bar) g(c)) / sigma whatever
-    the backbone and the guidance, so its x_0 estimate is the head's regression g(c); the
-    other rows still read the t_f row."""
+def test_a_t_f_head_owns_t_f_s_noise_prediction_where_the_problem_is_posed_and_is_not_guided():
+    """With NetConfig.t_f_head, on rows whose condition carries the initial state the t_f row's
+    eps is (x - sqrt(alpha_bar) g(c)) / sigma whatever the backbone and the guidance, so its
+    x_0 estimate is the head's regression g(c); the other rows still read the t_f row. Rows
+    without the initial state (unconditional, vehicle-only) keep the backbone's t_f."""
     from trajdiffuser.diffusion.samplers import predict_x0
 
     torch.manual_seed(0)
@@ -813,6 +815,7 @@ def test_a_t_f_head_owns_t_f_s_noise_prediction_and_is_not_guided():
     x = torch.randn(3, N_CHANNELS, cfg.K)
     t = torch.tensor([800, 500, 420])
     c = torch.randn(3, cfg.n_cond)
+    c[:, -1] = 1.0  # the initial state's flag
     ab = cosine_schedule(1000).alpha_bar[t].view(-1, 1)
     g = net.t_f_head(c)
     for guidance in (0.0, 1.0, 3.0):
@@ -823,6 +826,11 @@ def test_a_t_f_head_owns_t_f_s_noise_prediction_and_is_not_guided():
     moved = x.clone()
     moved[:, TF_ROW] += 1.0
     assert not torch.allclose(net.eps(moved, t, c)[:, :TF_ROW], net.eps(x, t, c)[:, :TF_ROW])
+    for unposed in (torch.zeros_like(c), torch.cat([c[:, :-1], torch.zeros(3, 1)], dim=1)):
+        eps = net.eps(x, t, unposed)
+        backbone_only = EnergyModel(replace(cfg, t_f_head=False))
+        backbone_only.load_state_dict({k: v for k, v in net.state_dict().items() if not k.startswith("t_f_head.")})
+        torch.testing.assert_close(eps, backbone_only.eps(x, t, unposed))
     with pytest.raises(ValueError, match="whole image"):
         EnergyModel(NetConfig(**{**TINY_NET, "dims": tuple(TINY_NET["dims"])}, rows=(0, 1, 2), t_f_head=True))
 

@@ -148,7 +148,7 @@ def test_report_sample_quality(small_report):
     assert 0 <= t["median"] < 0.5 and 0 <= t["mean"] and _is_rate(t["fraction_within_target"])  # t_f near the optimum's
     assert q["t_f_target_met"] == (t["median"] <= T_F_TARGET)
     first = q["first_interval"]
-    assert 0 < first["median"] <= first["max"] and first["meets_target"] == (first["median"] <= FIRST_INTERVAL_TARGET)
+    assert 0 <= first["median"] <= first["max"] and first["meets_target"] == (first["median"] <= FIRST_INTERVAL_TARGET)
     assert (q["steps"], q["spacing"], q["guidance"]) == (DDIM_STEPS, DDIM_SPACING, GUIDANCE)  # the default plan
     assert 0 <= q["quaternion_norm_error"]["mean"] <= q["quaternion_norm_error"]["max"] < 0.1  # near unit norm
     assert _is_rate(q["mass_increase_fraction"]) and _is_rate(q["invalid_t_f_fraction"])

@@ -291,8 +291,8 @@ class EnergyModel(nn.Module):
         # a constant of the schedule: not in the state dict
         self.register_buffer("sigma", (schedule or cosine_schedule()).sigma, persistent=False)
         self.rows = None if cfg.rows is None else list(cfg.rows)
-        if cfg.t_f_head and cfg.rows is not None:
-            raise ValueError("a t_f head needs the whole image (a partial model draws no t_f)")
+        if cfg.t_f_head and (cfg.rows is not None or not cfg.cond_state):
+            raise ValueError("a t_f head needs the whole image and the initial state in the condition")
         self.t_f_head = TFHead(cfg) if cfg.t_f_head else None
 
     def use_schedule(self, schedule: NoiseSchedule) -> "EnergyModel":
@@ -307,14 +307,19 @@ class EnergyModel(nn.Module):
         (1 + w) E(x, t, c) - w E(x, t, 0), whose gradient is eps_c + w (eps_c - eps_u); the
         training's condition dropout taught the network both. Rows with c = 0 are unchanged.
 
-        With a t_f head, the backbone reads the t_f row but its gradient there is the head's alone,
-        and the head is not guided: guidance would push t_f past the regression, by w (g(c) - g(0))."""
+        With a t_f head, on the rows whose condition carries the initial state (a posed problem,
+        whose optimum's t_f the head regresses) the t_f row's gradient is the head's alone (the
+        backbone still reads the row), and it is not guided: guidance would push t_f past the
+        regression, by w (g(c) - g(0)). Rows without it (unconditional, vehicle-only draws, whose
+        initial state is drawn too) keep the backbone's t_f."""
         if self.rows is not None:
             x = x[:, self.rows]
         head = 0.0
         if self.t_f_head is not None:
-            head = self.t_f_head.energy(x, (1 - self.sigma.to(x)[t] ** 2).sqrt(), c)
-            x = torch.cat([x[:, :TF_ROW], x[:, TF_ROW:].detach()], dim=1)
+            posed = c[:, -1] > 0.5  # the initial state's flag (representation.condition)
+            head = self.t_f_head.energy(x, (1 - self.sigma.to(x)[t] ** 2).sqrt(), c) * posed.to(x.dtype)
+            t_f_row = x[:, TF_ROW:]
+            x = torch.cat([x[:, :TF_ROW], torch.where(posed.view(-1, 1, 1), t_f_row.detach(), t_f_row)], dim=1)
         if self.guided(guidance, c):
             n = x.shape[0]
             both = self._plain_energy(torch.cat([x, x]), torch.cat([t, t]), torch.cat([c, torch.zeros_like(c)]))

@@ -199,17 +199,18 @@ def image_rows(groups: list[str]) -> tuple[int, ...]:
 def _scaler_from(config: TrainConfig, partial: bool) -> TrajectoryScaler:
     """--scaler-from's scaled space (a partial model's default: the shipped model's). A partial
     model reads r, v and T as they are, so where the shipped model's image holds no states
-    (simulated from the thrust, representation.py) it takes the shipped drag model's space,
-    and compose/drag.py reads it through physical units."""
-    from ..models import SHIPPED_DRAG_MODEL
+    (simulated from the thrust, representation.py; the default's) it takes the space of the
+    shipped model that holds them (models/drawn, the shipped drag model's too), and
+    compose/drag.py reads it through physical units."""
+    from ..models import SHIPPED_DRAWN_MODEL
 
     scaler = load_model(config.scaler_from).scaler
     if not (partial and scaler.vehicle is not None):
         return scaler
     if config.scaler_from is not None:
         raise UserError(f"--scaler-from {config.scaler_from}: its image holds no states (they are simulated from "
-                        "the thrust); a partial model needs one that holds them, e.g. src/trajdiffuser/models/drag")
-    return load_model(SHIPPED_DRAG_MODEL).scaler
+                        "the thrust); a partial model needs one that holds them, e.g. src/trajdiffuser/models/drawn")
+    return load_model(SHIPPED_DRAWN_MODEL).scaler
 
 
 def _tensors(split: dict, scaler: TrajectoryScaler, device: str, cond_state: bool) -> TrainingData:
@@ -370,10 +371,12 @@ class Trainer(TrainingRun):
     @limited()  # a small MLP: one thread unless asked (threads.py), as the CLI runs the whole run
     def _fit_t_f_head(self, batch: int = 256, lr: float = 1e-3) -> None:
         """A new t_f head starts from the least-squares regression of the examples' scaled t_f
-        row onto their condition (with the training's dropout), by Adam with a cosine decay. Its
-        denoising loss is the same regression weighted by alpha_bar / (1 - alpha_bar), but at
-        the run's learning rate it would take thousands of steps of the whole network; this
-        takes ~1 min (measured: 1.0-1.3 % median t_f error on held-out problems)."""
+        row onto their condition, with the training's dropout (the energy reads the head only
+        where the initial state is in the condition), by Adam with a cosine decay.
+        Its denoising loss is the same regression weighted by alpha_bar / (1 - alpha_bar), but
+        at the run's learning rate it would take thousands of steps of the whole network; this
+        takes ~2 min (the shipped model's head: t_f 1.1-1.9 % off on six fresh seeds, the
+        U-Net's 4.0-6.7 %; docs/journal.md, session 24)."""
         head, steps = self.net.t_f_head, self.config.head_fit_steps
         g = torch.Generator().manual_seed(self.config.seed)
         opt = torch.optim.Adam(head.parameters(), lr=lr)
