@@ -162,7 +162,8 @@ def test_report_sample_quality(small_report):
     assert projected["project_iterations"] == 6
     assert projected["n_problems"] == q["n_problems"]
     for g in STATE_GROUPS:  # Gauss-Newton steps onto the dynamics leave less violation than the raw samples
-        assert projected["dynamics_violation"][g]["diffusion_mean"] < q["dynamics_violation"][g]["diffusion_mean"], g
+        raw, after = (v["dynamics_violation"][g]["diffusion_mean"] for v in (q, projected))
+        assert after < raw or max(raw, after) < 1e-12, g  # (none left to remove: the simulated mass)
     assert variants["distilled (one pass)"]["sampler"] == "distilled"
 
 
