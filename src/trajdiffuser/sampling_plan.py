@@ -50,9 +50,11 @@ LAND_STEPS = 5
 # (V_alpha 2, 10 deg; 30 problems of seed 20261245) the product needed 8 SCvx iterations (median)
 # and the negation 7 against 9 and 9 over 5 steps (cold 20; docs/journal.md, session 16)
 LAND_COMPOSED_STEPS = 10
-# ... and even: spaced by 1.5 / 2 the product's landings took 9 / 9 median iterations against 8
-# (47 STC problems of seed 20261318; docs/journal.md, session 22)
-LAND_COMPOSED_SPACING = 1.0
+# ... spaced as the model's own DDIM: the default model (session 24) was trained on those levels,
+# and on STC problems its product's landings took 8 / 9 median iterations against 9 / 9 over even
+# steps (91 problems each of seeds 20261352 / 49; docs/journal.md, session 24). (The drawn-states
+# model took 8 over even steps against 9 spaced: session 22.)
+LAND_COMPOSED_SPACING = DDIM_SPACING
 # annealed MCMC: noise levels. 10, not more: with the STC composed by product, 10 levels left
 # 0.6 % of nodes violating, 20 levels 0.9 %, 50 levels 2.1 %, at the same dynamics and 5x the
 # time (4 fresh seeds; docs/journal.md, session 14, "composition defaults")
