@@ -58,8 +58,9 @@ class NetConfig:
     # t_f row clean below it, so its low-noise steps refine the thrust for the t_f drawn above
     # instead of moving t_f to fit an imperfect thrust (0: never held; checkpoints before it)
     t_f_held_below: int = 0
-    # t_f's energy from a regression of t_f onto the condition (TFHead) instead of the backbone:
-    # a three-layer MLP regresses t_f from the condition to ~1 % (median) where the U-Net's t_f,
+    # t_f's energy from a regression of t_f onto the condition (TFHead) instead of the backbone,
+    # where the condition poses a problem (unconditional draws keep the backbone's): the shipped
+    # model's t_f is 1.0-2.1 % off the optimum (median) on fresh seeds, where the U-Net's t_f,
     # drawn above the hold, missed by 4-7 % (docs/journal.md, session 24). False: the backbone's
     t_f_head: bool = False
 
