@@ -287,9 +287,10 @@ class Trainer(TrainingRun):
             weights = {k: v for k, v in initial.net.state_dict().items()
                        if self.net_cfg.t_f_head or not k.startswith("t_f_head.")}
             for net in (self.net, self.ema.module):
-                missing = net.load_state_dict(weights, strict=False).missing_keys
-                if any(not k.startswith("t_f_head.") for k in missing):
-                    raise UserError(f"--init-from {config.init_from}: its weights lack {missing[0]}")
+                lacking = [k for k in net.load_state_dict(weights, strict=False).missing_keys
+                           if not k.startswith("t_f_head.")]
+                if lacking:
+                    raise UserError(f"--init-from {config.init_from}: its weights lack {lacking[0]}")
         if state is None and self.net_cfg.t_f_head and not (initial is not None and initial.config.t_f_head):
             self._fit_t_f_head()
         if self.rows is not None and config.physics_chain > 0:
@@ -375,8 +376,8 @@ class Trainer(TrainingRun):
         where the initial state is in the condition), by Adam with a cosine decay.
         Its denoising loss is the same regression weighted by alpha_bar / (1 - alpha_bar), but
         at the run's learning rate it would take thousands of steps of the whole network; this
-        takes ~2 min (the shipped model's head: t_f 1.1-1.9 % off on six fresh seeds, the
-        U-Net's 4.0-6.7 %; docs/journal.md, session 24)."""
+        takes ~2 min (the shipped model: t_f 1.0-2.1 % off on six fresh seeds, the U-Net's
+        4.0-6.7 %; docs/journal.md, session 24)."""
         head, steps = self.net.t_f_head, self.config.head_fit_steps
         g = torch.Generator().manual_seed(self.config.seed)
         opt = torch.optim.Adam(head.parameters(), lr=lr)
