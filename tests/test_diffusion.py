@@ -585,6 +585,52 @@ def test_classifier_free_guidance_is_the_guided_energys_gradient(trained):
             model.sample(problem, n=1, steps=2, guidance=bad)
 
 
+def test_guidance_is_applied_only_at_the_levels_below_its_limit(trained):
+    """The model's own ddim is guided at the levels t <= GUIDANCE_BELOW by default and unguided
+    above (one network pass there): the draw equals a sampler whose eps switches at that level,
+    and differs from one guided everywhere; composed energies and land's steps are guided at
+    every level, and a limit asked of them is refused, as is one outside the schedule."""
+    from trajdiffuser.diffusion.samplers import sample_ddim
+    from trajdiffuser.errors import UserError
+    from trajdiffuser.sampling_plan import GUIDANCE, GUIDANCE_BELOW, resolve_plan, timesteps
+
+    model = TrajDiffuser.load(trained[0])
+    T = model.schedule.T
+    plan = resolve_plan(model, "ddim")
+    assert plan.guidance_below == GUIDANCE_BELOW < T - 1
+    levels = timesteps(model.schedule, plan)
+    assert min(levels) <= GUIDANCE_BELOW < max(levels)  # the default plan has steps on both sides
+    assert resolve_plan(model, "ddim", conditioned=False).guidance_below is None  # unguided: nothing to limit
+    assert resolve_plan(model, "ula").guidance_below == T - 1
+    assert resolve_plan(model, "ddim", for_land=True).guidance_below == T - 1
+    assert resolve_plan(model, "ddim", guidance_below=T - 1).guidance_below == T - 1
+    for bad, kwargs in ((-1, {}), (T, {}), (1.5, {}), (100, dict(sampler="ula")), (100, dict(for_land=True))):
+        with pytest.raises(UserError, match="guidance-below"):
+            resolve_plan(model, kwargs.pop("sampler", "ddim"), guidance_below=bad, **kwargs)
+    problem = sample_problem(3, 2)
+    n, seed = 2, 4
+    drawn = model.sample(problem, n=n, seed=seed)
+    assert drawn.guidance_below == GUIDANCE_BELOW and drawn.guidance == GUIDANCE
+    everywhere = model.sample(problem, n=n, seed=seed, guidance_below=T - 1)
+    assert everywhere.guidance_below == T - 1 and not np.allclose(drawn.z, everywhere.z)
+    # the same draw by hand: the guided eps at t <= GUIDANCE_BELOW, the conditioned one above
+    cond = model.condition(problem, n)
+    calls = []
+
+    def eps(x, t):
+        guided = int(t.max()) <= GUIDANCE_BELOW
+        calls.append(guided)
+        return model.net.eps(x, t, cond, guidance=GUIDANCE if guided else 0.0)
+
+    x = torch.randn((n, N_CHANNELS, model.K), generator=torch.Generator().manual_seed(seed))
+    by_hand = sample_ddim(eps, x, model.schedule, levels, inpaint=model.inpainter(problem, n),
+                          clip_x0=model.scaler.clip_x0(), held=model.held_row)
+    z, t_f = model.scaler.decode(by_hand, problem)
+    np.testing.assert_allclose(drawn.z, z, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(drawn.t_f, t_f, rtol=1e-6)
+    assert True in calls and False in calls
+
+
 def test_omega_as_the_integral_of_the_torque_round_trips(small_store):
     """With a rate map the omega rows after node 0 hold the residual to the torque integral:
     zero (to the optimizer's tolerance) on optimizer solutions of this vehicle (J = 0.01 I, so

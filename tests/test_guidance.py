@@ -27,7 +27,8 @@ class PerturbedSolutions:
     def warm_up(self, problem=None, n=8):  # nothing to set up
         pass
 
-    def sample(self, problem, n, steps=None, sampler="ddim", seed=0, project=0, guidance=None, spacing=None):
+    def sample(self, problem, n, steps=None, sampler="ddim", seed=0, project=0, guidance=None, spacing=None,
+               guidance_below=None):
         rng = np.random.default_rng(seed)
         z = np.stack([self.solution.z + s * rng.normal(size=self.solution.z.shape) for s in self.scales[:n]])
         z[:, :14, 0] = problem.x0

@@ -295,7 +295,8 @@ def bench_sample(model=None, repeats: int = 9, ddpm: bool = True, seed: int = 0)
                      "parameters": model.net.n_parameters()},
            "torch_threads": __import__("torch").get_num_threads(), "machine": machine_info(),
            "date": datetime.now(timezone.utc).isoformat(timespec="seconds"), "version": __version__,
-           "ddim": {"steps": plan.steps, "spacing": plan.spacing, "guidance": plan.guidance}}
+           "ddim": {"steps": plan.steps, "spacing": plan.spacing, "guidance": plan.guidance,
+                    "guidance_below": plan.guidance_below}}
     for n in (1, 100):
         times = [model.sample(problem, n=n, seed=seed + r).wall_s for r in range(repeats)]
         out[f"ddim_n{n}_s"] = float(np.median(times))

@@ -19,7 +19,7 @@ from . import __version__
 from .errors import UserError
 from .jsonio import dumps as _dumps
 from .sampling_plan import (CHAIN_STEPS, COMPOSED_SAMPLER, DDIM_SPACING, DDIM_STEPS, DDIM_STEPS_UNGUIDED, GUIDANCE,
-                            LAND_COMPOSED_STEPS, LAND_STEPS, LEAPFROG, MCMC_LEVELS, MCMC_STEPS, MODEL_SAMPLER_NAMES,
+                            GUIDANCE_BELOW, LAND_COMPOSED_STEPS, LAND_STEPS, LEAPFROG, MCMC_LEVELS, MCMC_STEPS, MODEL_SAMPLER_NAMES,
                             NEGATION_SAMPLER, REVERSE_STEPS, SAMPLER_NAMES, STEP_SCALE, STEP_SCALES, STEP_SIZE)
 
 PROG = "trajdiffuser"
@@ -312,6 +312,9 @@ def _add_compose_args(p: argparse.ArgumentParser,
         p.add_argument("--guidance", type=float, metavar="W",
                        help=f"classifier-free guidance of the model's energy on a conditioned draw, eps_c + W (eps_c - "
                             f"eps_u), by ddim / ddpm or as a composition's term (default {GUIDANCE}; 0: none)")
+        p.add_argument("--guidance-below", type=_int_in(0, 100000), metavar="T",
+                       help=f"the model's own ddim / ddpm are guided only at diffusion levels t <= T (default "
+                            f"{GUIDANCE_BELOW}; T - 1: every level)")
         p.add_argument("--spacing", type=float, metavar="P",
                        help=f"ddim, reverse ddim and the MCMC levels: step t_i = T (i / steps)^P, P in [1, 4], "
                             f"denser at low noise for P > 1 (default {DDIM_SPACING}; 1: evenly spaced)")
@@ -752,7 +755,7 @@ def cmd_sample(args: argparse.Namespace) -> int:
     compose, sampling = _compose_from_args(args)
     result = draw(model, problem, args.n, seed=args.seed, steps=args.steps, sampler=args.sampler,
                   compose=compose, sampling=sampling, project=args.project, guidance=args.guidance,
-                  spacing=args.spacing)
+                  spacing=args.spacing, guidance_below=args.guidance_below)
     extra = {}
     if sampling is not None:  # composed or MCMC sampling (a composition always comes with its settings)
         extra = {"compose": describe(compose) if compose else None, "sampling": sampling.to_dict(model),
@@ -901,7 +904,7 @@ def cmd_evaluate_samples(args: argparse.Namespace) -> int:
                                   samples_per_problem=args.samples, steps=args.steps, sampler=args.sampler,
                                   project=args.project, seed=args.seed, progress=_Progress("evaluate"),
                                   compose=compose, sampling=sampling, guidance=args.guidance,
-                                  spacing=args.spacing)
+                                  spacing=args.spacing, guidance_below=args.guidance_below)
     except ValueError as exc:
         raise UserError(str(exc)) from None
     report.pop("model", None)

@@ -69,6 +69,15 @@ DDIM_ETA = 0.0  # DDIM: deterministic given x_T
 # (ddim / ddpm) and composed: eps_c + w (eps_c - eps_u), networks.EnergyModel.energy; measured
 # in docs/benchmarks.md (composed: land --compose on STC problems, docs/journal.md session 16)
 GUIDANCE = 1.0
+# ... and by the model's own ddim / ddpm only at the levels t <= GUIDANCE_BELOW (of T = 1000):
+# guidance in a limited interval (Kynkaenniemi et al. 2024). Above it the draw is unguided, one
+# network evaluation a step instead of two: 10 DDIM steps spaced by 1.5 cost 16 evaluations, not
+# 20. On 3 held-out seeds (20 problems x 10 draws) the unguided high-noise steps left every state
+# group's defect within 0.02 of fully guided draws (r 0.20-0.24 against 0.19-0.23), where no
+# guidance at all doubles r (0.43-0.47) and guiding only above 200 raises it to 0.27-0.30: the
+# low-noise steps are the ones guidance serves (docs/journal.md, session 25). Composed energies
+# and land's own steps keep guidance at every level, as they were measured.
+GUIDANCE_BELOW = 400
 MCMC_ETA = 1.0  # annealed MCMC: its reverse steps are DDPM-like (with all T levels, DDPM itself)
 
 # a composition's sampler where none is named (sample, evaluate, compose.draw; land keeps reverse
@@ -136,6 +145,7 @@ class SamplingPlan:
     step_scale: str = STEP_SCALE
     leapfrog: int = LEAPFROG
     guidance: float = 0.0  # classifier-free guidance weight (of the model's energy, alone or composed)
+    guidance_below: int | None = None  # guided only at levels t <= this (T - 1: every level; None: unguided or T unknown)
     spacing: float = 1.0  # the power of the steps' spacing on the schedule (ddim_timesteps; 1: even)
 
     @property
@@ -152,7 +162,7 @@ class SamplingPlan:
     def to_dict(self) -> dict:
         return {"sampler": self.sampler, "steps": self.steps, "method": self.method, "mcmc_steps": self.mcmc_steps,
                 "step_size": self.step_size, "step_scale": self.step_scale, "leapfrog": self.leapfrog,
-                "guidance": self.guidance, "spacing": self.spacing}
+                "guidance": self.guidance, "guidance_below": self.guidance_below, "spacing": self.spacing}
 
 
 @dataclass(frozen=True)
@@ -201,7 +211,7 @@ def _has_negation(spec) -> bool:
 def resolve_plan(model, sampler: str | None = "auto", steps: int | None = None, *, compose: dict | None = None,
                  sampling: SamplerSettings | None = None, for_land: bool = False,
                  guidance: float | None = None, spacing: float | None = None,
-                 conditioned: bool = True) -> SamplingPlan:
+                 conditioned: bool = True, guidance_below: int | None = None) -> SamplingPlan:
     """The one rule for which sampler and how many steps.
 
     model: a TrajDiffuser (or ModelFacts). sampler: auto | ddim | ddpm | distilled | reverse |
@@ -215,7 +225,9 @@ def resolve_plan(model, sampler: str | None = "auto", steps: int | None = None, 
     and its options (its steps, else `steps`). for_land: land's defaults (few DDIM steps).
     guidance None: GUIDANCE, for the model's own ddim / ddpm and for the model's term of a
     composition (compose.ModelEnergy), none for the distilled student (one pass); an
-    unconditioned draw (`conditioned` False) has none. spacing None: DDIM_SPACING (ddim_timesteps'
+    unconditioned draw (`conditioned` False) has none. guidance_below None: the model's own
+    ddim / ddpm (not land's) are guided at the levels t <= GUIDANCE_BELOW, every other sampler
+    at every level; a level: that limit, for the model's own draws only (T - 1: every level). spacing None: DDIM_SPACING (ddim_timesteps'
     power) for the model's own ddim, reverse DDIM and the MCMC levels; land's own few ddim steps
     are even, its composed reverse steps LAND_COMPOSED_SPACING; DDPM visits every level."""
     facts = facts_of(model)
@@ -224,7 +236,7 @@ def resolve_plan(model, sampler: str | None = "auto", steps: int | None = None, 
     elif sampling.steps is not None:
         steps = sampling.steps
     if sampling is not None:
-        name, method = sampling.sampler, sampling.method
+        name, method, limited_guidance = sampling.sampler, sampling.method, False
         options = dict(mcmc_steps=sampling.mcmc_steps, step_size=sampling.step_size,
                        step_scale=sampling.step_scale, leapfrog=sampling.leapfrog)
         if method == "ddim" or name in MCMC_SAMPLER_NAMES:  # DDPM visits every level
@@ -239,6 +251,7 @@ def resolve_plan(model, sampler: str | None = "auto", steps: int | None = None, 
         method = "ddpm" if name == "ddpm" else "ddim"
         if name == "ddim":  # land's few steps stay even: its warm starts were measured so
             options["spacing"] = _check_spacing(spacing) if spacing is not None else 1.0 if for_land else DDIM_SPACING
+        limited_guidance = not for_land  # the model's own ddim / ddpm outside land
     if name != "distilled":  # every sampler of the energy; the student makes one unguided pass
         w = GUIDANCE if guidance is None else _check_guidance(guidance)
         options["guidance"] = w if conditioned else 0.0
@@ -247,6 +260,15 @@ def resolve_plan(model, sampler: str | None = "auto", steps: int | None = None, 
     if spacing is not None:
         _check_spacing(spacing)  # asked of DDPM or the student: checked, and ignored
     guided = bool(options.get("guidance"))
+    if guidance_below is not None:
+        if not limited_guidance:
+            raise UserError("guidance-below limits the guidance of the model's own ddim / ddpm draws; composed "
+                            "energies and land's steps are guided at every level")
+        _check_guidance_below(guidance_below, facts.T)
+    if guided:  # the highest level guided: T - 1 (or None, T unknown) is every level
+        every = None if facts.T is None else facts.T - 1
+        below = (guidance_below if guidance_below is not None else GUIDANCE_BELOW) if limited_guidance else every
+        options["guidance_below"] = below if every is None else min(below, every)
     return SamplingPlan(name, _steps(name, method, steps, facts, for_land, guided), method, **options)
 
 
@@ -254,6 +276,12 @@ def _check_spacing(p) -> float:
     if not is_finite(p, 1, 4):
         raise UserError(f"spacing must be a number in [1, 4], got {str(p)[:40]}")
     return float(p)
+
+
+def _check_guidance_below(level, T: int | None) -> None:
+    if not is_int(level, 0, T - 1 if T is not None else None):
+        raise UserError(f"guidance-below must be a diffusion level in [0, {T - 1 if T is not None else 'T - 1'}], "
+                        f"got {str(level)[:40]}")
 
 
 def _check_guidance(w) -> float:

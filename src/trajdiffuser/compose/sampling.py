@@ -54,26 +54,27 @@ def sample_composed(model, energy: Energy, problem: Problem | None, n: int,
     x = ENERGY_SAMPLERS[plan.sampler](energy, x, model.schedule, timesteps(model.schedule, plan), **common, **options)
     z, t_f = model.scaler.decode(x, problem)
     return SampleResult(z, t_f, time.perf_counter() - t0, plan.sampler, plan.steps, problem is not None,
-                        _json_stats(stats), plan.guidance, plan.spacing)
+                        _json_stats(stats), plan.guidance, plan.spacing, plan.guidance_below)
 
 
 @limited()
 def draw(model, problem: Problem | None, n: int, seed: int = 0, steps: int | None = None, sampler: str | None = None,
          compose: dict | None = None, sampling: SamplerSettings | None = None, project: int = 0,
          plan: SamplingPlan | None = None, guidance: float | None = None,
-         spacing: float | None = None) -> SampleResult:
+         spacing: float | None = None, guidance_below: int | None = None) -> SampleResult:
     """n samples for `problem` (None: unconditional): the model's own sampler (ddim | ddpm |
     distilled, `steps`), or, with a composition spec, an energy sampler (reverse | ula | mala |
     hmc; none named: sampling_plan.COMPOSED_SAMPLER) or MCMC settings, the composed energy (the model's alone without a spec); `plan`, a
     resolved SamplingPlan, in place of sampler, steps and sampling (resolve_plan decides
     otherwise). `project` Gauss-Newton steps onto the dynamics afterwards (TrajDiffuser.project).
-    `guidance`: of the model's own ddim / ddpm (None: sampling_plan.GUIDANCE); `spacing`: of the
-    model's own ddim steps (None: sampling_plan.DDIM_SPACING)."""
+    `guidance`: of the model's own ddim / ddpm (None: sampling_plan.GUIDANCE), at the levels t
+    <= guidance_below (None: sampling_plan.GUIDANCE_BELOW); `spacing`: of the model's own ddim
+    steps (None: sampling_plan.DDIM_SPACING)."""
     plan = plan or resolve_plan(model, sampler, steps, compose=compose, sampling=sampling, guidance=guidance,
-                                spacing=spacing, conditioned=problem is not None)
+                                spacing=spacing, conditioned=problem is not None, guidance_below=guidance_below)
     if not plan.composed:
         return model.sample(problem, n=n, steps=plan.steps, sampler=plan.sampler, seed=seed, project=project,
-                            guidance=plan.guidance, spacing=plan.spacing)
+                            guidance=plan.guidance, spacing=plan.spacing, guidance_below=plan.guidance_below)
     from .spec import build
 
     check_projectable(problem, project)

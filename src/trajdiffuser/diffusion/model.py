@@ -41,6 +41,7 @@ class SampleResult:
     stats: dict = field(default_factory=dict)  # composed MCMC sampling: accept rates per level and sample
     guidance: float = 0.0  # the classifier-free guidance weight the draw used (conditioned; of the model's term when composed)
     spacing: float = 1.0  # the power of its steps' spacing (sampling_plan.ddim_timesteps; 1 for ddpm and the student)
+    guidance_below: int | None = None  # guided only at levels t <= this (SamplingPlan.guidance_below)
 
 
 class TrajDiffuser:
@@ -74,8 +75,13 @@ class TrajDiffuser:
         return load_model(model_dir)
 
     # --- energies and noise predictions (used by samplers and by compose/) --------------
-    def eps_fn(self, cond: torch.Tensor, guidance: float = 0.0) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
-        return lambda x, t: self.net.eps(x, t, cond, guidance=guidance)
+    def eps_fn(self, cond: torch.Tensor, guidance: float = 0.0,
+               guidance_below: int | None = None) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
+        """The noise prediction eps(x, t) for a sampler; guided by `guidance` at the levels
+        t <= guidance_below (None: every level), one network pass instead of two above it."""
+        if guidance_below is None:
+            return lambda x, t: self.net.eps(x, t, cond, guidance=guidance)
+        return lambda x, t: self.net.eps(x, t, cond, guidance=guidance if int(t.max()) <= guidance_below else 0.0)
 
     def energy(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         return self.net.energy(x, t, cond)
@@ -118,7 +124,7 @@ class TrajDiffuser:
     def sample(self, problem: Problem | None = None, n: int = 1, steps: int | None = None,
                sampler: str = "ddim", seed: int = 0, return_scaled: bool = False,
                project: int = 0, boundary: bool = True, guidance: float | None = None,
-               spacing: float | None = None) -> SampleResult:
+               spacing: float | None = None, guidance_below: int | None = None) -> SampleResult:
         """n samples for `problem` (boundary conditions inpainted, limits and initial state as
         condition) or, with problem None, unconditional ones. Deterministic for a given seed.
         `project` > 0: that many Gauss-Newton steps of each sample onto the nonlinear dynamics
@@ -126,13 +132,14 @@ class TrajDiffuser:
         the problem's vehicle limits condition the samples, but their initial and final states
         are drawn too (trajectories of that vehicle from anywhere). `sampler` and `steps` are
         resolved by sampling_plan.resolve_plan (steps None: the sampler's default; guidance None:
-        GUIDANCE, classifier-free guidance of ddim / ddpm on a conditioned draw; spacing None:
-        DDIM_SPACING, the power of the ddim steps' spacing)."""
+        GUIDANCE, classifier-free guidance of ddim / ddpm on a conditioned draw, at the levels
+        t <= guidance_below, None: GUIDANCE_BELOW; spacing None: DDIM_SPACING, the power of the
+        ddim steps' spacing)."""
         if not boundary and (problem is None or project or sampler == "distilled"):
             raise UserError("boundary=False conditions on a problem's vehicle limits: it needs a problem, and "
                             "neither projection nor the distilled sampler (both need the boundary values)")
         check_projectable(problem, project)
-        plan = self._plan(sampler, problem, steps, guidance, spacing)
+        plan = self._plan(sampler, problem, steps, guidance, spacing, guidance_below)
         check_sample_count(n)
         check_problem_shape(self, problem)
         steps = plan.steps
@@ -147,7 +154,7 @@ class TrajDiffuser:
         if project:
             stats["projection_defects"] = self.project(problem, z, t_f, project, scaler)
         return SampleResult(z, t_f, time.perf_counter() - t0, sampler, steps, problem is not None, stats,
-                            plan.guidance, plan.spacing)
+                            plan.guidance, plan.spacing, plan.guidance_below)
 
     def _reverse(self, x: torch.Tensor, problem: Problem | None, boundary: bool, plan: SamplingPlan,
                  generator: torch.Generator) -> torch.Tensor:
@@ -159,7 +166,7 @@ class TrajDiffuser:
         inpaint = self.inpainter(problem if boundary else None, n, scaler)
         if plan.sampler == "distilled":
             return self.student.draw(x, cond, inpaint or (lambda v: v), scaler.clip_x0())
-        return EPS_SAMPLERS[plan.sampler](self.eps_fn(cond, plan.guidance), x, self.schedule, timesteps(self.schedule, plan),
+        return EPS_SAMPLERS[plan.sampler](self.eps_fn(cond, plan.guidance, plan.guidance_below), x, self.schedule, timesteps(self.schedule, plan),
                                           generator=generator, inpaint=inpaint, clip_x0=scaler.clip_x0(),
                                           held=self.held_row)
 
@@ -191,12 +198,13 @@ class TrajDiffuser:
         return zs[0], float(t_fs[0])
 
     def _plan(self, sampler: str, problem: Problem | None, steps: int | None, guidance: float | None = None,
-              spacing: float | None = None) -> SamplingPlan:
+              spacing: float | None = None, guidance_below: int | None = None) -> SamplingPlan:
         """The plan of this model's own sampler `sampler` (ddim | ddpm | distilled)."""
         if sampler not in EPS_SAMPLERS and sampler != "distilled":
             raise UserError(f"sampler '{sampler}' is not known (allowed: {', '.join([*EPS_SAMPLERS, 'distilled'])}; "
                             "reverse / ula / mala / hmc sample an energy: compose.draw)")
-        plan = resolve_plan(self, sampler, steps, guidance=guidance, spacing=spacing, conditioned=problem is not None)
+        plan = resolve_plan(self, sampler, steps, guidance=guidance, spacing=spacing, conditioned=problem is not None,
+                            guidance_below=guidance_below)
         if plan.sampler == "distilled" and problem is None:
             raise UserError("sampler 'distilled' draws conditioned samples only (it was distilled for warm "
                              "starts); give a problem, or use ddim / ddpm")

@@ -122,7 +122,8 @@ def degree_of_optimality(model, n: int = 50, seed: int = 0, steps: int | None = 
             # the plan of the first draw: in the paper protocols the DDIM draw whose samples pose
             # the problems (redrawn by `sampler` where it is another)
             "sample_plan": None if first is None else {"sampler": first.sampler, "steps": first.steps,
-                                                "spacing": first.spacing, "guidance": first.guidance},
+                                                "spacing": first.spacing, "guidance": first.guidance,
+                                                "guidance_below": first.guidance_below},
             "n_samples": len(cases), "n_converged": n_used, "statuses": statuses, "table": table,
             "project_iterations": project,
             "all_below_paper": bool(n_used and all(r["below_paper"] for r in table.values()))}

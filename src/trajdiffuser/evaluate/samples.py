@@ -35,7 +35,7 @@ def evaluate_samples(model, data: str | Path, out_dir: str | Path, n_problems: i
                      samples_per_problem: int = 10, steps: int | None = None, sampler: str | None = None,
                      seed: int = 0, progress=None, compose: dict | None = None, sampling=None,
                      project: int = 0, guidance: float | None = None,
-                     spacing: float | None = None) -> dict[str, Any]:
+                     spacing: float | None = None, guidance_below: int | None = None) -> dict[str, Any]:
     """`compose` / `sampling`: draw composed samples instead (compose.draw), e.g. with the
     dynamics energy `product:dynamics`; `project`: Gauss-Newton steps of each sample onto the
     dynamics after sampling (projection.py)."""
@@ -55,7 +55,7 @@ def evaluate_samples(model, data: str | Path, out_dir: str | Path, n_problems: i
     for i, problem in enumerate(problems):
         result = draw(model, problem, samples_per_problem, seed=seed + i, steps=steps, sampler=sampler,
                       compose=compose, sampling=sampling, project=project, guidance=guidance,
-                      spacing=spacing)
+                      spacing=spacing, guidance_below=guidance_below)
         walls.append(result.wall_s)
         sample_defects.append(np.stack([node_defects(z, t, problem) for z, t in zip(result.z, result.t_f)]))
         guess = straight_line_guess(problem)
@@ -85,7 +85,7 @@ def evaluate_samples(model, data: str | Path, out_dir: str | Path, n_problems: i
     report = {
         "data": str(data), "n_problems": len(problems), "samples_per_problem": samples_per_problem,
         "sampler": result.sampler, "steps": result.steps, "seed": seed, "guidance": result.guidance,
-        "spacing": result.spacing,
+        "spacing": result.spacing, "guidance_below": result.guidance_below,
         "compose": describe(compose) if compose else None, "project_iterations": project,
         "sampling": sampling.to_dict(model) if sampling is not None else None,
         "model": {k: model.meta.get(k) for k in ("net", "dataset", "train")},
