@@ -274,21 +274,23 @@ def _warm_summary(rows: list[dict], key: str) -> dict:
     return out
 
 
-def bench_sample(model=None, repeats: int = 9, ddpm: bool = True, seed: int = 0) -> dict:
+def bench_sample(model=None, repeats: int = 9, ddpm: bool = True, seed: int = 0,
+                 guidance_below: int | None = None) -> dict:
     """Sampling wall time of conditioned samples: 1 and 100 with the model's default DDIM
     (sampling_plan.DDIM_STEPS steps, DDIM_SPACING, GUIDANCE), 100 with DDPM (1000 steps); the
     median of `repeats` runs (DDPM: one run), after a warm-up of each batch size. The first few
     calls of a process are slower (allocator, kernels, caches); `ddim_n1_first_s` is the first
     default call after a one-step warm-up, as `land` makes it. With a distilled sampler
-    (MODEL_DIR/distilled) also 1, 16 and 100 of its one-pass samples."""
+    (MODEL_DIR/distilled) also 1, 16 and 100 of its one-pass samples. `guidance_below`: the
+    DDIM's guidance limit (None: the default, sampling_plan.GUIDANCE_BELOW)."""
     from .diffusion import TrajDiffuser
     from .sampling_plan import resolve_plan
 
     model = model or TrajDiffuser.load()
     problem = _warmup_problem()
-    plan = resolve_plan(model, "ddim")
+    plan = resolve_plan(model, "ddim", guidance_below=guidance_below)
     model.sample(problem, n=1, steps=1)
-    first = model.sample(problem, n=1, seed=seed).wall_s
+    first = model.sample(problem, n=1, seed=seed, guidance_below=guidance_below).wall_s
     for n, warm_up_steps in ((1, 40), (100, 2)):
         model.sample(problem, n=n, steps=warm_up_steps)
     out = {"model": {"arch": model.config.arch, "dims": list(model.config.dims),
@@ -298,7 +300,8 @@ def bench_sample(model=None, repeats: int = 9, ddpm: bool = True, seed: int = 0)
            "ddim": {"steps": plan.steps, "spacing": plan.spacing, "guidance": plan.guidance,
                     "guidance_below": plan.guidance_below}}
     for n in (1, 100):
-        times = [model.sample(problem, n=n, seed=seed + r).wall_s for r in range(repeats)]
+        times = [model.sample(problem, n=n, seed=seed + r, guidance_below=guidance_below).wall_s
+                 for r in range(repeats)]
         out[f"ddim_n{n}_s"] = float(np.median(times))
     out["ddim_n1_first_s"] = first
     if model.student is not None:  # the one-step sampler land uses: 16 warm starts, and the same sizes

@@ -984,6 +984,8 @@ def _add_bench(sub, fmt) -> None:
                           description="Median wall time of conditioned sampling on the demo problem.")
     sm.add_argument("--model", type=_nonempty, metavar="MODEL_DIR", help="model directory (default: the shipped model)")
     sm.add_argument("--no-ddpm", action="store_true", help="skip the 1000-step DDPM run")
+    sm.add_argument("--guidance-below", type=_int_in(0, 100000), metavar="T",
+                    help=f"the DDIM is guided only at levels t <= T (default {GUIDANCE_BELOW}; T - 1: every level)")
     sm.add_argument("--json", action="store_true", help="print one JSON object")
     sm.set_defaults(func=cmd_bench_sample)
     co = kinds.add_parser("compose", formatter_class=fmt, epilog=EXIT_CODES_EPILOG,
@@ -1085,7 +1087,7 @@ def cmd_bench_sample(args: argparse.Namespace) -> int:
     from .bench import bench_sample
     from .diffusion import TrajDiffuser
 
-    report = bench_sample(TrajDiffuser.load(args.model), ddpm=not args.no_ddpm)
+    report = bench_sample(TrajDiffuser.load(args.model), ddpm=not args.no_ddpm, guidance_below=args.guidance_below)
     print(_dumps(report) if args.json else _table(list(_flatten(report))))
     return EXIT_OK
 
