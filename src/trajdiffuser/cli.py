@@ -764,6 +764,7 @@ def cmd_sample(args: argparse.Namespace) -> int:
 
     save_npz_atomic(args.out, z=result.z, t_f=result.t_f)
     report = {"n": args.n, "wall_s": result.wall_s, "sampler": result.sampler, "steps": result.steps,
+              "spacing": result.spacing, "guidance": result.guidance, "guidance_below": result.guidance_below,
               "conditional": result.conditional, "out": args.out,
               "t_f_median": float(np.median(result.t_f)), **extra}
     if report.get("mcmc"):
