@@ -589,7 +589,8 @@ def test_guidance_is_applied_only_at_the_levels_below_its_limit(trained):
     """The model's own ddim is guided at the levels t <= GUIDANCE_BELOW by default and unguided
     above (one network pass there): the draw equals a sampler whose eps switches at that level,
     and differs from one guided everywhere; composed energies and land's steps are guided at
-    every level, and a limit asked of them is refused, as is one outside the schedule."""
+    every level, and a limit asked of them is refused, as is one outside the schedule. A draw
+    conditioned on the vehicle alone (boundary=False) is guided at every level by default."""
     from trajdiffuser.diffusion.samplers import sample_ddim
     from trajdiffuser.errors import UserError
     from trajdiffuser.sampling_plan import GUIDANCE, GUIDANCE_BELOW, resolve_plan, timesteps
@@ -603,6 +604,8 @@ def test_guidance_is_applied_only_at_the_levels_below_its_limit(trained):
     assert resolve_plan(model, "ddim", conditioned=False).guidance_below is None  # unguided: nothing to limit
     assert resolve_plan(model, "ula").guidance_below == T - 1
     assert resolve_plan(model, "ddim", for_land=True).guidance_below == T - 1
+    assert resolve_plan(model, "ddim", posed=False).guidance_below == T - 1  # vehicle-only: every level
+    assert resolve_plan(model, "ddim", posed=False, guidance_below=100).guidance_below == 100
     assert resolve_plan(model, "ddim", guidance_below=T - 1).guidance_below == T - 1
     for bad, kwargs in ((-1, {}), (T, {}), (1.5, {}), (100, dict(sampler="ula")), (100, dict(for_land=True))):
         with pytest.raises(UserError, match="guidance-below"):
@@ -613,6 +616,7 @@ def test_guidance_is_applied_only_at_the_levels_below_its_limit(trained):
     assert drawn.guidance_below == GUIDANCE_BELOW and drawn.guidance == GUIDANCE
     everywhere = model.sample(problem, n=n, seed=seed, guidance_below=T - 1)
     assert everywhere.guidance_below == T - 1 and not np.allclose(drawn.z, everywhere.z)
+    assert model.sample(problem, n=n, seed=seed, boundary=False).guidance_below == T - 1
     # the same draw by hand: the guided eps at t <= GUIDANCE_BELOW, the conditioned one above
     cond = model.condition(problem, n)
     calls = []

@@ -826,6 +826,9 @@ def _add_evaluate(sub, fmt) -> None:
     o.add_argument("--sampler", choices=MODEL_SAMPLER_NAMES, default="ddim",
                    help="sampler of the conditioned samples (default ddim); in the paper protocols another "
                         "sampler redraws each trajectory for the problem its DDIM sample poses")
+    o.add_argument("--guidance-below", type=_int_in(0, 100000), metavar="T",
+                   help=f"conditioned DDIM draws are guided only at levels t <= T (default {GUIDANCE_BELOW}; "
+                        f"T - 1: every level)")
     _add_project_arg(o, "each conditional sample before the warm start (default 0)")
     o.add_argument("--json", action="store_true", help="print the result as one JSON object")
     o.set_defaults(func=cmd_evaluate_optimality)
@@ -842,7 +845,7 @@ def cmd_evaluate_optimality(args: argparse.Namespace) -> int:
     r = degree_of_optimality(model, n=args.n, seed=args.seed, steps=args.steps,
                              conditional_seed=args.heldout_seed if conditional else None,
                              project=args.project or 0, vehicle=args.protocol == "paper-vehicle",
-                             sampler=args.sampler)
+                             sampler=args.sampler, guidance_below=args.guidance_below)
     if args.json:
         print(_dumps(r))
         return EXIT_OK

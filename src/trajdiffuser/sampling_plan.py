@@ -75,8 +75,12 @@ GUIDANCE = 1.0
 # 20. On 3 held-out seeds (20 problems x 10 draws) the unguided high-noise steps left every state
 # group's defect within 0.02 of fully guided draws (r 0.20-0.24 against 0.19-0.23), where no
 # guidance at all doubles r (0.43-0.47) and guiding only above 200 raises it to 0.27-0.30: the
-# low-noise steps are the ones guidance serves (docs/journal.md, session 25). Composed energies
-# and land's own steps keep guidance at every level, as they were measured.
+# low-noise steps are the ones guidance serves (docs/journal.md, session 25). That holds for a
+# posed problem, whose initial state is inpainted and in the condition; a draw conditioned on
+# the vehicle alone (boundary=False) needs the high-noise guidance for its thrust (the
+# paper-vehicle protocol: 15 and 13 of 16 below the paper's MSE guided below 400, 16 and 15
+# guided everywhere), so it keeps guidance at every level, as do composed energies and land's
+# own steps, as they were measured.
 GUIDANCE_BELOW = 400
 MCMC_ETA = 1.0  # annealed MCMC: its reverse steps are DDPM-like (with all T levels, DDPM itself)
 
@@ -211,7 +215,8 @@ def _has_negation(spec) -> bool:
 def resolve_plan(model, sampler: str | None = "auto", steps: int | None = None, *, compose: dict | None = None,
                  sampling: SamplerSettings | None = None, for_land: bool = False,
                  guidance: float | None = None, spacing: float | None = None,
-                 conditioned: bool = True, guidance_below: int | None = None) -> SamplingPlan:
+                 conditioned: bool = True, guidance_below: int | None = None,
+                 posed: bool = True) -> SamplingPlan:
     """The one rule for which sampler and how many steps.
 
     model: a TrajDiffuser (or ModelFacts). sampler: auto | ddim | ddpm | distilled | reverse |
@@ -226,8 +231,10 @@ def resolve_plan(model, sampler: str | None = "auto", steps: int | None = None, 
     guidance None: GUIDANCE, for the model's own ddim / ddpm and for the model's term of a
     composition (compose.ModelEnergy), none for the distilled student (one pass); an
     unconditioned draw (`conditioned` False) has none. guidance_below None: the model's own
-    ddim / ddpm (not land's) are guided at the levels t <= GUIDANCE_BELOW, every other sampler
-    at every level; a level: that limit, for the model's own draws only (T - 1: every level). spacing None: DDIM_SPACING (ddim_timesteps'
+    ddim / ddpm (not land's) are guided at the levels t <= GUIDANCE_BELOW where the draw is
+    `posed` (its condition carries the initial state), every other draw (a vehicle-only one,
+    boundary=False; composed energies; land's) at every level; a level: that limit, for the
+    model's own draws only (T - 1: every level). spacing None: DDIM_SPACING (ddim_timesteps'
     power) for the model's own ddim, reverse DDIM and the MCMC levels; land's own few ddim steps
     are even, its composed reverse steps LAND_COMPOSED_SPACING; DDPM visits every level."""
     facts = facts_of(model)
@@ -267,7 +274,8 @@ def resolve_plan(model, sampler: str | None = "auto", steps: int | None = None, 
         _check_guidance_below(guidance_below, facts.T)
     if guided:  # the highest level guided: T - 1 (or None, T unknown) is every level
         every = None if facts.T is None else facts.T - 1
-        below = (guidance_below if guidance_below is not None else GUIDANCE_BELOW) if limited_guidance else every
+        below = (guidance_below if guidance_below is not None else GUIDANCE_BELOW if posed else every
+                 ) if limited_guidance else every
         options["guidance_below"] = below if every is None else min(below, every)
     return SamplingPlan(name, _steps(name, method, steps, facts, for_land, guided), method, **options)
 

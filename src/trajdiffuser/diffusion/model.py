@@ -133,13 +133,14 @@ class TrajDiffuser:
         are drawn too (trajectories of that vehicle from anywhere). `sampler` and `steps` are
         resolved by sampling_plan.resolve_plan (steps None: the sampler's default; guidance None:
         GUIDANCE, classifier-free guidance of ddim / ddpm on a conditioned draw, at the levels
-        t <= guidance_below, None: GUIDANCE_BELOW; spacing None: DDIM_SPACING, the power of the
+        t <= guidance_below, None: GUIDANCE_BELOW for a posed problem, every level for a
+        vehicle-only draw; spacing None: DDIM_SPACING, the power of the
         ddim steps' spacing)."""
         if not boundary and (problem is None or project or sampler == "distilled"):
             raise UserError("boundary=False conditions on a problem's vehicle limits: it needs a problem, and "
                             "neither projection nor the distilled sampler (both need the boundary values)")
         check_projectable(problem, project)
-        plan = self._plan(sampler, problem, steps, guidance, spacing, guidance_below)
+        plan = self._plan(sampler, problem, steps, guidance, spacing, guidance_below, posed=boundary)
         check_sample_count(n)
         check_problem_shape(self, problem)
         steps = plan.steps
@@ -198,13 +199,13 @@ class TrajDiffuser:
         return zs[0], float(t_fs[0])
 
     def _plan(self, sampler: str, problem: Problem | None, steps: int | None, guidance: float | None = None,
-              spacing: float | None = None, guidance_below: int | None = None) -> SamplingPlan:
+              spacing: float | None = None, guidance_below: int | None = None, posed: bool = True) -> SamplingPlan:
         """The plan of this model's own sampler `sampler` (ddim | ddpm | distilled)."""
         if sampler not in EPS_SAMPLERS and sampler != "distilled":
             raise UserError(f"sampler '{sampler}' is not known (allowed: {', '.join([*EPS_SAMPLERS, 'distilled'])}; "
                             "reverse / ula / mala / hmc sample an energy: compose.draw)")
         plan = resolve_plan(self, sampler, steps, guidance=guidance, spacing=spacing, conditioned=problem is not None,
-                            guidance_below=guidance_below)
+                            guidance_below=guidance_below, posed=posed)
         if plan.sampler == "distilled" and problem is None:
             raise UserError("sampler 'distilled' draws conditioned samples only (it was distilled for warm "
                              "starts); give a problem, or use ddim / ddpm")

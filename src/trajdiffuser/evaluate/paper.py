@@ -55,7 +55,8 @@ def widest_bound_vehicle() -> Problem:
 @limited()
 def degree_of_optimality(model, n: int = 50, seed: int = 0, steps: int | None = None,
                          conditional_seed: int | None = None, project: int = 0,
-                         vehicle: bool = False, sampler: str = "ddim") -> dict[str, Any]:
+                         vehicle: bool = False, sampler: str = "ddim",
+                         guidance_below: int | None = None) -> dict[str, Any]:
     """MSE and its std over the samples between each sample and the local optimum reached by
     warm-starting SCvx from it, per variable over the K nodes (the paper's Table 4).
 
@@ -70,7 +71,8 @@ def degree_of_optimality(model, n: int = 50, seed: int = 0, steps: int | None = 
     `sampler`: the sampler of the conditioned samples (conditional protocol). In the paper's
     protocols a sampler other than DDIM draws in two stages: the DDIM sample poses the problem
     (its node-0 state), and the trajectory is then drawn by `sampler` for that problem, as
-    `land` would draw it; the MSE is that trajectory's."""
+    `land` would draw it; the MSE is that trajectory's. `guidance_below`: the DDIM's guidance
+    limit on conditioned draws (None: sampling_plan.GUIDANCE_BELOW)."""
     if vehicle and (conditional_seed is not None or project):
         raise ValueError("vehicle=True is a variant of the paper protocol: no conditional_seed, no projection")
     per_var: dict[str, list[float]] = {k: [] for k in PAPER_ROWS}
@@ -78,17 +80,18 @@ def degree_of_optimality(model, n: int = 50, seed: int = 0, steps: int | None = 
     first = None  # the first SampleResult, for the plan it ran
     if conditional_seed is None:
         sample = model.sample(widest_bound_vehicle() if vehicle else None, n=n, steps=steps, seed=seed,
-                              boundary=not vehicle)
+                              boundary=not vehicle, guidance_below=guidance_below)
         first = sample
         cases = [(None, z, t) for z, t in zip(sample.z, sample.t_f)]
         if sampler != "ddim":
-            cases = _redrawn(model, cases, sampler, steps, seed)
+            cases = _redrawn(model, cases, sampler, steps, seed, guidance_below)
     else:
         cases = []
         for i in range(n):
             problem = sample_problem(conditional_seed, i)
             if problem.infeasibility_reason() is None:
-                s = model.sample(problem, n=1, steps=steps, seed=seed + i, sampler=sampler)
+                s = model.sample(problem, n=1, steps=steps, seed=seed + i, sampler=sampler,
+                                 guidance_below=guidance_below)
                 first = first or s
                 cases.append((problem, s.z[0], s.t_f[0]))
     for problem, z, t_f in cases:
@@ -129,7 +132,7 @@ def degree_of_optimality(model, n: int = 50, seed: int = 0, steps: int | None = 
             "all_below_paper": bool(n_used and all(r["below_paper"] for r in table.values()))}
 
 
-def _redrawn(model, cases: list, sampler: str, steps: int | None, seed: int) -> list:
+def _redrawn(model, cases: list, sampler: str, steps: int | None, seed: int, guidance_below: int | None = None) -> list:
     """For each (None, z, t_f) of the paper's protocol: (the problem z poses, a trajectory drawn
     for it by `sampler`). Samples that pose no valid problem are kept as they are, to be
     counted invalid by the caller."""
@@ -140,7 +143,7 @@ def _redrawn(model, cases: list, sampler: str, steps: int | None, seed: int) -> 
         except Exception:  # counted by the caller, which poses it again
             out.append((None, z, t_f))
             continue
-        s = model.sample(problem, n=1, steps=steps, seed=seed + i, sampler=sampler)
+        s = model.sample(problem, n=1, steps=steps, seed=seed + i, sampler=sampler, guidance_below=guidance_below)
         out.append((problem, s.z[0], s.t_f[0]))
     return out
 
