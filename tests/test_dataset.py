@@ -260,6 +260,34 @@ def _wait_for_commits(out: Path, at_least: int, proc: subprocess.Popen, timeout:
 
 # --- generation warm-started by TrajDiffuser (warm_starts.py) ----------------------------
 
+def test_a_model_without_a_student_warm_starts_as_land_draws(tmp_path):
+    """The generation's warm start is land's draw (its few even DDIM steps, guided at every
+    level), not the model's own default DDIM: a model without a distilled sampler."""
+    import torch
+
+    from trajdiffuser.dataset.records import Task
+    from trajdiffuser.diffusion import TrajDiffuser
+    from trajdiffuser.models import SHIPPED_DRAWN_MODEL
+    from trajdiffuser.sampling_plan import LAND_STEPS, resolve_plan
+    from trajdiffuser.warm_starts import draw_seed
+
+    guesses = WarmStarts(SHIPPED_DRAWN_MODEL)
+    assert guesses.plan.sampler == "ddim" and guesses.identity["steps"] == LAND_STEPS
+    task = Task(root_seed=SEED, index=1, distribution={}, settings={}, stc_aoa=None, K=guesses.K)
+    z, t_f = guesses.attach(task).warm_start
+    model = TrajDiffuser.load(SHIPPED_DRAWN_MODEL)
+    plan = resolve_plan(model, for_land=True)
+    assert (plan.spacing, plan.guidance_below) == (1.0, model.schedule.T - 1)
+    torch.set_num_threads(1)
+    land_draw = model.sample(sample_problem(SEED, 1).replace(K=guesses.K), n=1, steps=LAND_STEPS,
+                             seed=draw_seed(SEED, 1), spacing=1.0, guidance_below=model.schedule.T - 1)
+    np.testing.assert_array_equal(z, land_draw.z[0])
+    assert t_f == float(land_draw.t_f[0])
+    own_default = model.sample(sample_problem(SEED, 1).replace(K=guesses.K), n=1, steps=LAND_STEPS,
+                               seed=draw_seed(SEED, 1))
+    assert not np.array_equal(z, own_default.z[0])
+
+
 @pytest.fixture(scope="module")
 def warm_store(tmp_path_factory) -> TrajectoryStore:
     out = tmp_path_factory.mktemp("warm_store") / "data"

@@ -617,22 +617,31 @@ def test_guidance_is_applied_only_at_the_levels_below_its_limit(trained):
     everywhere = model.sample(problem, n=n, seed=seed, guidance_below=T - 1)
     assert everywhere.guidance_below == T - 1 and not np.allclose(drawn.z, everywhere.z)
     assert model.sample(problem, n=n, seed=seed, boundary=False).guidance_below == T - 1
-    # the same draw by hand: the guided eps at t <= GUIDANCE_BELOW, the conditioned one above
+    from trajdiffuser.compose import draw
+
+    composed_route = draw(model, problem, n, seed=seed, guidance_below=T - 1)  # compose.draw passes it on
+    assert composed_route.guidance_below == T - 1
+    np.testing.assert_array_equal(composed_route.z, everywhere.z)
+    # the same draws by hand: the guided eps at t <= the limit (the limit itself included: 465 is
+    # a level the plan visits), the conditioned one above
     cond = model.condition(problem, n)
-    calls = []
+    assert 465 in levels
+    for limit in (GUIDANCE_BELOW, 465):
+        calls = []
 
-    def eps(x, t):
-        guided = int(t.max()) <= GUIDANCE_BELOW
-        calls.append(guided)
-        return model.net.eps(x, t, cond, guidance=GUIDANCE if guided else 0.0)
+        def eps(x, t):
+            guided = int(t.max()) <= limit
+            calls.append(guided)
+            return model.net.eps(x, t, cond, guidance=GUIDANCE if guided else 0.0)
 
-    x = torch.randn((n, N_CHANNELS, model.K), generator=torch.Generator().manual_seed(seed))
-    by_hand = sample_ddim(eps, x, model.schedule, levels, inpaint=model.inpainter(problem, n),
-                          clip_x0=model.scaler.clip_x0(), held=model.held_row)
-    z, t_f = model.scaler.decode(by_hand, problem)
-    np.testing.assert_allclose(drawn.z, z, rtol=1e-5, atol=1e-6)
-    np.testing.assert_allclose(drawn.t_f, t_f, rtol=1e-6)
-    assert True in calls and False in calls
+        x = torch.randn((n, N_CHANNELS, model.K), generator=torch.Generator().manual_seed(seed))
+        by_hand = sample_ddim(eps, x, model.schedule, levels, inpaint=model.inpainter(problem, n),
+                              clip_x0=model.scaler.clip_x0(), held=model.held_row)
+        z, t_f = model.scaler.decode(by_hand, problem)
+        ours = drawn if limit == GUIDANCE_BELOW else model.sample(problem, n=n, seed=seed, guidance_below=limit)
+        np.testing.assert_allclose(ours.z, z, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(ours.t_f, t_f, rtol=1e-6)
+        assert calls.count(True) == sum(level <= limit for level in levels) and False in calls
 
 
 def test_omega_as_the_integral_of_the_torque_round_trips(small_store):

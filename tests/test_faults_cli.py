@@ -137,6 +137,23 @@ def test_sampling_limits(tmp_path, problem_file, capsys):
     fails(capsys, ["land", problem_file, "--samples", "100000", "--out", tmp_path / "land"], "samples", "1024")
 
 
+def test_the_guidance_limit_is_checked_and_reported(tmp_path, problem_file, capsys):
+    """--guidance-below: a level of the schedule, for the model's own draws only; the draw's
+    report names the limit it ran with."""
+    out = tmp_path / "s.npz"
+    for bad in ("1000", "-1", "abc", "1.5"):
+        fails(capsys, ["sample", "--problem", problem_file, "--n", "1", "--guidance-below", bad, "--out", out],
+              "guidance-below")
+    fails(capsys, ["sample", "--problem", problem_file, "--compose", "product:stc_aoa", "--guidance-below", "100",
+                   "--out", out], "guidance-below", "composed")
+    assert not out.exists()
+    for asked, reported in ((None, 400), ("999", 999), ("100", 100)):
+        extra = [] if asked is None else ["--guidance-below", asked]
+        assert main(["sample", "--problem", str(problem_file), "--n", "1", "--steps", "3", "--out",
+                     str(tmp_path / f"s{reported}.npz"), "--json", *extra]) == 0
+        assert json.loads(capsys.readouterr().out)["guidance_below"] == reported
+
+
 def test_sampling_in_chunks_keeps_small_calls_unchanged(monkeypatch):
     """A call larger than a chunk is drawn in chunks (bounded memory); a call that fits one
     chunk is the same batch as before."""

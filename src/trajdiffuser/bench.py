@@ -310,7 +310,8 @@ def bench_sample(model=None, repeats: int = 9, ddpm: bool = True, seed: int = 0,
             times = [model.sample(problem, n=n, sampler="distilled", seed=seed + r).wall_s for r in range(repeats)]
             out[f"distilled_n{n}_s"] = float(np.median(times))
     if ddpm:
-        out["ddpm1000_n100_s"] = model.sample(problem, n=100, sampler="ddpm", seed=seed).wall_s
+        ddpm = model.sample(problem, n=100, sampler="ddpm", seed=seed, guidance_below=guidance_below)
+        out["ddpm1000_n100_s"], out["ddpm_guidance_below"] = ddpm.wall_s, ddpm.guidance_below
     return out
 
 

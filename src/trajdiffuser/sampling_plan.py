@@ -149,7 +149,9 @@ class SamplingPlan:
     step_scale: str = STEP_SCALE
     leapfrog: int = LEAPFROG
     guidance: float = 0.0  # classifier-free guidance weight (of the model's energy, alone or composed)
-    guidance_below: int | None = None  # guided only at levels t <= this (T - 1: every level; None: unguided or T unknown)
+    # guided only at levels t <= this: T - 1 is every level; None: unguided, or every level of a
+    # schedule not known when the plan was made (a ModelFacts without T)
+    guidance_below: int | None = None
     spacing: float = 1.0  # the power of the steps' spacing on the schedule (ddim_timesteps; 1: even)
 
     @property

@@ -73,8 +73,11 @@ def draw(model, problem: Problem | None, n: int, seed: int = 0, steps: int | Non
     plan = plan or resolve_plan(model, sampler, steps, compose=compose, sampling=sampling, guidance=guidance,
                                 spacing=spacing, conditioned=problem is not None, guidance_below=guidance_below)
     if not plan.composed:
+        below = plan.guidance_below
+        if plan.guidance and below is None:  # a plan made without the schedule's T: every level
+            below = model.schedule.T - 1
         return model.sample(problem, n=n, steps=plan.steps, sampler=plan.sampler, seed=seed, project=project,
-                            guidance=plan.guidance, spacing=plan.spacing, guidance_below=plan.guidance_below)
+                            guidance=plan.guidance, spacing=plan.spacing, guidance_below=below)
     from .spec import build
 
     check_projectable(problem, project)

@@ -613,10 +613,14 @@ def _quality_section(r: dict[str, Any], out: Path) -> Section:
     n = q["n_problems"] * q["samples_per_problem"]
     how = f"{q['sampler'].upper()}, {q['steps']} steps" if q.get("steps") else str(q["sampler"])
     if q.get("sampler") == "ddim":
-        from ..sampling_plan import DDIM_SPACING, DDIM_STEPS, GUIDANCE
+        from ..sampling_plan import DDIM_SPACING, DDIM_STEPS, GUIDANCE, GUIDANCE_BELOW
 
-        default = (q.get("steps"), q.get("spacing"), q.get("guidance")) == (DDIM_STEPS, DDIM_SPACING, GUIDANCE)
+        # reports written before the limit existed hold no key: guided at every level
+        below = q.get("guidance_below")
+        default = ((q.get("steps"), q.get("spacing"), q.get("guidance"), below)
+                   == (DDIM_STEPS, DDIM_SPACING, GUIDANCE, GUIDANCE_BELOW))
         how += (f" spaced by the power {_num(q.get('spacing'))}, guidance {_num(q.get('guidance'))}"
+                + (f" at the levels t ≤ {below}" if below is not None and q.get("guidance") else "")
                 + (": the model's default" if default else ""))
     first, spread = q["first_interval"], q["spread"]
     text = (f"<p>{q['n_problems']} held-out problems × {q['samples_per_problem']} conditioned samples ({how}). "
