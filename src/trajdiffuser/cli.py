@@ -312,12 +312,16 @@ def _add_compose_args(p: argparse.ArgumentParser,
         p.add_argument("--guidance", type=float, metavar="W",
                        help=f"classifier-free guidance of the model's energy on a conditioned draw, eps_c + W (eps_c - "
                             f"eps_u), by ddim / ddpm or as a composition's term (default {GUIDANCE}; 0: none)")
-        p.add_argument("--guidance-below", type=_int_in(0, 100000), metavar="T",
-                       help=f"the model's own ddim / ddpm are guided only at diffusion levels t <= T (default "
-                            f"{GUIDANCE_BELOW}; 999, the schedule's last level: every level)")
+        _add_guidance_below_arg(p, "the model's own ddim / ddpm are guided")
         p.add_argument("--spacing", type=float, metavar="P",
                        help=f"ddim, reverse ddim and the MCMC levels: step t_i = T (i / steps)^P, P in [1, 4], "
                             f"denser at low noise for P > 1 (default {DDIM_SPACING}; 1: evenly spaced)")
+
+
+def _add_guidance_below_arg(p: argparse.ArgumentParser, what: str) -> None:
+    p.add_argument("--guidance-below", type=_int_in(0, 100000), metavar="T",
+                   help=f"{what} only at diffusion levels t <= T, where the draw is a posed problem (default "
+                        f"{GUIDANCE_BELOW}; 999, the schedule's last level: every level)")
 
 
 def _compose_from_args(args: argparse.Namespace):
@@ -826,9 +830,7 @@ def _add_evaluate(sub, fmt) -> None:
     o.add_argument("--sampler", choices=MODEL_SAMPLER_NAMES, default="ddim",
                    help="sampler of the conditioned samples (default ddim); in the paper protocols another "
                         "sampler redraws each trajectory for the problem its DDIM sample poses")
-    o.add_argument("--guidance-below", type=_int_in(0, 100000), metavar="T",
-                   help=f"conditioned DDIM draws are guided only at levels t <= T (default {GUIDANCE_BELOW}; "
-                        f"999, the schedule's last level: every level)")
+    _add_guidance_below_arg(o, "conditioned DDIM draws are guided")
     _add_project_arg(o, "each conditional sample before the warm start (default 0)")
     o.add_argument("--json", action="store_true", help="print the result as one JSON object")
     o.set_defaults(func=cmd_evaluate_optimality)
@@ -988,9 +990,7 @@ def _add_bench(sub, fmt) -> None:
                           description="Median wall time of conditioned sampling on the demo problem.")
     sm.add_argument("--model", type=_nonempty, metavar="MODEL_DIR", help="model directory (default: the shipped model)")
     sm.add_argument("--no-ddpm", action="store_true", help="skip the 1000-step DDPM run")
-    sm.add_argument("--guidance-below", type=_int_in(0, 100000), metavar="T",
-                    help=f"the DDIM is guided only at levels t <= T (default {GUIDANCE_BELOW}; 999, the schedule's last "
-                         f"level: every level)")
+    _add_guidance_below_arg(sm, "the DDIM is guided")
     sm.add_argument("--json", action="store_true", help="print one JSON object")
     sm.set_defaults(func=cmd_bench_sample)
     co = kinds.add_parser("compose", formatter_class=fmt, epilog=EXIT_CODES_EPILOG,

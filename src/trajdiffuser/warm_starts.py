@@ -95,11 +95,9 @@ class WarmStarts:
         threads = torch.get_num_threads()
         torch.set_num_threads(1)  # the same bits on every run (and no contention with the workers)
         try:
-            draw = model.sample(problem, n=1, steps=plan.steps if plan.sampler != "distilled" else None,
-                                sampler=plan.sampler, seed=draw_seed(task.root_seed, task.index),
-                                guidance=plan.guidance if plan.sampler != "distilled" else None,
-                                spacing=plan.spacing if plan.sampler == "ddim" else None,
-                                guidance_below=plan.guidance_below)
+            draw = model.sample(problem, n=1, steps=plan.steps, sampler=plan.sampler,
+                                seed=draw_seed(task.root_seed, task.index), guidance=plan.guidance,
+                                spacing=plan.spacing, guidance_below=plan.guidance_below)
         finally:
             torch.set_num_threads(threads)
         return replace(task, warm_start=(draw.z[0], float(draw.t_f[0])))
