@@ -20,7 +20,7 @@ from ..diffusion.model import (SAMPLE_CHUNK, SampleResult, check_problem_shape, 
 from ..diffusion.representation import N_CHANNELS
 from ..errors import UserError
 from ..problem import Problem
-from ..sampling_plan import STEP_SCALES, SamplerSettings, SamplingPlan, resolve_plan, timesteps
+from ..sampling_plan import STEP_SCALES, SamplerSettings, SamplingPlan, facts_of, resolve_plan, timesteps
 from ..threads import limited
 from .energy import Energy
 from .mcmc import ENERGY_SAMPLERS
@@ -73,9 +73,9 @@ def draw(model, problem: Problem | None, n: int, seed: int = 0, steps: int | Non
     plan = plan or resolve_plan(model, sampler, steps, compose=compose, sampling=sampling, guidance=guidance,
                                 spacing=spacing, conditioned=problem is not None, guidance_below=guidance_below)
     if not plan.composed:
-        below = plan.guidance_below
-        if plan.guidance and below is None:  # a plan made without the schedule's T: every level
-            below = model.schedule.T - 1
+        below, T = plan.guidance_below, facts_of(model).T
+        if plan.guidance and below is None and T is not None:  # a plan made without the schedule's T: every level
+            below = T - 1
         return model.sample(problem, n=n, steps=plan.steps, sampler=plan.sampler, seed=seed, project=project,
                             guidance=plan.guidance, spacing=plan.spacing, guidance_below=below)
     from .spec import build
