@@ -25,8 +25,9 @@ from .errors import UserError
 
 # the model's own DDIM (TrajDiffuser.sample, `sample`, `evaluate`): 20 network evaluations a
 # draw, so 10 steps with guidance (two evaluations a step; since session 25 one above
-# GUIDANCE_BELOW, 16 in all) and 20 without (an unconditioned draw, or guidance 0), spaced by the power DDIM_SPACING (t_i = T (i / steps)^1.5, denser at
-# low noise, where the last x_0 estimates are taken). Conditioned, on 5 held-out seeds every
+# GUIDANCE_BELOW, 16 in all) and 20 without (an unconditioned draw, or guidance 0), spaced by
+# the power DDIM_SPACING (t_i = T (i / steps)^1.5, denser at low noise, where the last x_0
+# estimates are taken). Conditioned, on 5 held-out seeds every
 # state group's dynamics defect at least as good as 20 evenly spaced guided steps at half the
 # cost; unconditioned, 10 steps were worse (the paper protocol's thrust rows), 20 as good as
 # before (docs/journal.md, session 15)

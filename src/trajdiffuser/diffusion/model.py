@@ -167,7 +167,8 @@ class TrajDiffuser:
         inpaint = self.inpainter(problem if boundary else None, n, scaler)
         if plan.sampler == "distilled":
             return self.student.draw(x, cond, inpaint or (lambda v: v), scaler.clip_x0())
-        return EPS_SAMPLERS[plan.sampler](self.eps_fn(cond, plan.guidance, plan.guidance_below), x, self.schedule, timesteps(self.schedule, plan),
+        eps = self.eps_fn(cond, plan.guidance, plan.guidance_below)
+        return EPS_SAMPLERS[plan.sampler](eps, x, self.schedule, timesteps(self.schedule, plan),
                                           generator=generator, inpaint=inpaint, clip_x0=scaler.clip_x0(),
                                           held=self.held_row)
 
