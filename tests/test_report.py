@@ -192,6 +192,16 @@ def test_report_degree_of_optimality(small_report):
             assert run["table"][name]["mse"] is None or run["table"][name]["mse"] <= 4.0
         assert run["all_below_paper"] == bool(run["n_converged"]
                                               and all(r["below_paper"] for r in run["table"].values()))
+        tt = run["thrust_and_time"]
+        if run["n_converged"] == 0:
+            assert tt is None
+            continue
+        if key.startswith("paper"):  # optima posed with the widest bounds: T_min 0.01 <= |T| <= T_max 10
+            assert 0.01 - 1e-6 <= tt["thrust_norm_optimum_mean"] <= 10.0 + 1e-6, key
+        # (|a| - |b|)^2 <= |a - b|^2 node by node: the magnitude's MSE is at most the three rows' sum
+        rows_sum = sum(run["table"][name]["mse"] for name in ("Tz", "Tx", "Ty"))
+        assert 0 <= tt["thrust_norm_mse"] <= rows_sum + 1e-9, key
+        assert tt["t_f_sample_mean"] > 0 and tt["t_f_optimum_mean"] > 0 and tt["t_f_ratio_median"] > 0, key
     assert opt["conditional_projected"]["project_iterations"] == 6
     assert opt["paper_distilled"]["sampler"] == opt["conditional_distilled"]["sampler"] == "distilled"
     assert opt["conditional"]["n_converged"] >= 1  # held-out problems re-converge from their own samples
@@ -279,9 +289,10 @@ def test_report_html_is_one_self_contained_page_of_every_section(small_report):
     assert _flags(_element(page, "table", "tab-violation")) == (sum(groups), len(groups) - sum(groups))
     targets = [v["met"] for v in r["compose"]["targets"].values()]
     assert _flags(_element(page, "table", "tab-compose-targets")) == (sum(targets), len(targets) - sum(targets))
-    # the optimality table: one row per variable of the paper's table (and a summary), a column per protocol
+    # the optimality table: one row per variable of the paper's table (a summary, the samples' and
+    # optima's mean |T| and t_f), a column per protocol
     mse = _element(page, "table", "tab-mse")
-    assert mse.count("<tr>") == 1 + 16 + 1 and mse.count("<th>") == 2 + len(r["optimality"])
+    assert mse.count("<tr>") == 1 + 16 + 1 + 2 and mse.count("<th>") == 2 + len(r["optimality"])
     assert _element(page, "table", "tab-runtime").count("<tr>") == 1 + len(r["runtime"]["rows"])
     assert _element(page, "table", "tab-bound").count("<tr>") == 1 + 4
     for key in ("stc", "stc-stress"):

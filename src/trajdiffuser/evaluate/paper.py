@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from ..layout import Trajectory
+from ..layout import CONTROL, Trajectory
 from ..optimizer import solve
 from ..problem import Problem, sample_problem
 from ..threads import limited
@@ -76,6 +76,8 @@ def degree_of_optimality(model, n: int = 50, seed: int = 0, steps: int | None = 
     if vehicle and (conditional_seed is not None or project):
         raise ValueError("vehicle=True is a variant of the paper protocol: no conditional_seed, no projection")
     per_var: dict[str, list[float]] = {k: [] for k in PAPER_ROWS}
+    # per converged case: mean |T| of the sample and of its optimum, the MSE of |T|, both t_f
+    thrust_time: list[tuple[float, float, float, float, float]] = []
     statuses: dict[str, int] = {}
     first = None  # the first SampleResult, for the plan it ran
     if conditional_seed is None:
@@ -112,6 +114,9 @@ def degree_of_optimality(model, n: int = 50, seed: int = 0, steps: int | None = 
         err = (z - result.trajectory.z) ** 2
         for name, row in PAPER_ROWS.items():
             per_var[name].append(float(err[row].mean()))
+        norm_s, norm_o = np.linalg.norm(z[CONTROL], axis=0), np.linalg.norm(result.trajectory.z[CONTROL], axis=0)
+        thrust_time.append((float(norm_s.mean()), float(norm_o.mean()), float(((norm_s - norm_o) ** 2).mean()),
+                            float(t_f), float(result.t_f)))
     table = {name: {"mse": float(np.mean(v)) if v else None, "std": float(np.std(v)) if v else None,
                     "paper_mse": PAPER_MSE[name],
                     "below_paper": bool(v and np.mean(v) < PAPER_MSE[name])} for name, v in per_var.items()}
@@ -129,7 +134,21 @@ def degree_of_optimality(model, n: int = 50, seed: int = 0, steps: int | None = 
                                                 "guidance_below": first.guidance_below},
             "n_samples": len(cases), "n_converged": n_used, "statuses": statuses, "table": table,
             "project_iterations": project,
+            "thrust_and_time": _thrust_and_time(thrust_time),
             "all_below_paper": bool(n_used and all(r["below_paper"] for r in table.values()))}
+
+
+def _thrust_and_time(cases: list[tuple[float, float, float, float, float]]) -> dict[str, Any] | None:
+    """Where the thrust rows' MSE comes from: the samples' thrust magnitude and t_f beside their
+    optima's. In the paper protocols the optimum is posed with the widest bounds (T_max 10),
+    a minimum-time landing near full thrust, while an unconditional sample flies the vehicle it
+    drew (T_max uniform in 3-10): that gap is in the data, not in the model."""
+    if not cases:
+        return None
+    a = np.array(cases)
+    return {"thrust_norm_sample_mean": float(a[:, 0].mean()), "thrust_norm_optimum_mean": float(a[:, 1].mean()),
+            "thrust_norm_mse": float(a[:, 2].mean()), "t_f_sample_mean": float(a[:, 3].mean()),
+            "t_f_optimum_mean": float(a[:, 4].mean()), "t_f_ratio_median": float(np.median(a[:, 3] / a[:, 4]))}
 
 
 def _redrawn(model, cases: list, sampler: str, steps: int | None, seed: int, guidance_below: int | None = None) -> list:

@@ -697,13 +697,25 @@ def _optimality_section(r: dict[str, Any]) -> Section:
     rows = [[_H(f"{html.escape(name)}: {VARIABLE_NAMES.get(name, '')}"), runs[next(iter(runs))]["table"][name]["paper_mse"],
              *(cell(run, name) for run in runs.values())] for name in names]
     rows.append(["all below the paper's", "", *("yes" if run["all_below_paper"] else "no" for run in runs.values())])
+
+    def pair(run: dict, sample: str, optimum: str) -> str:
+        tt = run.get("thrust_and_time")
+        return _H("–" if tt is None else f"{_num(tt[sample])} / {_num(tt[optimum])}")
+
+    # where the thrust rows' MSE comes from (evaluate/paper._thrust_and_time)
+    rows.append(["mean |T|: samples / optima", "",
+                 *(pair(run, "thrust_norm_sample_mean", "thrust_norm_optimum_mean") for run in runs.values())])
+    rows.append(["mean t_f [s]: samples / optima", "",
+                 *(pair(run, "t_f_sample_mean", "t_f_optimum_mean") for run in runs.values())])
     protocols = "".join(f"<li><b>{letters[key]}</b>: {html.escape(OPTIMALITY_COLUMNS[key])}; {run['n_converged']} of "
                         f"{run['n_samples']} samples re-converged ({_statuses(run['statuses'])}).</li>"
                         for key, run in runs.items())
     caption = (f"Degree of optimality, as in {_paper('tab: MSE')}: mean squared error over the K nodes between a "
                f"sample and the local optimum SCvx reaches warm-started from it, per variable (the paper's names), "
                f"averaged over the re-converged samples, for each protocol A–{letters[list(runs)[-1]]} below. "
-               f"* : not below the paper's value.")
+               f"* : not below the paper's value. In the paper protocols the optimum is posed with the widest "
+               f"bounds (T<sub>max</sub> 10: a minimum-time landing near full thrust), while an unconditional sample "
+               f"flies the vehicle it drew (T<sub>max</sub> uniform in 3–10): the last two rows show that gap.")
     return Section(f"Degree of optimality ({_paper('tab: MSE')}): sample vs the optimum warm-started from it",
                    _table(["variable", "paper MSE", *(f"{letters[k]}" for k in runs)], rows, ident="mse",
                           caption=caption, short="Degree of optimality (MSE per variable)")
