@@ -241,15 +241,18 @@ def test_land_help_states_the_sampling_default():
 
 def test_evaluate_optimality_prints_where_the_thrust_error_comes_from(capsys):
     """The paper protocol's table comes with the samples' and optima's mean |T| and t_f, the same
-    figures as its JSON; optima posed with the widest bounds fly within T_max 10."""
+    figures as its JSON; optima posed with the widest bounds fly within them."""
     from trajdiffuser.cli import main
+    from trajdiffuser.evaluate.paper import WIDEST_BOUNDS
 
     args = ["evaluate", "optimality", "--n", "3", "--seed", "20261369"]
     assert main(args) == 0
     text = capsys.readouterr().out
     assert main(args + ["--json"]) == 0
     tt = json.loads(capsys.readouterr().out)["thrust_and_time"]
-    assert 0.01 <= tt["thrust_norm_optimum_mean"] <= 10.0 + 1e-6 and tt["thrust_norm_sample_mean"] > 0
+    assert (WIDEST_BOUNDS["T_min"] - 1e-6 <= tt["thrust_norm_optimum_mean"] <= WIDEST_BOUNDS["T_max"] + 1e-6
+            and tt["thrust_norm_sample_mean"] > 0)
     line = next(row for row in text.splitlines() if row.startswith("mean |T|, t_f"))
-    assert (f"samples {tt['thrust_norm_sample_mean']:.2f}, {tt['t_f_sample_mean']:.2f} s" in line
-            and f"optima {tt['thrust_norm_optimum_mean']:.2f}" in line)
+    assert (f"samples {tt['thrust_norm_sample_mean']:.2f}, {tt['t_f_sample_mean']:.2f};" in line
+            and f"optima {tt['thrust_norm_optimum_mean']:.2f}, {tt['t_f_optimum_mean']:.2f}" in line
+            and f"t_f median ratio {tt['t_f_ratio_median']:.2f}" in line)

@@ -169,7 +169,7 @@ def test_report_sample_quality(small_report):
 
 @pytest.mark.slow
 def test_report_degree_of_optimality(small_report):
-    from trajdiffuser.evaluate.paper import PAPER_MSE
+    from trajdiffuser.evaluate.paper import PAPER_MSE, WIDEST_BOUNDS
 
     opt = small_report[1]["optimality"]
     assert set(opt) == {"paper", "paper_vehicle", "conditional", "conditional_projected", "paper_distilled",
@@ -196,8 +196,9 @@ def test_report_degree_of_optimality(small_report):
         if run["n_converged"] == 0:
             assert tt is None
             continue
-        if key.startswith("paper"):  # optima posed with the widest bounds: T_min 0.01 <= |T| <= T_max 10
-            assert 0.01 - 1e-6 <= tt["thrust_norm_optimum_mean"] <= 10.0 + 1e-6, key
+        if key.startswith("paper"):  # optima posed with the widest bounds: T_min <= |T| <= T_max
+            assert (WIDEST_BOUNDS["T_min"] - 1e-6 <= tt["thrust_norm_optimum_mean"]
+                    <= WIDEST_BOUNDS["T_max"] + 1e-6), key
         # (|a| - |b|)^2 <= |a - b|^2 node by node: the magnitude's MSE is at most the three rows' sum
         rows_sum = sum(run["table"][name]["mse"] for name in ("Tz", "Tx", "Ty"))
         assert 0 <= tt["thrust_norm_mse"] <= rows_sum + 1e-9, key
@@ -315,6 +316,37 @@ def test_the_problem_a_sample_poses_has_no_roll_rate():
     assert posed.omega0 == (0.0, *p.omega0[1:]) and posed.infeasibility_reason() is None
     assert np.linalg.norm(posed.q0) == pytest.approx(1.0)
     assert posed.T_max == WIDEST_BOUNDS["T_max"] and posed.delta_max_deg == WIDEST_BOUNDS["delta_max_deg"]
+
+
+def test_the_thrust_and_time_beside_the_mse_are_those_of_the_sample_and_its_optimum(monkeypatch):
+    """Known arrays through degree_of_optimality: samples flying |T| = 5 = |(3, 4, 0)| at t_f 4
+    and 3, their optimum |T| = 10 = |(6, 8, 0)| at t_f 2. Each figure is checked exactly, so
+    rows, sides and the ratio's direction cannot be swapped unseen."""
+    from types import SimpleNamespace
+
+    from trajdiffuser.evaluate import paper
+    from trajdiffuser.problem import sample_problem
+
+    p = sample_problem(0, 1)
+    z = np.zeros((17, p.K))
+    z[:14, :] = np.array([*p.r0, *p.v0, *p.q0, 0.0, *p.omega0[1:], p.m_wet])[:, None]
+    z[14:17, :] = np.array([3.0, 4.0, 0.0])[:, None]
+    optimum = z.copy()
+    optimum[14:17, :] = np.array([6.0, 8.0, 0.0])[:, None]
+    drawn = SimpleNamespace(z=np.stack([z, z]), t_f=np.array([4.0, 3.0]), sampler="ddim", steps=20, spacing=1.5,
+                            guidance=0.0, guidance_below=None)
+    model = SimpleNamespace(sample=lambda *args, **kwargs: drawn)
+    monkeypatch.setattr(paper, "solve", lambda problem, warm_start=None: SimpleNamespace(
+        status="converged", converged=True, trajectory=SimpleNamespace(z=optimum), t_f=2.0))
+    r = paper.degree_of_optimality(model, n=2)
+    assert r["n_converged"] == 2
+    assert (r["table"]["Tz"]["mse"], r["table"]["Tx"]["mse"], r["table"]["Ty"]["mse"]) == (9.0, 16.0, 0.0)
+    assert r["thrust_and_time"] == {"thrust_norm_sample_mean": 5.0, "thrust_norm_optimum_mean": 10.0,
+                                    "thrust_norm_mse": 25.0, "t_f_sample_mean": 3.5, "t_f_optimum_mean": 2.0,
+                                    "t_f_ratio_median": 1.75}
+    monkeypatch.setattr(paper, "solve", lambda problem, warm_start=None: SimpleNamespace(
+        status="max_iterations", converged=False, trajectory=None, t_f=float("nan")))
+    assert paper.degree_of_optimality(model, n=2)["thrust_and_time"] is None  # nothing re-converged
 
 
 def test_evaluate_optimality_cli(capsys):

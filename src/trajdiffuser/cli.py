@@ -855,10 +855,11 @@ def cmd_evaluate_optimality(args: argparse.Namespace) -> int:
                    f"{'below' if v['below_paper'] else 'NOT below'}") if v["mse"] is not None else (name, "-")
             for name, v in r["table"].items()]
     rows.append(("converged", f"{r['n_converged']} of {r['n_samples']} {r['statuses']}"))
-    if (tt := r["thrust_and_time"]) is not None:  # where the thrust rows' MSE comes from
-        rows.append(("mean |T|, t_f", f"samples {tt['thrust_norm_sample_mean']:.2f}, {tt['t_f_sample_mean']:.2f} s; "
-                                      f"optima {tt['thrust_norm_optimum_mean']:.2f}, {tt['t_f_optimum_mean']:.2f} s "
-                                      f"(MSE of |T| {tt['thrust_norm_mse']:.2f})"))
+    tt = r["thrust_and_time"]  # where the thrust rows' MSE comes from
+    rows.append(("mean |T|, t_f", "-" if tt is None else
+                 f"samples {tt['thrust_norm_sample_mean']:.2f}, {tt['t_f_sample_mean']:.2f}; "
+                 f"optima {tt['thrust_norm_optimum_mean']:.2f}, {tt['t_f_optimum_mean']:.2f} "
+                 f"(MSE of |T| {tt['thrust_norm_mse']:.2f}; t_f median ratio {tt['t_f_ratio_median']:.2f})"))
     rows.append(("every variable below the paper's", "yes" if r["all_below_paper"] else "no"))
     print(f"{r['protocol']}\n" + _table(rows))
     return EXIT_OK

@@ -76,8 +76,7 @@ def degree_of_optimality(model, n: int = 50, seed: int = 0, steps: int | None = 
     if vehicle and (conditional_seed is not None or project):
         raise ValueError("vehicle=True is a variant of the paper protocol: no conditional_seed, no projection")
     per_var: dict[str, list[float]] = {k: [] for k in PAPER_ROWS}
-    # per converged case: mean |T| of the sample and of its optimum, the MSE of |T|, both t_f
-    thrust_time: list[tuple[float, float, float, float, float]] = []
+    thrust_time: list[dict[str, float]] = []  # per converged case: _thrust_and_time's inputs
     statuses: dict[str, int] = {}
     first = None  # the first SampleResult, for the plan it ran
     if conditional_seed is None:
@@ -115,8 +114,9 @@ def degree_of_optimality(model, n: int = 50, seed: int = 0, steps: int | None = 
         for name, row in PAPER_ROWS.items():
             per_var[name].append(float(err[row].mean()))
         norm_s, norm_o = np.linalg.norm(z[CONTROL], axis=0), np.linalg.norm(result.trajectory.z[CONTROL], axis=0)
-        thrust_time.append((float(norm_s.mean()), float(norm_o.mean()), float(((norm_s - norm_o) ** 2).mean()),
-                            float(t_f), float(result.t_f)))
+        thrust_time.append({"norm_sample": float(norm_s.mean()), "norm_optimum": float(norm_o.mean()),
+                            "norm_mse": float(((norm_s - norm_o) ** 2).mean()),
+                            "t_f_sample": float(t_f), "t_f_optimum": float(result.t_f)})
     table = {name: {"mse": float(np.mean(v)) if v else None, "std": float(np.std(v)) if v else None,
                     "paper_mse": PAPER_MSE[name],
                     "below_paper": bool(v and np.mean(v) < PAPER_MSE[name])} for name, v in per_var.items()}
@@ -138,17 +138,23 @@ def degree_of_optimality(model, n: int = 50, seed: int = 0, steps: int | None = 
             "all_below_paper": bool(n_used and all(r["below_paper"] for r in table.values()))}
 
 
-def _thrust_and_time(cases: list[tuple[float, float, float, float, float]]) -> dict[str, Any] | None:
-    """Where the thrust rows' MSE comes from: the samples' thrust magnitude and t_f beside their
-    optima's. In the paper protocols the optimum is posed with the widest bounds (T_max 10),
-    a minimum-time landing near full thrust, while an unconditional sample flies the vehicle it
-    drew (T_max uniform in 3-10): that gap is in the data, not in the model."""
+def _thrust_and_time(cases: list[dict[str, float]]) -> dict[str, Any] | None:
+    """Where the thrust rows' MSE comes from: the samples' mean thrust magnitude and t_f beside
+    their optima's (None without a converged case). In the paper protocols the optimum is posed
+    with the widest bounds (WIDEST_BOUNDS: a minimum-time landing near full thrust) while an
+    unconditional sample flies the vehicle it drew, anywhere in the distribution's T_max range;
+    conditioned on the widest-bound vehicle (paper-vehicle) the draws still fall short of its
+    thrust, a corner of the data the model has hardly seen (docs/journal.md, session 26)."""
     if not cases:
         return None
-    a = np.array(cases)
-    return {"thrust_norm_sample_mean": float(a[:, 0].mean()), "thrust_norm_optimum_mean": float(a[:, 1].mean()),
-            "thrust_norm_mse": float(a[:, 2].mean()), "t_f_sample_mean": float(a[:, 3].mean()),
-            "t_f_optimum_mean": float(a[:, 4].mean()), "t_f_ratio_median": float(np.median(a[:, 3] / a[:, 4]))}
+
+    def mean(key: str) -> float:
+        return float(np.mean([c[key] for c in cases]))
+
+    return {"thrust_norm_sample_mean": mean("norm_sample"), "thrust_norm_optimum_mean": mean("norm_optimum"),
+            "thrust_norm_mse": mean("norm_mse"), "t_f_sample_mean": mean("t_f_sample"),
+            "t_f_optimum_mean": mean("t_f_optimum"),
+            "t_f_ratio_median": float(np.median([c["t_f_sample"] / c["t_f_optimum"] for c in cases]))}
 
 
 def _redrawn(model, cases: list, sampler: str, steps: int | None, seed: int, guidance_below: int | None = None) -> list:

@@ -686,6 +686,9 @@ VARIABLE_NAMES = {"M": "mass m", "Z": "altitude r<sub>up</sub>", "X": "position 
 
 def _optimality_section(r: dict[str, Any]) -> Section:
     """One MSE column per protocol measured, '*' where a value is not below the paper's."""
+    from ..problem import PAPER_DISTRIBUTION
+    from .paper import WIDEST_BOUNDS
+
     runs = {key: r["optimality"][key] for key in OPTIMALITY_COLUMNS if key in r["optimality"]}
     names = list(next(iter(runs.values()))["table"])
     letters = {key: chr(ord("A") + i) for i, key in enumerate(runs)}
@@ -705,7 +708,7 @@ def _optimality_section(r: dict[str, Any]) -> Section:
     # where the thrust rows' MSE comes from (evaluate/paper._thrust_and_time)
     rows.append(["mean |T|: samples / optima", "",
                  *(pair(run, "thrust_norm_sample_mean", "thrust_norm_optimum_mean") for run in runs.values())])
-    rows.append(["mean t_f [s]: samples / optima", "",
+    rows.append([_H("mean t<sub>f</sub>: samples / optima"), "",
                  *(pair(run, "t_f_sample_mean", "t_f_optimum_mean") for run in runs.values())])
     protocols = "".join(f"<li><b>{letters[key]}</b>: {html.escape(OPTIMALITY_COLUMNS[key])}; {run['n_converged']} of "
                         f"{run['n_samples']} samples re-converged ({_statuses(run['statuses'])}).</li>"
@@ -714,8 +717,10 @@ def _optimality_section(r: dict[str, Any]) -> Section:
                f"sample and the local optimum SCvx reaches warm-started from it, per variable (the paper's names), "
                f"averaged over the re-converged samples, for each protocol A–{letters[list(runs)[-1]]} below. "
                f"* : not below the paper's value. In the paper protocols the optimum is posed with the widest "
-               f"bounds (T<sub>max</sub> 10: a minimum-time landing near full thrust), while an unconditional sample "
-               f"flies the vehicle it drew (T<sub>max</sub> uniform in 3–10): the last two rows show that gap.")
+               f"bounds (T<sub>max</sub> {_num(WIDEST_BOUNDS['T_max'])}: a minimum-time landing near full thrust), "
+               f"while an unconditional sample flies the vehicle it drew (T<sub>max</sub> uniform in "
+               f"{_num(PAPER_DISTRIBUTION.T_max[0])}–{_num(PAPER_DISTRIBUTION.T_max[1])}); the last two rows show "
+               f"the gap, which conditioning on the widest-bound vehicle narrows but does not close.")
     return Section(f"Degree of optimality ({_paper('tab: MSE')}): sample vs the optimum warm-started from it",
                    _table(["variable", "paper MSE", *(f"{letters[k]}" for k in runs)], rows, ident="mse",
                           caption=caption, short="Degree of optimality (MSE per variable)")
