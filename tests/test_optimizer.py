@@ -19,7 +19,7 @@ from trajdiffuser.errors import GuessError, UserError
 from trajdiffuser.layout import Trajectory
 from trajdiffuser.optimizer import STATUSES, Settings, check_solution, cold_start, solve
 from trajdiffuser.optimizer.check import CONSTRAINT_TOL, TERMINAL_TOL, node_violations, propagate
-from trajdiffuser.optimizer.socp import stc_value
+from trajdiffuser.optimizer.socp import STC_AOA_MARGIN, STC_BAND, stc_linearization, stc_value
 from trajdiffuser.problem import StcAoa, sample_problem
 
 from _reference import MIRROR_ROWS, angle_of_attack_deg, mirror_problem, propagate_foh
@@ -480,6 +480,79 @@ def test_stc_solution_satisfies_the_constraint(stc_case):
     assert np.all(aoa[triggered] <= stc.alpha_max_deg + 1e-3), (speed, aoa)
     # the other constraints still hold
     assert max(v for k, v in node_violations(ps, z).items()) <= CONSTRAINT_TOL
+
+
+def _stc_nodes(speeds, aoa_deg, V_alpha=2.0):
+    """Nodes (14 x K states) descending at these speeds with the body axis tilted by these
+    angles of attack from -v (a rotation about the body's y axis)."""
+    K = len(speeds)
+    X = np.zeros((14, K))
+    X[3] = -np.asarray(speeds, float)  # straight down along the inertial first axis
+    half = np.radians(np.asarray(aoa_deg, float)) / 2
+    X[6], X[8] = np.cos(half), np.sin(half)
+    return X
+
+
+def _linearized_h(X, dX, V_alpha=2.0, alpha_max=math.radians(10.0)):
+    H, h = stc_linearization(X, V_alpha, alpha_max)
+    return h + np.sum(H * dX[3:10], axis=0)
+
+
+def test_stc_linearization_is_the_gradient_away_from_the_trigger():
+    X = _stc_nodes([2.6, 3.0, 1.0], [15.0, 5.0, 40.0])  # triggered and violated, triggered and held, slow
+    H, h = stc_linearization(X, 2.0, math.radians(10.0))
+    assert np.allclose(h, stc_value(X, 2.0, math.radians(10.0)))
+    eps = 1e-6
+    for row in range(3, 10):
+        dX = np.zeros_like(X)
+        dX[row] = eps
+        fd = (stc_value(X + dX, 2.0, math.radians(10.0)) - stc_value(X - dX, 2.0, math.radians(10.0))) / (2 * eps)
+        assert np.allclose(H[row - 3], fd, atol=1e-6), row
+    assert not H[:, 2].any() and h[2] == 0.0  # far below the trigger the cSTC asks nothing
+
+
+def test_stc_linearization_keeps_one_branch_at_the_trigger():
+    """Regression (session 27): at |v| = V_alpha the product form's gradient is 0, so a
+    subproblem could speed a node past the trigger with its angle of attack violated."""
+    V_alpha = 2.0
+    at = V_alpha * (1 - 0.5 * STC_BAND)  # within the band, just below the trigger
+    X = _stc_nodes([at, at], [25.0, 5.0])  # the angle violated / held
+    faster = np.zeros_like(X)
+    faster[3] = -0.05 * V_alpha  # both nodes speed up past the trigger, attitude kept
+    h = _linearized_h(X, faster)
+    assert h[0] > 0  # the violated node must keep its speed ...
+    assert h[1] <= 0  # ... the held one may speed up with its angle held
+    tilt = _stc_nodes([at, at], [25.0, 25.0]) - X  # the held node tilts past alpha_max
+    assert _linearized_h(X, tilt)[1] > 0
+    # the margin: a node whose angle is violated by less than it is held to its angle
+    c_small = 0.5 * STC_AOA_MARGIN * V_alpha  # c = |v| (cos alpha_max - cos alpha)
+    alpha = math.degrees(math.acos(math.cos(math.radians(10.0)) - c_small / at))
+    H, _ = stc_linearization(_stc_nodes([at], [alpha]), V_alpha, math.radians(10.0))
+    assert np.any(H[3:, 0])  # the attitude enters: the angle-of-attack branch
+
+
+def test_stc_warm_start_from_its_optimum_stops_at_once_where_the_trigger_binds():
+    """Regression (session 27): on this problem nodes ride the trigger speed at the STC optimum,
+    and SCvx restarted from that optimum wandered 20 iterations across the trigger."""
+    problem = sample_problem(20261371, 23).replace(stc_aoa=StcAoa())
+    cold = solve(problem)
+    assert cold.converged, cold.reason
+    speed = np.linalg.norm(cold.trajectory.z[3:6], axis=0)
+    assert np.any(np.abs(speed - problem.stc_aoa.V_alpha) < 1e-3), "pick another problem: nothing rides the trigger"
+    again = solve(problem, warm_start=cold.trajectory)
+    assert again.converged and again.iterations <= 2, (again.iterations, again.reason)
+    assert abs(again.t_f - cold.t_f) <= 1e-4 * cold.t_f
+
+
+def test_stc_solve_stops_only_once_the_nonlinear_stc_holds():
+    """Regression (session 27): this solve met the stopping rule with the STC's nonlinear value
+    at 1.06e-6 on one node (its slack bounds only the linearized h), so the nonlinear check
+    refused it and the solve came back unconverged; the rule now tests h itself."""
+    problem = sample_problem(20261372, 18).replace(stc_aoa=StcAoa())
+    r = solve(problem)
+    assert r.converged, r.reason
+    z = r.trajectory.z
+    assert stc_value(z[:14], 2.0, math.radians(10.0)).max() <= CONSTRAINT_TOL
 
 
 def test_a_failed_solve_does_not_poison_the_next():

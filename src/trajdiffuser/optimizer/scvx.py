@@ -40,7 +40,8 @@ Stopping rule (all three at once, after a subproblem solve):
   * virtual control   max |nu| (and STC slack)                 <= nu_tol     (1e-6)
   * stationarity      |t_f change| of the step                  <= opt_tol    (1e-5)
   * nonlinear defect  max |x_k propagated - x_{k+1}|           <= defect_tol (1e-6)
-The defect is computed by the discretization about the new iterate, which the next iteration
+and, with the STC, its nonlinear value h at every node <= nu_tol (the slack bounds only the
+linearized h; the nonlinear check would refuse the iterate otherwise). The defect is computed by the discretization about the new iterate, which the next iteration
 needs anyway, so the test costs nothing extra. (The step itself is not tested: along the flat
 valleys the attitude profile keeps drifting by ~1e-3 long after t_f has settled.)
 """
@@ -311,7 +312,8 @@ def _scvx(problem: Problem, warm_start: Trajectory | None, settings: Settings) -
         history.append(Iteration(it, sn, sol.cost, slack, size, new.defect, w_tr, rho, sol.solver_s, dt_solve,
                                  new.discretize_s))
         cur = new
-        if slack <= settings.nu_tol and d_sigma <= settings.opt_tol and new.defect <= settings.defect_tol:
+        if (slack <= settings.nu_tol and d_sigma <= settings.opt_tol and new.defect <= settings.defect_tol
+                and new.stc_violation <= settings.nu_tol):
             status, why = "converged", ""
             break
         if settings.time_limit_s is not None and time.perf_counter() - t_start > settings.time_limit_s:
@@ -386,6 +388,7 @@ class _Iterate:
     defect: float  # max |defect|
     J: float  # t_f + w_merit (|defects|_1 + |STC violation|_1)
     discretize_s: float
+    stc_violation: float = 0.0  # max STC violation h at the nodes (0 without the STC)
 
 
 class _Evaluator:
@@ -401,12 +404,14 @@ class _Evaluator:
         dt = time.perf_counter() - t0
         self.t_disc += dt
         violation = float(np.abs(disc.defect).sum())
-        stc = self.problem.stc_aoa
+        stc, stc_max = self.problem.stc_aoa, 0.0
         if stc is not None:
-            h = stc_value(X, stc.V_alpha, math.radians(stc.alpha_max_deg))
-            violation += float(np.maximum(h, 0.0).sum())
+            h = np.maximum(stc_value(X, stc.V_alpha, math.radians(stc.alpha_max_deg)), 0.0)
+            violation += float(h.sum())
+            stc_max = float(h.max())
         J = sigma + self.settings.w_merit * violation
-        return _Iterate(X, U, sigma, disc, float(np.abs(disc.defect).max()), J if math.isfinite(J) else math.inf, dt)
+        return _Iterate(X, U, sigma, disc, float(np.abs(disc.defect).max()), J if math.isfinite(J) else math.inf, dt,
+                        stc_max)
 
 
 def _ratio(actual: float, predicted: float) -> float:

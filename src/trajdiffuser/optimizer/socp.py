@@ -99,8 +99,25 @@ def stc_value(X: np.ndarray, V_alpha: float, alpha_max: float) -> np.ndarray:
     return -np.minimum(g, 0.0) * c
 
 
+# Near the trigger the product form linearizes to nothing on the untriggered side (min(g, 0) = 0
+# there), so a subproblem can push a node past V_alpha with the angle of attack violated, and SCvx
+# zigzags across the trigger until its trust region freezes, even when started from the STC
+# optimum itself (docs/journal.md, sessions 26-27). Within a band about the trigger each node
+# keeps instead one of the two branches that satisfy the cSTC, picked from the reference: its
+# angle of attack (c <= 0) where that is held to within a margin, else its speed (|v| <= V_alpha).
+# Each branch is a restriction of the cSTC, so a subproblem that meets it meets the cSTC to first
+# order; the margin keeps a node that sits on both boundaries from flipping branch every
+# iteration. Measured: fewer iterations from noised STC optima (binding problems, median 8 -> 3)
+# and cold (21 -> 19), no optimum's t_f higher.
+STC_BAND = 0.025  # half-width of the band about the trigger, a fraction of V_alpha
+STC_AOA_MARGIN = 0.01  # c below this (a fraction of V_alpha, as c is a speed) counts as the angle held
+
+
 def stc_linearization(X: np.ndarray, V_alpha: float, alpha_max: float) -> tuple[np.ndarray, np.ndarray]:
-    """h and its gradient with respect to (v, q) at every node: H (7, K), h (K)."""
+    """The cSTC as the subproblem imposes it, h + H . (dv, dq) <= s at every node: H (7, K), h (K).
+
+    Away from the trigger: h = -min(g, 0) c and its gradient. Within the band: the branch kept
+    (above), scaled so that its slack stands for the h the merit charges."""
     v = X[3:6, :].T
     q = X[6:10, :].T
     speed = np.maximum(np.linalg.norm(v, axis=1), 1e-9)
@@ -113,9 +130,16 @@ def stc_linearization(X: np.ndarray, V_alpha: float, alpha_max: float) -> tuple[
         np.stack([-q2, q1, -q0], 1), np.stack([-q3, q0, q1], 1)], axis=1) * 2.0
     dc_dv = math.cos(alpha_max) * v / speed[:, None] + a
     dc_dq = np.einsum("kij,kj->ki", da, v)
-    dg_dv = -v / speed[:, None]
-    on = (g < 0).astype(float)[:, None]  # triggered
-    dh_dv = -on * (dg_dv * c[:, None] + g[:, None] * dc_dv)
-    dh_dq = -on * (g[:, None] * dc_dq)
-    H = np.hstack([dh_dv, dh_dq]).T
-    return H, -np.minimum(g, 0.0) * c
+    unit_v = v / speed[:, None]  # d|v| / dv = -dg / dv
+    band = STC_BAND * V_alpha
+    triggered = (g < -band)[:, None]
+    near = np.abs(g) <= band
+    hold_angle = (near & (c <= STC_AOA_MARGIN * V_alpha))[:, None]
+    hold_speed = (near & (c > STC_AOA_MARGIN * V_alpha))[:, None]
+    scale_speed = np.maximum(c, band)[:, None]  # h ~ (|v| - V_alpha) c: c multiplies the speed's excess
+    dh_dv = (triggered * (unit_v * c[:, None] - g[:, None] * dc_dv) + hold_angle * band * dc_dv
+             + hold_speed * scale_speed * unit_v)
+    dh_dq = triggered * (-g[:, None] * dc_dq) + hold_angle * band * dc_dq
+    h = np.where(triggered[:, 0], -g * c, 0.0) + np.where(hold_angle[:, 0], band * c, 0.0) + np.where(
+        hold_speed[:, 0], scale_speed[:, 0] * (speed - V_alpha), 0.0)
+    return np.hstack([dh_dv, dh_dq]).T, h
