@@ -107,8 +107,8 @@ def stc_value(X: np.ndarray, V_alpha: float, alpha_max: float) -> np.ndarray:
 # angle of attack (c <= 0) where that is held to within a margin, else its speed (|v| <= V_alpha).
 # Each branch is a restriction of the cSTC, so a subproblem that meets it meets the cSTC to first
 # order; the margin keeps a node that sits on both boundaries from flipping branch every
-# iteration. Measured: fewer iterations from noised STC optima (binding problems, median 8 -> 3)
-# and cold (21 -> 19), no optimum's t_f higher.
+# iteration. Measured on two fresh seeds: from STC optima with 1 % noise where the STC binds,
+# median 8-8.5 -> 4 iterations; cold 21 -> 19 and 18 -> 18; no optimum's t_f higher (docs/solver.md).
 STC_BAND = 0.025  # half-width of the band about the trigger, a fraction of V_alpha
 STC_AOA_MARGIN = 0.01  # c below this (a fraction of V_alpha, as c is a speed) counts as the angle held
 
