@@ -396,3 +396,31 @@ def test_step_sizes():
     assert mcmc_step_sizes(sched, custom) is custom
     with pytest.raises(ValueError):
         mcmc_step_sizes(sched, 1.0, "nope")
+
+
+@pytest.mark.parametrize("spec", ["product:stc_aoa", "negation:stc_aoa"])
+def test_a_composition_with_the_stc_reuses_the_models_conditioned_pass(spec):
+    """The shipped model simulates its states, so the STC is read at the conditioned model's
+    x_0 estimate (OnEstimate), whose unguided eps the guided model term already computed:
+    one network pass a step, not two (session 27), and the same energy and eps as before."""
+    from trajdiffuser.compose import parse_spec
+    from trajdiffuser.compose.spec import build
+    from trajdiffuser.problem import StcAoa, sample_problem
+
+    model = TrajDiffuser.load()
+    problem = sample_problem(3, 0).replace(stc_aoa=StcAoa())
+    energy = build(parse_spec(spec), model, problem, 4, guidance=1.0).energy
+    x = torch.randn(4, N_CHANNELS, model.K, generator=torch.Generator().manual_seed(0))
+    t = torch.full((4,), 200)
+    rows = []
+    hook = model.net.backbone.register_forward_hook(lambda module, args, out: rows.append(args[0].shape[0]))
+    try:
+        e, eps = energy.energy_and_eps(x, t)
+    finally:
+        hook.remove()
+    assert rows == [8]  # one guided pass: 4 conditioned rows and 4 unconditioned
+    terms = energy.terms if isinstance(energy, Product) else [energy.e0, energy.e1]
+    terms[0].shared = terms[1].model.shared = None  # each evaluates the network on its own
+    e_ref, eps_ref = Energy.energy_and_eps(energy, x, t)  # and in one autograd graph
+    assert torch.allclose(e, e_ref, rtol=1e-5, atol=1e-4)
+    assert torch.allclose(eps, eps_ref, rtol=1e-4, atol=1e-5), (eps - eps_ref).abs().max()

@@ -54,11 +54,13 @@ class Energy:
         """(N,) energies."""
         raise NotImplementedError
 
-    def energy_and_eps(self, x: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(E (N,), grad_x sum E) in one backward pass, both detached (no create_graph)."""
+    def energy_and_eps(self, x: torch.Tensor, t: torch.Tensor, weight: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
+        """(w E (N,), grad_x sum w E) in one backward pass, both detached (no create_graph). The
+        weight w enters before the backward pass, as it does when this energy is a term of a
+        composite's graph: a term that caps its gradient (OnEstimate) caps the weighted one."""
         with torch.enable_grad():
             x = x.detach().requires_grad_(True)
-            e = self.energy(x, t)
+            e = self.energy(x, t) if weight == 1.0 else weight * self.energy(x, t)
             if not e.requires_grad:  # constant in x (a constraint with nothing to act on)
                 return e.detach(), torch.zeros_like(x)
             (grad,) = torch.autograd.grad(e.sum(), x, allow_unused=True)
@@ -100,11 +102,13 @@ class ModelEnergy(Energy):
     """
 
     def __init__(self, model, cond: torch.Tensor, guidance: float = 0.0,
-                 view: Callable[[torch.Tensor], torch.Tensor] | None = None) -> None:
+                 view: Callable[[torch.Tensor], torch.Tensor] | None = None,
+                 shared: SharedEps | None = None) -> None:
         self.net = getattr(model, "net", model)
         self.cond = cond
         self.guidance = float(guidance)
         self.view = view
+        self.shared = shared  # where it leaves its unguided eps, and (unguided) looks for one first: SharedEps
 
     @classmethod
     def for_problem(cls, model, problem, n: int, guidance: float = 0.0) -> ModelEnergy:
@@ -117,13 +121,59 @@ class ModelEnergy(Energy):
         alpha_bar = 1 - self.net.sigma.to(x)[t] ** 2
         return predict_x0(x, self.eps(x, t), alpha_bar.view(-1, *([1] * (x.dim() - 1))), clip), alpha_bar
 
-    def energy(self, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    def _cond(self, x: torch.Tensor) -> torch.Tensor:
         cond = self.cond.to(dtype=x.dtype, device=x.device)
-        if cond.shape[0] == 1 and x.shape[0] != 1:
-            cond = cond.expand(x.shape[0], -1)
+        return cond.expand(x.shape[0], -1) if cond.shape[0] == 1 and x.shape[0] != 1 else cond
+
+    def energy(self, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        cond = self._cond(x)
         if self.view is not None:
             x = self.view(x)
         return self.net.energy(x, t, cond, self.guidance) / self.net.sigma.to(x)[t]
+
+    def energy_and_eps(self, x: torch.Tensor, t: torch.Tensor, weight: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
+        cond = self._cond(x)
+        if self.shared is None or self.view is not None:
+            return super().energy_and_eps(x, t, weight)
+        if self.net.guided(self.guidance, cond):
+            e, eps, eps_unguided = self.net.guided_eps_and_conditioned(x.detach(), t, cond, self.guidance)
+            e = e / self.net.sigma.to(x)[t]
+        else:
+            e, eps = super().energy_and_eps(x, t)
+            eps_unguided = eps
+        self.shared.put(x, t, cond, eps_unguided)
+        return (e, eps) if weight == 1.0 else (weight * e, weight * eps)  # nothing here caps a gradient
+
+    def eps(self, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        if self.shared is not None and self.view is None:
+            cond = self._cond(x)
+            if not self.net.guided(self.guidance, cond):
+                hit = self.shared.get(x, t, cond)
+                if hit is not None:
+                    return hit
+        return self.energy_and_eps(x, t)[1]
+
+
+class SharedEps:
+    """The conditioned, unguided eps that a guided ModelEnergy computed at its last (x, t, cond),
+    for an unguided ModelEnergy of the same model and condition to reuse: the product of a
+    model whose states are simulated and a constraint read at its x_0 estimate (OnEstimate)
+    evaluates both at every step, and the guided pass already holds the unguided half. A hit
+    needs equal values (not the same tensor object), so a stale entry is never read."""
+
+    def __init__(self) -> None:
+        self._entry: tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor] | None = None
+
+    def put(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor, eps: torch.Tensor) -> None:
+        self._entry = (x.detach().clone(), t.clone(), cond.detach().clone(), eps.detach())
+
+    def get(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor) -> torch.Tensor | None:
+        if self._entry is None:
+            return None
+        ex, et, ec, eps = self._entry
+        same = (ex.shape == x.shape and et.shape == t.shape and ec.shape == cond.shape and torch.equal(ex, x.detach())
+                and torch.equal(et, t) and torch.equal(ec, cond.detach()))
+        return eps if same else None
 
 
 def _weights(weights: Sequence[float] | None, n: int, what: str) -> torch.Tensor:
@@ -144,6 +194,10 @@ class Product(Energy):
 
     def energy(self, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         return sum(float(w) * e.energy(x, t) for w, e in zip(self.weights, self.terms, strict=True))
+
+    def energy_and_eps(self, x: torch.Tensor, t: torch.Tensor, weight: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
+        # linear: each term's own (E, eps), in order, so a term can reuse what one before it computed (SharedEps)
+        return _sum([e.energy_and_eps(x, t, weight * float(w)) for w, e in zip(self.weights, self.terms, strict=True)])
 
 
 class Mixture(Energy):
@@ -178,6 +232,14 @@ class Negation(Energy):
 
     def energy(self, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         return self.alpha0 * self.e0.energy(x, t) - self.alpha1 * self.e1.energy(x, t)
+
+    def energy_and_eps(self, x: torch.Tensor, t: torch.Tensor, weight: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
+        return _sum([self.e0.energy_and_eps(x, t, weight * self.alpha0), self.e1.energy_and_eps(x, t, -weight * self.alpha1)])
+
+
+def _sum(parts: list[tuple[torch.Tensor, torch.Tensor]]) -> tuple[torch.Tensor, torch.Tensor]:
+    """A linear composite's (E, eps): the sum of its weighted terms'."""
+    return sum(p[0] for p in parts), sum(p[1] for p in parts)
 
 
 # OnEstimate: the largest root-mean-square of its gradient per sample, in units of the noise

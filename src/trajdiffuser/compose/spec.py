@@ -41,7 +41,7 @@ from ..checks import is_int
 from ..errors import UserError, excerpt
 from ..problem import Problem
 from .constraints import gimbal, glideslope, max_time, stc_aoa, thrust_bounds
-from .energy import ConstraintEnergy, Energy, Mixture, ModelEnergy, Negation, OnEstimate, Product
+from .energy import ConstraintEnergy, Energy, Mixture, ModelEnergy, Negation, OnEstimate, Product, SharedEps
 
 OPS = ("product", "mixture", "negation")
 # The satisfied amount of a negated constraint counts up to DEFAULT_CAP (physical units; a speed
@@ -159,6 +159,9 @@ class _Builder:
         self.model, self.problem, self.n, self.guidance = model, problem, n, guidance
         self.drag_model = drag_model
         self.uses_drag = False
+        # the model's leaves and the constraints' x_0 estimates share the conditioned eps they
+        # compute at the same x within a step (one network pass fewer a step: SharedEps)
+        self.shared = SharedEps()
 
     def node(self, spec: Any, where: str, second_of_negation: bool) -> Energy:
         if not isinstance(spec, dict):
@@ -210,7 +213,7 @@ class _Builder:
             raise ComposeError(f"{where}.energy: {excerpt(name)} is not known (allowed: {', '.join(LEAVES)})")
         _check_keys(spec, _COMMON | _LEAF_KEYS[name], where)
         if name == "model":
-            return ModelEnergy(self.model, self.model.condition(self.problem, self.n), self.guidance)
+            return ModelEnergy(self.model, self.model.condition(self.problem, self.n), self.guidance, shared=self.shared)
         if name == "drag":
             return self.drag(spec, where)
         g = self.constraint(name, spec, where)
@@ -226,7 +229,7 @@ class _Builder:
             # of the conditioned model, unguided: a guided eps extrapolates, and its estimate is no
             # trajectory (land --compose product:stc_aoa, 30 STC problems: 16 SCvx iterations
             # guided, 10 unguided; docs/journal.md, session 21)
-            model = ModelEnergy(self.model, self.model.condition(self.problem, self.n))
+            model = ModelEnergy(self.model, self.model.condition(self.problem, self.n), shared=self.shared)
             return OnEstimate(energy, model, self.model.scaler.clip_x0())
         return energy
 

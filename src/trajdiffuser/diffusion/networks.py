@@ -313,6 +313,16 @@ class EnergyModel(nn.Module):
         backbone still reads the row), and it is not guided: guidance would push t_f past the
         regression, by w (g(c) - g(0)). Rows without it (unconditional, vehicle-only draws, whose
         initial state is drawn too) keep the backbone's t_f."""
+        x, head = self._read(x, t, c)
+        if self.guided(guidance, c):
+            n = x.shape[0]
+            both = self._plain_energy(torch.cat([x, x]), torch.cat([t, t]), torch.cat([c, torch.zeros_like(c)]))
+            return (1 + guidance) * both[:n] - guidance * both[n:] + head
+        return self._plain_energy(x, t, c) + head
+
+    def _read(self, x: torch.Tensor, t: torch.Tensor, c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | float]:
+        """The rows the backbone reads (cfg.rows; a posed row's t_f detached) and the t_f head's
+        energy (0 without a head): the parts of `energy` that guidance leaves alone."""
         if self.rows is not None:
             x = x[:, self.rows]
         head = 0.0
@@ -321,11 +331,26 @@ class EnergyModel(nn.Module):
             head = self.t_f_head.energy(x, (1 - self.sigma.to(x)[t] ** 2).sqrt(), c) * posed.to(x.dtype)
             t_f_row = x[:, TF_ROW:]
             x = torch.cat([x[:, :TF_ROW], torch.where(posed.view(-1, 1, 1), t_f_row.detach(), t_f_row)], dim=1)
-        if self.guided(guidance, c):
-            n = x.shape[0]
-            both = self._plain_energy(torch.cat([x, x]), torch.cat([t, t]), torch.cat([c, torch.zeros_like(c)]))
-            return (1 + guidance) * both[:n] - guidance * both[n:] + head
-        return self._plain_energy(x, t, c) + head
+        return x, head
+
+    def guided_eps_and_conditioned(self, x: torch.Tensor, t: torch.Tensor, c: torch.Tensor,
+                                   guidance: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(energy(x, t, c, guidance), eps(x, t, c, guidance), eps(x, t, c)), detached, from the
+        one network pass over the conditioned and unconditioned rows that guidance makes anyway:
+        each half's gradient is taken on its own, and the guided one is their combination.
+        (A composition that reads the conditioned model's x_0 estimate, compose/energy.OnEstimate,
+        needs the unguided eps at the same x: this saves it a second network pass.)"""
+        n = x.shape[0]
+        with torch.enable_grad(), cpu_kernels_for(x, rows=2 * n):
+            x2 = torch.cat([x, x]).detach().requires_grad_(True)
+            t2 = torch.cat([t, t])
+            read, head = self._read(x2, t2, torch.cat([c, c]))  # each half carries the head once
+            rows = self._plain_energy(read, t2, torch.cat([c, torch.zeros_like(c)])) + head
+            (grad,) = torch.autograd.grad(rows.sum(), x2)
+        grad = grad / self.sigma.to(grad)[t2].view(-1, *([1] * (grad.dim() - 1)))
+        rows, eps_c, eps_u = rows.detach(), grad[:n], grad[n:]
+        # (1 + w)(P_c + head) - w (P_u + head) = (1 + w) P_c - w P_u + head: `energy` exactly
+        return ((1 + guidance) * rows[:n] - guidance * rows[n:], (1 + guidance) * eps_c - guidance * eps_u, eps_c)
 
     @staticmethod
     def guided(guidance: float, c: torch.Tensor) -> bool:
