@@ -156,26 +156,30 @@ class _Rollout(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, grad):
+        import numpy as np
+
         from .optimizer.columns import COL_B, COL_C, COL_S
 
-        sens = torch.as_tensor(ctx.sens)  # float64
-        G = grad.detach().cpu().double()
+        # in numpy: the adjoint chain is ~20 tiny products in sequence, where torch's per-call
+        # overhead was most of the time (a composed draw of the STC reads its estimate through this)
+        sens = ctx.sens  # (N, K-1, 14, 21) float64
+        G = grad.detach().cpu().double().numpy()
         K = G.shape[2]
-        gz = torch.zeros_like(G)
+        gz = np.zeros_like(G)
         gz[:, N_STATE:] = G[:, N_STATE:]  # the thrust passes through
         gz[:, :M.start, K - 1] = G[:, :M.start, K - 1]  # so do the final r, v, q, omega
-        g_tf = torch.zeros(G.shape[0], dtype=torch.float64)
-        lam = torch.zeros_like(G[:, :N_STATE, 0])
+        lams = np.zeros((G.shape[0], K - 1, N_STATE))  # lam_k: the adjoint of x_{k+1} = F_k(x_k, u_k, u_k+1, t_f) + d_k
+        lam = np.zeros_like(G[:, :N_STATE, 0])
         lam[:, M] = G[:, M, K - 1]  # the chain's last node: its mass only
-        for k in range(K - 2, -1, -1):  # x_k+1 = F_k(x_k, u_k, u_k+1, t_f) + d_k
-            S = sens[:, k]
-            gz[:, :N_STATE, k + 1] += lam  # d_k
-            gz[:, N_STATE:, k] += torch.einsum("nij,ni->nj", S[:, :, COL_B:COL_B + 3], lam)
-            gz[:, N_STATE:, k + 1] += torch.einsum("nij,ni->nj", S[:, :, COL_C:COL_C + 3], lam)
-            g_tf += torch.einsum("ni,ni->n", S[:, :, COL_S], lam)
-            lam = G[:, :N_STATE, k] + torch.einsum("nij,ni->nj", S[:, :, :N_STATE], lam)
+        for k in range(K - 2, -1, -1):
+            lams[:, k] = lam
+            lam = G[:, :N_STATE, k] + np.einsum("nij,ni->nj", sens[:, k, :, :N_STATE], lam)
+        gz[:, :N_STATE, 1:] += lams.transpose(0, 2, 1)  # d_k
         gz[:, :N_STATE, 0] = lam
-        return gz.to(grad), g_tf.to(grad), None, None
+        gz[:, N_STATE:, :-1] += np.einsum("nkij,nki->njk", sens[:, :, :, COL_B:COL_B + 3], lams)
+        gz[:, N_STATE:, 1:] += np.einsum("nkij,nki->njk", sens[:, :, :, COL_C:COL_C + 3], lams)
+        g_tf = np.einsum("nki,nki->n", sens[:, :, :, COL_S], lams)
+        return torch.as_tensor(gz).to(grad), torch.as_tensor(g_tf).to(grad), None, None
 
 
 def _sensitivities(states, U, t_f, veh, substeps):
