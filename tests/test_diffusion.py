@@ -576,7 +576,9 @@ def test_classifier_free_guidance_is_the_guided_energys_gradient(trained):
     guided_energy = ModelEnergy(model, cond, guidance=1.5)
     torch.testing.assert_close(guided_energy.eps(x, t), e_c + 1.5 * (e_c - e_u), rtol=1e-3, atol=2e-4)
     built = build({"energy": "model"}, model, problem, 3, guidance=1.5).energy
-    torch.testing.assert_close(built.eps(x, t), guided_energy.eps(x, t))
+    # a built leaf combines the two halves' gradients after the backward pass (compose.SharedEps):
+    # the same eps to float32 round-off of (1 + w) eps_c - w eps_u
+    torch.testing.assert_close(built.eps(x, t), guided_energy.eps(x, t), rtol=1e-3, atol=2e-4)
     guided, plain = model.sample(problem, n=2, steps=4), model.sample(problem, n=2, steps=4, guidance=0)
     assert guided.guidance == GUIDANCE and plain.guidance == 0 and not np.array_equal(guided.z, plain.z)
     np.testing.assert_array_equal(model.sample(None, n=2, steps=4).z, model.sample(None, n=2, steps=4, guidance=0).z)
