@@ -398,7 +398,10 @@ def test_step_sizes():
         mcmc_step_sizes(sched, 1.0, "nope")
 
 
-@pytest.mark.parametrize("spec", ["product:stc_aoa", "negation:stc_aoa"])
+STC_FIRST = {"op": "product", "terms": [{"energy": "stc_aoa"}, {"energy": "model", "weight": 0.7}]}
+
+
+@pytest.mark.parametrize("spec", ["product:stc_aoa", "negation:stc_aoa", STC_FIRST])
 def test_a_composition_with_the_stc_reuses_the_models_conditioned_pass(spec):
     """The shipped model simulates its states, so the STC is read at the conditioned model's
     x_0 estimate (OnEstimate), whose unguided eps the guided model term already computed:
@@ -409,7 +412,7 @@ def test_a_composition_with_the_stc_reuses_the_models_conditioned_pass(spec):
 
     model = TrajDiffuser.load()
     problem = sample_problem(3, 0).replace(stc_aoa=StcAoa())
-    energy = build(parse_spec(spec), model, problem, 4, guidance=1.0).energy
+    energy = build(parse_spec(spec) if isinstance(spec, str) else spec, model, problem, 4, guidance=1.0).energy
     x = torch.randn(4, N_CHANNELS, model.K, generator=torch.Generator().manual_seed(0))
     t = torch.full((4,), 200)
     rows = []
@@ -420,7 +423,8 @@ def test_a_composition_with_the_stc_reuses_the_models_conditioned_pass(spec):
         hook.remove()
     assert rows == [8]  # one guided pass: 4 conditioned rows and 4 unconditioned
     terms = energy.terms if isinstance(energy, Product) else [energy.e0, energy.e1]
-    terms[0].shared = terms[1].model.shared = None  # each evaluates the network on its own
+    for term in terms:  # each evaluates the network on its own
+        (term if isinstance(term, ModelEnergy) else term.model).shared = None
     e_ref, eps_ref = Energy.energy_and_eps(energy, x, t)  # and in one autograd graph
     assert torch.allclose(e, e_ref, rtol=1e-5, atol=1e-4)
     assert torch.allclose(eps, eps_ref, rtol=1e-4, atol=1e-5), (eps - eps_ref).abs().max()

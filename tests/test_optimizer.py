@@ -22,7 +22,7 @@ from trajdiffuser.optimizer.check import CONSTRAINT_TOL, TERMINAL_TOL, node_viol
 from trajdiffuser.optimizer.socp import STC_AOA_MARGIN, STC_BAND, stc_linearization, stc_value
 from trajdiffuser.problem import StcAoa, sample_problem
 
-from _reference import MIRROR_ROWS, angle_of_attack_deg, mirror_problem, propagate_foh
+from _reference import MIRROR_ROWS, angle_of_attack_deg, dcm_IB, mirror_problem, propagate_foh
 
 SEED = 0
 # The first four problems of root seed 0 with T/W >= 1.05 (test_problem_choice checks it).
@@ -511,37 +511,69 @@ def test_stc_linearization_is_the_gradient_away_from_the_trigger():
     assert not H[:, 2].any() and h[2] == 0.0  # far below the trigger the cSTC asks nothing
 
 
+def _c_reference(X, alpha_max=math.radians(10.0)):
+    """c = cos(alpha_max) |v| + (C_IB(q) e1) . v at every node, <= 0 where the angle is held."""
+    return np.array([math.cos(alpha_max) * np.linalg.norm(X[3:6, k]) + (dcm_IB(X[6:10, k]) @ [1.0, 0, 0]) @ X[3:6, k]
+                     for k in range(X.shape[1])])
+
+
 def test_stc_linearization_keeps_one_branch_at_the_trigger():
     """Regression (session 27): at |v| = V_alpha the product form's gradient is 0, so a
-    subproblem could speed a node past the trigger with its angle of attack violated."""
-    V_alpha = 2.0
-    at = V_alpha * (1 - 0.5 * STC_BAND)  # within the band, just below the trigger
-    X = _stc_nodes([at, at], [25.0, 5.0])  # the angle violated / held
+    subproblem could speed a node past the trigger with its angle of attack violated. Within
+    the band each node keeps one branch: the angle (h = band c) or the speed (h = max(c, band)
+    (|v| - V_alpha)), their gradients those of c and |v| (finite differences of an independent c)."""
+    V_alpha, band = 2.0, STC_BAND * 2.0
+    below, above = V_alpha - 0.5 * band, V_alpha + 0.5 * band
+    c_margin = STC_AOA_MARGIN * V_alpha  # an angle of attack that misses 10 deg by less than the margin:
+    slight = math.degrees(math.acos(math.cos(math.radians(10.0)) - 0.5 * c_margin / above))
+    X = _stc_nodes([below, below, below, above, above], [25.0, 5.0, slight, 25.0, slight])
+    angle, speed = [1, 4], [0, 2, 3]  # held angle, or triggered and within the margin / else
+    H, h = stc_linearization(X, V_alpha, math.radians(10.0))
+    c = _c_reference(X)
+    assert c[2] > 0 and c[4] > 0 and c[4] < c_margin and c[1] < 0
+    speeds = np.linalg.norm(X[3:6], axis=0)
+    np.testing.assert_allclose(h[angle], band * c[angle], rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(h[speed], np.maximum(c[speed], band) * (speeds[speed] - V_alpha), rtol=1e-9)
+    eps = 1e-6
+    for row in range(3, 10):
+        dX = np.zeros_like(X)
+        dX[row] = eps
+        dc = (_c_reference(X + dX) - _c_reference(X - dX)) / (2 * eps)
+        np.testing.assert_allclose(H[row - 3, angle], band * dc[angle], atol=1e-6)
+        d_speed = (np.linalg.norm((X + dX)[3:6], axis=0) - np.linalg.norm((X - dX)[3:6], axis=0)) / (2 * eps)
+        np.testing.assert_allclose(H[row - 3, speed], np.maximum(c[speed], band) * d_speed[speed], atol=1e-6)
+    # so a step that speeds the violated nodes past the trigger is refused, the held ones may
     faster = np.zeros_like(X)
-    faster[3] = -0.05 * V_alpha  # both nodes speed up past the trigger, attitude kept
-    h = _linearized_h(X, faster)
-    assert h[0] > 0  # the violated node must keep its speed ...
-    assert h[1] <= 0  # ... the held one may speed up with its angle held
-    tilt = _stc_nodes([at, at], [25.0, 25.0]) - X  # the held node tilts past alpha_max
-    assert _linearized_h(X, tilt)[1] > 0
-    # the margin: a node whose angle is violated by less than it is held to its angle
-    c_small = 0.5 * STC_AOA_MARGIN * V_alpha  # c = |v| (cos alpha_max - cos alpha)
-    alpha = math.degrees(math.acos(math.cos(math.radians(10.0)) - c_small / at))
-    H, _ = stc_linearization(_stc_nodes([at], [alpha]), V_alpha, math.radians(10.0))
-    assert np.any(H[3:, 0])  # the attitude enters: the angle-of-attack branch
+    faster[3] = -0.05 * V_alpha
+    h_new = h + np.sum(H * faster[3:10], axis=0)
+    assert np.all(h_new[[0, 2, 3]] > 0) and h_new[1] <= 0
+    # h joins the product form at the band's triggered edge, on either branch
+    for aoa in (5.0, 25.0):
+        edge = _stc_nodes([V_alpha + band * (1 - 1e-9), V_alpha + band * (1 + 1e-9)], [aoa, aoa])
+        h_edge = stc_linearization(edge, V_alpha, math.radians(10.0))[1]
+        np.testing.assert_allclose(h_edge[0], h_edge[1], rtol=1e-6)
+        np.testing.assert_allclose(h_edge[1], stc_value(edge, V_alpha, math.radians(10.0))[1], rtol=1e-12)
 
 
-def test_stc_warm_start_from_its_optimum_stops_at_once_where_the_trigger_binds():
-    """Regression (session 27): on this problem nodes ride the trigger speed at the STC optimum,
-    and SCvx restarted from that optimum wandered 20 iterations across the trigger."""
-    problem = sample_problem(20261371, 23).replace(stc_aoa=StcAoa())
+@pytest.mark.parametrize("index", [23, 16])
+def test_stc_warm_starts_near_its_optimum_converge_at_once_where_the_trigger_binds(index):
+    """Regression (session 27): on these problems nodes ride the trigger speed at the STC
+    optimum. SCvx restarted from it with 1 % noise wandered across the trigger (problem 16: 43
+    iterations from this optimum, 23: 22; problem 23 from the optimum itself: 20) and takes 4."""
+    problem = sample_problem(20261371, index).replace(stc_aoa=StcAoa())
     cold = solve(problem)
     assert cold.converged, cold.reason
-    speed = np.linalg.norm(cold.trajectory.z[3:6], axis=0)
+    z, t_f = cold.trajectory.z, float(cold.t_f)
+    speed = np.linalg.norm(z[3:6], axis=0)
     assert np.any(np.abs(speed - problem.stc_aoa.V_alpha) < 1e-3), "pick another problem: nothing rides the trigger"
     again = solve(problem, warm_start=cold.trajectory)
     assert again.converged and again.iterations <= 2, (again.iterations, again.reason)
-    assert abs(again.t_f - cold.t_f) <= 1e-4 * cold.t_f
+    rng = np.random.default_rng(0)
+    noisy = z + 0.01 * np.abs(z).max(axis=1, keepdims=True) * rng.standard_normal(z.shape)
+    near = solve(problem, warm_start=Trajectory(noisy, t_f * (1 + 0.01 * rng.standard_normal())))
+    assert near.converged and near.iterations <= 8, (near.iterations, near.reason)
+    for r in (again, near):
+        assert abs(r.t_f - t_f) <= 1e-3 * t_f
 
 
 def test_stc_solve_stops_only_once_the_nonlinear_stc_holds():

@@ -54,7 +54,8 @@ class Energy:
         """(N,) energies."""
         raise NotImplementedError
 
-    def energy_and_eps(self, x: torch.Tensor, t: torch.Tensor, weight: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
+    def energy_and_eps(self, x: torch.Tensor, t: torch.Tensor,
+                       weight: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
         """(w E (N,), grad_x sum w E) in one backward pass, both detached (no create_graph). The
         weight w enters before the backward pass, as it does when this energy is a term of a
         composite's graph: a term that caps its gradient (OnEstimate) caps the weighted one."""
@@ -99,6 +100,8 @@ class ModelEnergy(Energy):
     (EnergyModel.energy; rows with c = 0 unchanged), itself an energy, so it composes as any.
     `view`: a differentiable map from the composed image to this model's own (a model trained
     in another scaled space: compose/drag.py); None, the same image.
+    `shared`: a SharedEps where this energy leaves the unguided conditioned eps it computes, and
+    where, unguided, it looks for one first (compose/spec.py gives one to all of a build's leaves).
     """
 
     def __init__(self, model, cond: torch.Tensor, guidance: float = 0.0,
@@ -108,7 +111,7 @@ class ModelEnergy(Energy):
         self.cond = cond
         self.guidance = float(guidance)
         self.view = view
-        self.shared = shared  # where it leaves its unguided eps, and (unguided) looks for one first: SharedEps
+        self.shared = shared
 
     @classmethod
     def for_problem(cls, model, problem, n: int, guidance: float = 0.0) -> ModelEnergy:
@@ -131,7 +134,8 @@ class ModelEnergy(Energy):
             x = self.view(x)
         return self.net.energy(x, t, cond, self.guidance) / self.net.sigma.to(x)[t]
 
-    def energy_and_eps(self, x: torch.Tensor, t: torch.Tensor, weight: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
+    def energy_and_eps(self, x: torch.Tensor, t: torch.Tensor,
+                       weight: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
         cond = self._cond(x)
         if self.shared is None or self.view is not None:
             return super().energy_and_eps(x, t, weight)
@@ -141,39 +145,40 @@ class ModelEnergy(Energy):
         else:
             e, eps = super().energy_and_eps(x, t)
             eps_unguided = eps
-        self.shared.put(x, t, cond, eps_unguided)
+        self.shared.put(self.net, x, t, cond, eps_unguided)
         return (e, eps) if weight == 1.0 else (weight * e, weight * eps)  # nothing here caps a gradient
 
     def eps(self, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         if self.shared is not None and self.view is None:
             cond = self._cond(x)
             if not self.net.guided(self.guidance, cond):
-                hit = self.shared.get(x, t, cond)
+                hit = self.shared.get(self.net, x, t, cond)
                 if hit is not None:
                     return hit
         return self.energy_and_eps(x, t)[1]
 
 
 class SharedEps:
-    """The conditioned, unguided eps that a guided ModelEnergy computed at its last (x, t, cond),
-    for an unguided ModelEnergy of the same model and condition to reuse: the product of a
-    model whose states are simulated and a constraint read at its x_0 estimate (OnEstimate)
-    evaluates both at every step, and the guided pass already holds the unguided half. A hit
-    needs equal values (not the same tensor object), so a stale entry is never read."""
+    """The unguided conditioned eps that a ModelEnergy computed last (guided: the conditioned
+    half of its pass), keyed by its network and (x, t, cond), for an unguided ModelEnergy of the
+    same network and condition to reuse: the product of a model whose states are simulated and
+    a constraint read at its x_0 estimate (OnEstimate) evaluates both at every step, and the
+    guided pass already holds the unguided half. A hit needs the same network and equal values
+    (not the same tensor objects), so a stale entry is never read."""
 
     def __init__(self) -> None:
-        self._entry: tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor] | None = None
+        self._entry: tuple[int, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor] | None = None
 
-    def put(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor, eps: torch.Tensor) -> None:
-        self._entry = (x.detach().clone(), t.clone(), cond.detach().clone(), eps.detach())
+    def put(self, net, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor, eps: torch.Tensor) -> None:
+        self._entry = (id(net), x.detach().clone(), t.clone(), cond.detach().clone(), eps.detach().clone())
 
-    def get(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor) -> torch.Tensor | None:
+    def get(self, net, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor) -> torch.Tensor | None:
         if self._entry is None:
             return None
-        ex, et, ec, eps = self._entry
-        same = (ex.shape == x.shape and et.shape == t.shape and ec.shape == cond.shape and torch.equal(ex, x.detach())
-                and torch.equal(et, t) and torch.equal(ec, cond.detach()))
-        return eps if same else None
+        key, ex, et, ec, eps = self._entry
+        same = (key == id(net) and ex.shape == x.shape and et.shape == t.shape and ec.shape == cond.shape
+                and torch.equal(ex, x.detach()) and torch.equal(et, t) and torch.equal(ec, cond.detach()))
+        return eps.clone() if same else None
 
 
 def _weights(weights: Sequence[float] | None, n: int, what: str) -> torch.Tensor:
@@ -195,9 +200,9 @@ class Product(Energy):
     def energy(self, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         return sum(float(w) * e.energy(x, t) for w, e in zip(self.weights, self.terms, strict=True))
 
-    def energy_and_eps(self, x: torch.Tensor, t: torch.Tensor, weight: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
-        # linear: each term's own (E, eps), in order, so a term can reuse what one before it computed (SharedEps)
-        return _sum([e.energy_and_eps(x, t, weight * float(w)) for w, e in zip(self.weights, self.terms, strict=True)])
+    def energy_and_eps(self, x: torch.Tensor, t: torch.Tensor,
+                       weight: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
+        return _linear(self.terms, [weight * float(w) for w in self.weights], x, t)
 
 
 class Mixture(Energy):
@@ -233,13 +238,19 @@ class Negation(Energy):
     def energy(self, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         return self.alpha0 * self.e0.energy(x, t) - self.alpha1 * self.e1.energy(x, t)
 
-    def energy_and_eps(self, x: torch.Tensor, t: torch.Tensor, weight: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
-        return _sum([self.e0.energy_and_eps(x, t, weight * self.alpha0), self.e1.energy_and_eps(x, t, -weight * self.alpha1)])
+    def energy_and_eps(self, x: torch.Tensor, t: torch.Tensor,
+                       weight: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
+        return _linear([self.e0, self.e1], [weight * self.alpha0, -weight * self.alpha1], x, t)
 
 
-def _sum(parts: list[tuple[torch.Tensor, torch.Tensor]]) -> tuple[torch.Tensor, torch.Tensor]:
-    """A linear composite's (E, eps): the sum of its weighted terms'."""
-    return sum(p[0] for p in parts), sum(p[1] for p in parts)
+def _linear(terms: Sequence[Energy], weights: Sequence[float], x: torch.Tensor,
+            t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """A linear composite's (E, eps): the sum of its terms' own, each weighted before its backward
+    pass (Energy.energy_and_eps). The model's leaves go first, so that a constraint read at its
+    x_0 estimate finds the eps they computed (SharedEps)."""
+    order = sorted(range(len(terms)), key=lambda i: not isinstance(terms[i], ModelEnergy))
+    parts = {i: terms[i].energy_and_eps(x, t, weights[i]) for i in order}
+    return sum(parts[i][0] for i in range(len(terms))), sum(parts[i][1] for i in range(len(terms)))
 
 
 # OnEstimate: the largest root-mean-square of its gradient per sample, in units of the noise

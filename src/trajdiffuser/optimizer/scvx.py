@@ -36,12 +36,13 @@ relative, all on solves that ran past freeze_after in one of the two runs (froze
 10 lower, 3 higher, seed 0 problem 3 by +1.4 % (6.691 against the 6.5995 of the default and of
 ECOS). That misses the >= 95 %-same-t_f bar, so it stays off.
 
-Stopping rule (all three at once, after a subproblem solve):
+Stopping rule (all at once, after a subproblem solve):
   * virtual control   max |nu| (and STC slack)                 <= nu_tol     (1e-6)
   * stationarity      |t_f change| of the step                  <= opt_tol    (1e-5)
   * nonlinear defect  max |x_k propagated - x_{k+1}|           <= defect_tol (1e-6)
-and, with the STC, its nonlinear value h at every node <= nu_tol (the slack bounds only the
-linearized h; the nonlinear check would refuse the iterate otherwise). The defect is computed by the discretization about the new iterate, which the next iteration
+  * with the STC      its nonlinear h at every node             <= nu_tol     (the slack bounds
+                      only the linearized h; the nonlinear check would refuse the iterate)
+The defect is computed by the discretization about the new iterate, which the next iteration
 needs anyway, so the test costs nothing extra. (The step itself is not tested: along the flat
 valleys the attitude profile keeps drifting by ~1e-3 long after t_f has settled.)
 """

@@ -104,20 +104,23 @@ def stc_value(X: np.ndarray, V_alpha: float, alpha_max: float) -> np.ndarray:
 # zigzags across the trigger until its trust region freezes, even when started from the STC
 # optimum itself (docs/journal.md, sessions 26-27). Within a band about the trigger each node
 # keeps instead one of the two branches that satisfy the cSTC, picked from the reference: its
-# angle of attack (c <= 0) where that is held to within a margin, else its speed (|v| <= V_alpha).
-# Each branch is a restriction of the cSTC, so a subproblem that meets it meets the cSTC to first
-# order; the margin keeps a node that sits on both boundaries from flipping branch every
-# iteration. Measured on two fresh seeds: from STC optima with 1 % noise where the STC binds,
-# median 8-8.5 -> 4 iterations; cold 21 -> 19 and 18 -> 18; no optimum's t_f higher (docs/solver.md).
+# angle of attack (c <= 0) where the reference holds it, or is triggered and misses it by less
+# than a margin; else its speed (|v| <= V_alpha). Each branch is a restriction of the cSTC, so a
+# subproblem that meets it meets the cSTC to first order; the margin keeps a triggered node that
+# sits on both boundaries from flipping branch every iteration (a node held to its angle keeps
+# c <= 0, so it stays there while in the band). Measured on two fresh seeds: from STC optima
+# with 1 % noise where the STC binds, median 8-8.5 -> 4 iterations; cold 21 -> 19 and 18 -> 18,
+# no optimum's t_f higher on those seeds (docs/solver.md).
 STC_BAND = 0.025  # half-width of the band about the trigger, a fraction of V_alpha
-STC_AOA_MARGIN = 0.01  # c below this (a fraction of V_alpha, as c is a speed) counts as the angle held
+STC_AOA_MARGIN = 0.01  # a triggered node with c below this (a fraction of V_alpha; c is a speed) keeps its angle
 
 
 def stc_linearization(X: np.ndarray, V_alpha: float, alpha_max: float) -> tuple[np.ndarray, np.ndarray]:
     """The cSTC as the subproblem imposes it, h + H . (dv, dq) <= s at every node: H (7, K), h (K).
 
     Away from the trigger: h = -min(g, 0) c and its gradient. Within the band: the branch kept
-    (above), scaled so that its slack stands for the h the merit charges."""
+    (above), scaled so that its slack bounds the h the merit charges from above (the angle's
+    by the band's largest |v| - V_alpha, the speed's by max(c, band))."""
     v = X[3:6, :].T
     q = X[6:10, :].T
     speed = np.maximum(np.linalg.norm(v, axis=1), 1e-9)
@@ -134,8 +137,8 @@ def stc_linearization(X: np.ndarray, V_alpha: float, alpha_max: float) -> tuple[
     band = STC_BAND * V_alpha
     triggered = (g < -band)[:, None]
     near = np.abs(g) <= band
-    hold_angle = (near & (c <= STC_AOA_MARGIN * V_alpha))[:, None]
-    hold_speed = (near & (c > STC_AOA_MARGIN * V_alpha))[:, None]
+    angle = near & ((c <= 0) | ((g < 0) & (c <= STC_AOA_MARGIN * V_alpha)))
+    hold_angle, hold_speed = angle[:, None], (near & ~angle)[:, None]
     scale_speed = np.maximum(c, band)[:, None]  # h ~ (|v| - V_alpha) c: c multiplies the speed's excess
     dh_dv = (triggered * (unit_v * c[:, None] - g[:, None] * dc_dv) + hold_angle * band * dc_dv
              + hold_speed * scale_speed * unit_v)
