@@ -208,6 +208,15 @@ def test_frozen_point_is_polished(solved):
     assert not quick.polished and quick.iterations < Settings().freeze_after
 
 
+def test_a_frozen_point_far_off_its_optimum_is_polished_to_it():
+    """Regression (session 27): this STC solve froze at t_f 4.97, 53 % above the optimum that
+    warm starts reach (3.2485); its polish needs 22 iterations, past the old budget of 12."""
+    problem = sample_problem(20261374, 33).replace(stc_aoa=StcAoa())
+    r = solve(problem)
+    assert r.converged and r.polished, r.reason
+    assert r.t_f < 3.249
+
+
 def test_reset_w_tr_feasible_saves_iterations(solved):
     """Opt-in `reset_w_tr_feasible`: once the virtual control first vanishes, w_tr restarts at
     its first value instead of the larger weight the infeasible phase's zigzags built up, and

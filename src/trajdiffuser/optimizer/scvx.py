@@ -93,7 +93,7 @@ class Settings:
     w_sigma_ratio: float = 1.0  # proximal weight on (t_f - t_f,ref)^2, relative to w_tr
     w_reg: float = 0.0  # optional regularization weight on |T_lateral|^2 (smoother thrust)
     warm_exact_first: bool = True  # warm start: try the first subproblem without virtual control
-    polish_iterations: int = 12  # a solve that converged under the freeze restarts from its point for
+    polish_iterations: int = 25  # a solve that converged under the freeze restarts from its point for
     polish_w_tr: float = 1e-2  # ... at most this many iterations with this first weight (0: off)
     nu_tol: float = 1e-6
     opt_tol: float = 1e-5  # stationarity: |t_f change| of the last step, seconds
