@@ -928,3 +928,41 @@ def test_a_t_f_head_added_in_a_fine_tune_starts_from_a_fit_of_the_data_s_t_f(sma
         torch.testing.assert_close(again.net.t_f_head(c), model.net.t_f_head(c))
     with pytest.raises(UserError, match="head_fit_steps"):
         _config(small_store, tmp_path / "bad", head_fit_steps=-1)
+
+
+def test_cond_dropout_sets_the_share_of_unconditional_examples(small_store, tmp_path):
+    """--cond-dropout P: about P of a step's examples see no condition and nothing inpainted
+    (the paper's unconditional model); P = 0 conditions them all; P outside [0, 1) is refused,
+    by the config and by the CLI (exit 2)."""
+    cond = torch.ones(4000, 8)
+    for p in (0.0, 0.4):
+        trainer = Trainer(_config(small_store, tmp_path / f"p{p}", cond_dropout=p))
+        c, inpainted = trainer._dropped(cond, torch.Generator().manual_seed(0))
+        unconditional = ~c.bool().any(dim=1)
+        assert abs(float(unconditional.float().mean()) - p) < 0.03
+        assert not inpainted[unconditional].any()
+    for bad in (1.0, -0.1, float("nan")):
+        with pytest.raises(UserError, match="cond_dropout"):
+            _config(small_store, tmp_path / "bad", cond_dropout=bad)
+    assert main(["train", "--data", str(small_store.path), "--out", str(tmp_path / "cli"), "--cond-dropout", "1"]) == 2
+
+
+def test_physics_fixed_initial_state_stops_the_physics_gradient_at_a_drawn_initial_state(small_store, trained,
+                                                                                        tmp_path):
+    """--physics-fixed-initial-state: the same training loss, but where an example's initial
+    state is drawn (unconditional, vehicle-only) the x0 physics term no longer moves it, so the
+    weight gradients differ; where every example is inpainted they are the same to the bit."""
+    def gradient(name, **kw):
+        trainer = Trainer(_config(small_store, tmp_path / name, steps=20, init_from=str(trained[0]), physics=1.0,
+                                  **kw))
+        idx = torch.arange(min(16, trainer.n_train))
+        loss = trainer.loss_on(trainer.net, trainer.train.x[idx], trainer.train.cond[idx],
+                               torch.Generator().manual_seed(5), create_graph=True)
+        return float(loss.detach()), torch.cat([g.flatten() for g in torch.autograd.grad(loss, list(
+            trainer.net.parameters()))])
+    (loss_a, grad_a), (loss_b, grad_b) = (gradient(f"d{f}", cond_dropout=0.5, physics_fixed_initial_state=f)
+                                          for f in (False, True))
+    assert loss_a == loss_b and not torch.allclose(grad_a, grad_b)
+    (_, grad_a), (_, grad_b) = (gradient(f"i{f}", cond_dropout=0.0, state_dropout=0.0, physics_fixed_initial_state=f)
+                                for f in (False, True))
+    assert torch.equal(grad_a, grad_b)

@@ -373,3 +373,47 @@ def test_a_two_stage_draw_poses_the_problem_with_ddim_and_draws_the_trajectory_f
         np.testing.assert_allclose(z[:14, 0], state0, atol=1e-5)  # drawn for the posed problem
         np.testing.assert_allclose(z, model.sample(problem, n=1, sampler="distilled", seed=3 + i).z[0])
         assert not np.allclose(z, z_ddim) and t_f > 0
+
+
+def test_the_data_protocol_puts_the_optimizers_solutions_in_the_samples_place(monkeypatch):
+    """--protocol paper-data: each problem of the seed is solved as the dataset solves it, and
+    that solution is the 'sample' whose MSE to the widest-bound optimum counts. Known arrays:
+    the data flies T = (3, 4, 0), the widest-bound optimum (6, 8, 0), so Tz / Tx MSE 9 / 16."""
+    from types import SimpleNamespace
+
+    from trajdiffuser.evaluate import paper
+    from trajdiffuser.problem import sample_problem
+
+    p = sample_problem(0, 1)
+    z = np.zeros((17, p.K))
+    z[:14, :] = np.array([*p.r0, *p.v0, *p.q0, 0.0, *p.omega0[1:], p.m_wet])[:, None]
+    z[14:17, :] = np.array([3.0, 4.0, 0.0])[:, None]
+    optimum = z.copy()
+    optimum[14:17, :] = np.array([6.0, 8.0, 0.0])[:, None]
+    posed = []
+
+    def fake_solve(problem, warm_start=None):
+        widest = problem.T_max == paper.WIDEST_BOUNDS["T_max"] and warm_start is not None
+        posed.append(widest)
+        if widest:
+            np.testing.assert_array_equal(warm_start.z, z)  # warm-started from the data's solution
+        return SimpleNamespace(status="converged", converged=True, t_f=2.0 if widest else 3.0,
+                               trajectory=SimpleNamespace(z=optimum if widest else z))
+
+    monkeypatch.setattr(paper, "solve", fake_solve)
+    r = paper.degree_of_optimality(None, n=3, seed=0, data=True)
+    assert "data itself" in r["protocol"] and r["sample_plan"] is None
+    assert r["n_samples"] == r["n_converged"] == sum(posed) == len(posed) - sum(posed)
+    assert (r["table"]["Tz"]["mse"], r["table"]["Tx"]["mse"], r["table"]["Ty"]["mse"]) == (9.0, 16.0, 0.0)
+    assert r["thrust_and_time"]["t_f_ratio_median"] == 1.5
+    with pytest.raises(ValueError):
+        paper.degree_of_optimality(None, n=3, data=True, vehicle=True)
+
+
+def test_evaluate_optimality_paper_data_cli(capsys):
+    assert main(["evaluate", "optimality", "--protocol", "paper-data", "--n", "2", "--seed", "20261399",
+                 "--json"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    assert "data itself" in r["protocol"] and 1 <= r["n_converged"] <= r["n_samples"] <= 2
+    assert main(["evaluate", "optimality", "--protocol", "paper-data", "--sampler", "distilled"]) == 2
+    assert "paper-data draws no samples" in capsys.readouterr().err

@@ -592,9 +592,16 @@ def _add_train(sub, fmt) -> None:
                    help="the physics terms at the estimate's own t_f (default: the training example's)")
     p.add_argument("--t-f-weight", type=_nonneg_float, metavar="W",
                    help="weight of the t_f row in the denoising loss (default 1)")
+    p.add_argument("--cond-dropout", type=_fraction, metavar="P",
+                   help="fraction of the examples trained without their condition: the paper's unconditional "
+                        "model, and classifier-free guidance's second term (default 0.1)")
     p.add_argument("--physics-t-f-detached", action="store_const", const=True,
                    help="with --physics-estimate-t-f: the physics terms move the thrust only, not the estimate's "
                         "t_f (learned from the denoising loss alone)")
+    p.add_argument("--physics-fixed-initial-state", action="store_const", const=True,
+                   help="the x0 physics term does not move a drawn initial state (unconditional and "
+                        "vehicle-only examples): where the vehicle starts is the data's, not what its thrust "
+                        "lands from")
     p.add_argument("--t-f-held-below", type=_int_in(0, 1000), metavar="T",
                    help="t_f drawn down to diffusion step T and then held by the samplers: trained with t_f "
                         "clean below T, so the low-noise steps refine the thrust for it (default: the "
@@ -630,7 +637,8 @@ def cmd_train(args: argparse.Namespace) -> int:
              "omega_from_torque": args.omega_from_torque, "states_from_thrust": args.states_from_thrust,
              "physics_estimate_t_f": args.physics_estimate_t_f, "t_f_weight": args.t_f_weight,
              "physics_t_f_detached": args.physics_t_f_detached, "t_f_held_below": args.t_f_held_below,
-             "t_f_head": args.t_f_head}
+             "t_f_head": args.t_f_head, "cond_dropout": args.cond_dropout,
+             "physics_fixed_initial_state": args.physics_fixed_initial_state}
     # on --resume an option left out is the run's own (one given differently is refused, but --steps)
     saved = saved_settings(args.out, RESUME_TAKES) if args.resume else {}
     config = TrainConfig(data=args.data, out=args.out, device=args.device,
@@ -820,9 +828,12 @@ def _add_evaluate(sub, fmt) -> None:
                                      "warm-started from it (physical units, over the nodes). Protocols: paper (N "
                                      "unconditional samples, each posing its own problem with the widest bounds), "
                                      "paper-vehicle (the same, samples conditioned on the widest-bound vehicle), "
+                                     "paper-data (the same, the optimizer's own solutions of N problems of the "
+                                     "paper's distribution, root seed --seed, as the samples: the score of a model "
+                                     "that draws the data exactly), "
                                      "conditional (a sample per held-out problem of --heldout-seed).")
     o.add_argument("--model", type=_nonempty, metavar="MODEL_DIR", help="model directory (default: the shipped model)")
-    o.add_argument("--protocol", choices=("paper", "paper-vehicle", "conditional"), default="paper",
+    o.add_argument("--protocol", choices=("paper", "paper-vehicle", "paper-data", "conditional"), default="paper",
                    help="default paper")
     o.add_argument("--n", type=_positive_int, default=50, help="samples (default 50, the paper's)")
     o.add_argument("--seed", type=_seed, default=0, help="sampling seed (default 0)")
@@ -841,14 +852,17 @@ def cmd_evaluate_optimality(args: argparse.Namespace) -> int:
     from .diffusion import TrajDiffuser
     from .evaluate.paper import degree_of_optimality
 
-    model = TrajDiffuser.load(args.model)
-    conditional = args.protocol == "conditional"
+    conditional, data = args.protocol == "conditional", args.protocol == "paper-data"
     if args.project and not conditional:
         raise UserError("--project needs --protocol conditional (a projection needs the problem's boundary values)")
+    if data and (args.model or args.steps or args.sampler != "ddim" or args.guidance_below is not None):
+        raise UserError("--protocol paper-data draws no samples: --model, --steps, --sampler and --guidance-below "
+                        "do not apply")
+    model = None if data else TrajDiffuser.load(args.model)
     r = degree_of_optimality(model, n=args.n, seed=args.seed, steps=args.steps,
                              conditional_seed=args.heldout_seed if conditional else None,
                              project=args.project or 0, vehicle=args.protocol == "paper-vehicle",
-                             sampler=args.sampler, guidance_below=args.guidance_below)
+                             sampler=args.sampler, guidance_below=args.guidance_below, data=data)
     if args.json:
         print(_dumps(r))
         return EXIT_OK
@@ -1232,6 +1246,13 @@ def _positive_float(text: str) -> float:
     value = _nonneg_float(text)
     if value == 0:
         raise argparse.ArgumentTypeError("must be a finite number > 0, got 0")
+    return value
+
+
+def _fraction(text: str) -> float:
+    value = _nonneg_float(text)
+    if value >= 1.0:
+        raise argparse.ArgumentTypeError(f"expected a fraction in [0, 1), got {text!r}")
     return value
 
 

@@ -102,6 +102,12 @@ class TrainConfig(RunConfig):
     # with it: the physics terms move the thrust only, not the estimate's t_f (its gradient is
     # stopped there), so that t_f is learned from the denoising loss alone
     physics_t_f_detached: bool = False
+    # the x0 physics term does not move a drawn initial state (the node-0 states of an
+    # unconditional or vehicle-only example; its gradient is stopped there). Where the states
+    # are simulated, the term's defect is what the whole simulation misses, and the estimate of
+    # where the vehicle starts was pulled to where its thrust lands: the unconditional draws'
+    # initial positions shrank to half the data's spread (docs/journal.md, session 28)
+    physics_fixed_initial_state: bool = False
     # weight of the t_f row in the denoising loss of a training step (validation stays at 1)
     t_f_weight: float = 1.0
     # t_f held below this diffusion step (NetConfig.t_f_held_below, samplers.HeldRow): examples
@@ -118,6 +124,10 @@ class TrainConfig(RunConfig):
         super().__post_init__()
         if not is_int(self.head_fit_steps, 0):
             raise UserError(f"head_fit_steps must be an integer >= 0, got {str(self.head_fit_steps)[:40]}")
+        for name in ("cond_dropout", "state_dropout"):
+            value = getattr(self, name)
+            if not (is_finite(value, 0) and value < 1):
+                raise UserError(f"{name} must be a fraction in [0, 1), got {str(value)[:40]}")
         if not is_finite(self.t_f_weight, 0):
             raise UserError(f"t_f_weight must be a finite number >= 0, got {str(self.t_f_weight)[:40]}")
         if self.t_f_held_below is not None and not is_int(self.t_f_held_below, 0, 1000):
@@ -305,6 +315,8 @@ class Trainer(TrainingRun):
             self.clip = self.scaler.clip_x0()
         self.mask = torch.as_tensor(boundary_mask(K), device=self.device)
         self.derived = torch.as_tensor(self.scaler.derived(), device=self.device)  # known in every example
+        self.initial_state = torch.zeros_like(self.mask)  # node 0's states
+        self.initial_state[:N_STATE, 0] = True
         self.t_f_entries = torch.zeros_like(self.mask)
         self.t_f_entries[TF_ROW] = True
         self.loss_rows = torch.ones(self.mask.shape[0], 1, dtype=torch.bool, device=self.device)
@@ -345,6 +357,9 @@ class Trainer(TrainingRun):
         loss = ((eps - noise) ** 2 * weight).sum() / weight.sum()
         if self.defect is not None and create_graph:  # training steps only: validation stays comparable
             x0_hat = torch.where(known, x0, self.clip((x_t - (1 - ab).sqrt() * eps) / ab.sqrt()))
+            if self.config.physics_fixed_initial_state:
+                drawn = self.initial_state[None] & ~inpainted.view(-1, 1, 1)
+                x0_hat = torch.where(drawn, x0_hat.detach(), x0_hat)
             x0_hat = self._physics_t_f(x0_hat, x0)
             weight = ab.view(-1)
             if self.config.physics_t_max is not None:

@@ -56,7 +56,7 @@ def widest_bound_vehicle() -> Problem:
 def degree_of_optimality(model, n: int = 50, seed: int = 0, steps: int | None = None,
                          conditional_seed: int | None = None, project: int = 0,
                          vehicle: bool = False, sampler: str = "ddim",
-                         guidance_below: int | None = None) -> dict[str, Any]:
+                         guidance_below: int | None = None, data: bool = False) -> dict[str, Any]:
     """MSE and its std over the samples between each sample and the local optimum reached by
     warm-starting SCvx from it, per variable over the K nodes (the paper's Table 4).
 
@@ -68,18 +68,37 @@ def degree_of_optimality(model, n: int = 50, seed: int = 0, steps: int | None = 
     on the widest-bound vehicle the optimizer then uses, not drawn unconditionally; their
     initial states are drawn as in the paper (TrajDiffuser.sample(..., boundary=False)).
 
+    `data` (paper protocol only; `model` unused): the optimizer's own solutions of problems 0..n-1
+    of root seed `seed`, drawn from the paper's distribution as the dataset is, take the samples'
+    place. That is the score of a model that draws the data exactly: a ceiling for a faithful
+    model under this protocol, since the widest-bound optimum flies another vehicle than the
+    one the data drew (docs/journal.md, session 28).
+
     `sampler`: the sampler of the conditioned samples (conditional protocol). In the paper's
     protocols a sampler other than DDIM draws in two stages: the DDIM sample poses the problem
     (its node-0 state), and the trajectory is then drawn by `sampler` for that problem, as
     `land` would draw it; the MSE is that trajectory's. `guidance_below`: the DDIM's guidance
     limit on conditioned draws (None: sampling_plan.GUIDANCE_BELOW)."""
-    if vehicle and (conditional_seed is not None or project):
-        raise ValueError("vehicle=True is a variant of the paper protocol: no conditional_seed, no projection")
+    if (vehicle or data) and (conditional_seed is not None or project):
+        raise ValueError("vehicle / data are variants of the paper protocol: no conditional_seed, no projection")
+    if data and (vehicle or sampler != "ddim"):
+        raise ValueError("data=True draws no samples: no vehicle conditioning, no sampler")
     per_var: dict[str, list[float]] = {k: [] for k in PAPER_ROWS}
     thrust_time: list[dict[str, float]] = []  # per converged case: _thrust_and_time's inputs
     statuses: dict[str, int] = {}
     first = None  # the first SampleResult, for the plan it ran
-    if conditional_seed is None:
+    if data:
+        cases = []
+        for i in range(n):
+            problem = sample_problem(seed, i)
+            if problem.infeasibility_reason() is not None:
+                continue
+            optimum = solve(problem)
+            if optimum.converged:
+                cases.append((None, optimum.trajectory.z, optimum.t_f))
+            else:
+                statuses["data_not_converged"] = statuses.get("data_not_converged", 0) + 1
+    elif conditional_seed is None:
         sample = model.sample(widest_bound_vehicle() if vehicle else None, n=n, steps=steps, seed=seed,
                               boundary=not vehicle, guidance_below=guidance_below)
         first = sample
@@ -123,8 +142,9 @@ def degree_of_optimality(model, n: int = 50, seed: int = 0, steps: int | None = 
     n_used = len(per_var["M"])
     protocol = (f"conditional on held-out seed {conditional_seed}" if conditional_seed is not None
                 else "paper (conditioned on the widest-bound vehicle, initial states drawn)" if vehicle
+                else f"paper, the data itself (the optimizer's solutions of seed {seed} as the samples)" if data
                 else "paper (unconditional, widest bounds)")
-    if sampler != "ddim" and conditional_seed is None:
+    if sampler != "ddim" and conditional_seed is None and not data:
         protocol += f"; trajectories redrawn by the {sampler} sampler for the problem each DDIM sample poses"
     return {"protocol": protocol, "sampler": sampler,
             # the plan of the first draw: in the paper protocols the DDIM draw whose samples pose

@@ -117,6 +117,7 @@ def make_report(out_dir: str | Path, budget: str = "small", model=None, progress
         step("sample quality")
         results["optimality"] = {"paper": degree_of_optimality(model, n=b["mse_n"]),
                                  "paper_vehicle": degree_of_optimality(model, n=b["mse_n"], vehicle=True),
+                                 "paper_data": degree_of_optimality(None, n=b["mse_n"], data=True),
                                  "conditional": degree_of_optimality(model, n=b["mse_n"], conditional_seed=HELDOUT_SEED),
                                  "conditional_projected": degree_of_optimality(
                                      model, n=b["mse_n"], conditional_seed=HELDOUT_SEED, project=EVAL_PROJECT)}
@@ -670,6 +671,9 @@ def _quality_section(r: dict[str, Any], out: Path) -> Section:
 
 OPTIMALITY_COLUMNS = {"paper": "paper protocol (unconditional)",
                       "paper_vehicle": "paper protocol, samples conditioned on the widest-bound vehicle",
+                      "paper_data": "paper protocol, the data itself: the optimizer's solutions of problems drawn "
+                                    "as the dataset's are, in the samples' place (a model that draws the data "
+                                    "exactly scores this)",
                       "conditional": "conditional (held-out problems)",
                       "conditional_projected": f"conditional, projected ({EVAL_PROJECT} steps)",
                       "paper_distilled": "paper protocol, each trajectory redrawn by the distilled sampler "
@@ -720,7 +724,8 @@ def _optimality_section(r: dict[str, Any]) -> Section:
                f"bounds (T<sub>max</sub> {_num(WIDEST_BOUNDS['T_max'])}: a minimum-time landing near full thrust), "
                f"while an unconditional sample flies the vehicle it drew (T<sub>max</sub> uniform in "
                f"{_num(PAPER_DISTRIBUTION.T_max[0])}–{_num(PAPER_DISTRIBUTION.T_max[1])}); the last two rows show "
-               f"the gap, which conditioning on the widest-bound vehicle narrows but does not close.")
+               f"the gap, which conditioning on the widest-bound vehicle narrows but does not close. Where the data "
+               f"itself (its column) is not below the paper's value, no model faithful to the data is.")
     return Section(f"Degree of optimality ({_paper('tab: MSE')}): sample vs the optimum warm-started from it",
                    _table(["variable", "paper MSE", *(f"{letters[k]}" for k in runs)], rows, ident="mse",
                           caption=caption, short="Degree of optimality (MSE per variable)")
