@@ -966,3 +966,21 @@ def test_physics_fixed_initial_state_stops_the_physics_gradient_at_a_drawn_initi
     (_, grad_a), (_, grad_b) = (gradient(f"i{f}", cond_dropout=0.0, state_dropout=0.0, physics_fixed_initial_state=f)
                                 for f in (False, True))
     assert torch.equal(grad_a, grad_b)
+
+
+def test_initial_state_weight_weights_only_a_drawn_initial_state(small_store, trained, tmp_path):
+    """--initial-state-weight W: node 0's states weigh W in a training step's denoising loss
+    where they are drawn (unconditional, vehicle-only examples); where every example is
+    inpainted those entries are known and the loss is the same; validation stays unweighted."""
+    def losses(name, **kw):
+        trainer = Trainer(_config(small_store, tmp_path / name, steps=20, init_from=str(trained[0]), **kw))
+        idx = torch.arange(min(16, trainer.n_train))
+        return [float(trainer.loss_on(trainer.net, trainer.train.x[idx], trainer.train.cond[idx],
+                                      torch.Generator().manual_seed(7), create_graph=graph).detach())
+                for graph in (True, False)]
+    plain, weighted = losses("a", cond_dropout=0.5), losses("b", cond_dropout=0.5, initial_state_weight=20.0)
+    assert plain[0] != weighted[0] and plain[1] == weighted[1]
+    assert losses("c", cond_dropout=0.0, state_dropout=0.0) == losses("d", cond_dropout=0.0, state_dropout=0.0,
+                                                                       initial_state_weight=20.0)
+    with pytest.raises(UserError, match="initial_state_weight"):
+        _config(small_store, tmp_path / "bad", initial_state_weight=-1.0)
