@@ -37,10 +37,10 @@ def _is_rate(x) -> bool:
     return x is not None and 0.0 <= x <= 1.0
 
 
-def _feasible_heldout(n: int) -> int:
+def _feasible_heldout(n: int, seed: int = 2) -> int:
     from trajdiffuser.problem import sample_problem
 
-    return sum(sample_problem(2, i).infeasibility_reason() is None for i in range(n))
+    return sum(sample_problem(seed, i).infeasibility_reason() is None for i in range(n))
 
 
 @pytest.mark.slow
@@ -172,13 +172,18 @@ def test_report_degree_of_optimality(small_report):
     from trajdiffuser.evaluate.paper import PAPER_MSE, WIDEST_BOUNDS
 
     opt = small_report[1]["optimality"]
-    assert set(opt) == {"paper", "paper_vehicle", "conditional", "conditional_projected", "paper_distilled",
-                        "conditional_distilled"}
+    assert set(opt) == {"paper", "paper_vehicle", "paper_data", "conditional", "conditional_projected",
+                        "paper_distilled", "conditional_distilled"}
     feasible = _feasible_heldout(_small()["mse_n"])
     for key, run in opt.items():
-        expected = feasible if key.startswith("conditional") else _small()["mse_n"]
-        assert run["n_samples"] == expected, key
-        assert sum(run["statuses"].values()) == run["n_samples"], key
+        statuses = dict(run["statuses"])
+        unsolved = statuses.pop("data_not_converged", 0)  # paper_data: problems the data has no solution of
+        if key == "paper_data":  # the seed's feasible problems, less those
+            assert run["n_samples"] + unsolved == _feasible_heldout(_small()["mse_n"], seed=0), key
+        else:
+            expected = feasible if key.startswith("conditional") else _small()["mse_n"]
+            assert run["n_samples"] == expected and not unsolved, key
+        assert sum(statuses.values()) == run["n_samples"], key
         assert run["n_converged"] == run["statuses"].get("converged", 0) <= run["n_samples"], key
         assert list(run["table"]) == list(PAPER_MSE), key
         for name, row in run["table"].items():
@@ -318,13 +323,9 @@ def test_the_problem_a_sample_poses_has_no_roll_rate():
     assert posed.T_max == WIDEST_BOUNDS["T_max"] and posed.delta_max_deg == WIDEST_BOUNDS["delta_max_deg"]
 
 
-def test_the_thrust_and_time_beside_the_mse_are_those_of_the_sample_and_its_optimum(monkeypatch):
-    """Known arrays through degree_of_optimality: samples flying |T| = 5 = |(3, 4, 0)| at t_f 4
-    and 3, their optimum |T| = 10 = |(6, 8, 0)| at t_f 2. Each figure is checked exactly, so
-    rows, sides and the ratio's direction cannot be swapped unseen."""
-    from types import SimpleNamespace
-
-    from trajdiffuser.evaluate import paper
+def _known_thrust_pair() -> tuple[np.ndarray, np.ndarray]:
+    """A trajectory at problem 1 of seed 0's initial state flying T = (3, 4, 0) (|T| 5) and its
+    'optimum' flying (6, 8, 0) (|T| 10): MSE Tz 9, Tx 16, Ty 0."""
     from trajdiffuser.problem import sample_problem
 
     p = sample_problem(0, 1)
@@ -333,6 +334,18 @@ def test_the_thrust_and_time_beside_the_mse_are_those_of_the_sample_and_its_opti
     z[14:17, :] = np.array([3.0, 4.0, 0.0])[:, None]
     optimum = z.copy()
     optimum[14:17, :] = np.array([6.0, 8.0, 0.0])[:, None]
+    return z, optimum
+
+
+def test_the_thrust_and_time_beside_the_mse_are_those_of_the_sample_and_its_optimum(monkeypatch):
+    """Known arrays through degree_of_optimality: samples flying |T| = 5 = |(3, 4, 0)| at t_f 4
+    and 3, their optimum |T| = 10 = |(6, 8, 0)| at t_f 2. Each figure is checked exactly, so
+    rows, sides and the ratio's direction cannot be swapped unseen."""
+    from types import SimpleNamespace
+
+    from trajdiffuser.evaluate import paper
+
+    z, optimum = _known_thrust_pair()
     drawn = SimpleNamespace(z=np.stack([z, z]), t_f=np.array([4.0, 3.0]), sampler="ddim", steps=20, spacing=1.5,
                             guidance=0.0, guidance_below=None)
     model = SimpleNamespace(sample=lambda *args, **kwargs: drawn)
@@ -382,14 +395,8 @@ def test_the_data_protocol_puts_the_optimizers_solutions_in_the_samples_place(mo
     from types import SimpleNamespace
 
     from trajdiffuser.evaluate import paper
-    from trajdiffuser.problem import sample_problem
 
-    p = sample_problem(0, 1)
-    z = np.zeros((17, p.K))
-    z[:14, :] = np.array([*p.r0, *p.v0, *p.q0, 0.0, *p.omega0[1:], p.m_wet])[:, None]
-    z[14:17, :] = np.array([3.0, 4.0, 0.0])[:, None]
-    optimum = z.copy()
-    optimum[14:17, :] = np.array([6.0, 8.0, 0.0])[:, None]
+    z, optimum = _known_thrust_pair()
     posed = []
 
     def fake_solve(problem, warm_start=None):

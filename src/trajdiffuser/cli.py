@@ -598,13 +598,6 @@ def _add_train(sub, fmt) -> None:
     p.add_argument("--physics-t-f-detached", action="store_const", const=True,
                    help="with --physics-estimate-t-f: the physics terms move the thrust only, not the estimate's "
                         "t_f (learned from the denoising loss alone)")
-    p.add_argument("--initial-state-weight", type=_nonneg_float, metavar="W",
-                   help="weight of a drawn initial state (node 0 of unconditional and vehicle-only examples) "
-                        "in the denoising loss (default 1)")
-    p.add_argument("--physics-fixed-initial-state", action="store_const", const=True,
-                   help="the x0 physics term does not move a drawn initial state (unconditional and "
-                        "vehicle-only examples): where the vehicle starts is the data's, not what its thrust "
-                        "lands from")
     p.add_argument("--t-f-held-below", type=_int_in(0, 1000), metavar="T",
                    help="t_f drawn down to diffusion step T and then held by the samplers: trained with t_f "
                         "clean below T, so the low-noise steps refine the thrust for it (default: the "
@@ -640,9 +633,7 @@ def cmd_train(args: argparse.Namespace) -> int:
              "omega_from_torque": args.omega_from_torque, "states_from_thrust": args.states_from_thrust,
              "physics_estimate_t_f": args.physics_estimate_t_f, "t_f_weight": args.t_f_weight,
              "physics_t_f_detached": args.physics_t_f_detached, "t_f_held_below": args.t_f_held_below,
-             "t_f_head": args.t_f_head, "cond_dropout": args.cond_dropout,
-             "physics_fixed_initial_state": args.physics_fixed_initial_state,
-             "initial_state_weight": args.initial_state_weight}
+             "t_f_head": args.t_f_head, "cond_dropout": args.cond_dropout}
     # on --resume an option left out is the run's own (one given differently is refused, but --steps)
     saved = saved_settings(args.out, RESUME_TAKES) if args.resume else {}
     config = TrainConfig(data=args.data, out=args.out, device=args.device,

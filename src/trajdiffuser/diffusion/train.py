@@ -102,20 +102,8 @@ class TrainConfig(RunConfig):
     # with it: the physics terms move the thrust only, not the estimate's t_f (its gradient is
     # stopped there), so that t_f is learned from the denoising loss alone
     physics_t_f_detached: bool = False
-    # the x0 physics term does not move a drawn initial state (the node-0 states of an
-    # unconditional or vehicle-only example; its gradient is stopped there). Where the states
-    # are simulated, the term's defect is what the whole simulation misses, and the estimate of
-    # where the vehicle starts was pulled to where its thrust lands: the unconditional draws'
-    # initial positions shrank to half the data's spread (docs/journal.md, session 28)
-    physics_fixed_initial_state: bool = False
     # weight of the t_f row in the denoising loss of a training step (validation stays at 1)
     t_f_weight: float = 1.0
-    # weight of a drawn initial state (node 0's states where nothing is inpainted: unconditional
-    # and vehicle-only examples) in the denoising loss of a training step. Beside the physics
-    # terms, whose gradients are ~10x the denoising loss's, those 14 entries of a tenth of the
-    # examples were not learned: the unconditional draws' initial positions had half the data's
-    # spread (docs/journal.md, session 28)
-    initial_state_weight: float = 1.0
     # t_f held below this diffusion step (NetConfig.t_f_held_below, samplers.HeldRow): examples
     # drawn below it see their t_f clean, a known entry, as the samplers hold it there. None:
     # the initial model's (a new one: 0, never held)
@@ -136,9 +124,6 @@ class TrainConfig(RunConfig):
                 raise UserError(f"{name} must be a fraction in [0, 1), got {str(value)[:40]}")
         if not is_finite(self.t_f_weight, 0):
             raise UserError(f"t_f_weight must be a finite number >= 0, got {str(self.t_f_weight)[:40]}")
-        if not is_finite(self.initial_state_weight, 0):
-            raise UserError(f"initial_state_weight must be a finite number >= 0, got "
-                            f"{str(self.initial_state_weight)[:40]}")
         if self.t_f_held_below is not None and not is_int(self.t_f_held_below, 0, 1000):
             raise UserError(f"t_f_held_below must be an integer in [0, 1000], got {str(self.t_f_held_below)[:40]}")
         w, t_max = self.physics, self.physics_t_max
@@ -324,8 +309,6 @@ class Trainer(TrainingRun):
             self.clip = self.scaler.clip_x0()
         self.mask = torch.as_tensor(boundary_mask(K), device=self.device)
         self.derived = torch.as_tensor(self.scaler.derived(), device=self.device)  # known in every example
-        self.initial_state = torch.zeros_like(self.mask)  # node 0's states
-        self.initial_state[:N_STATE, 0] = True
         self.t_f_entries = torch.zeros_like(self.mask)
         self.t_f_entries[TF_ROW] = True
         self.loss_rows = torch.ones(self.mask.shape[0], 1, dtype=torch.bool, device=self.device)
@@ -363,15 +346,9 @@ class Trainer(TrainingRun):
         weight = ((~known) & self.loss_rows[None]).float()
         if create_graph and self.config.t_f_weight != 1.0:
             weight = torch.cat([weight[:, :TF_ROW], weight[:, TF_ROW:] * self.config.t_f_weight], dim=1)
-        if create_graph and self.config.initial_state_weight != 1.0:
-            drawn = self.initial_state[None] & ~known
-            weight = torch.where(drawn, weight * self.config.initial_state_weight, weight)
         loss = ((eps - noise) ** 2 * weight).sum() / weight.sum()
         if self.defect is not None and create_graph:  # training steps only: validation stays comparable
             x0_hat = torch.where(known, x0, self.clip((x_t - (1 - ab).sqrt() * eps) / ab.sqrt()))
-            if self.config.physics_fixed_initial_state:
-                drawn = self.initial_state[None] & ~inpainted.view(-1, 1, 1)
-                x0_hat = torch.where(drawn, x0_hat.detach(), x0_hat)
             x0_hat = self._physics_t_f(x0_hat, x0)
             weight = ab.view(-1)
             if self.config.physics_t_max is not None:
