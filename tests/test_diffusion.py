@@ -932,17 +932,21 @@ def test_a_t_f_head_added_in_a_fine_tune_starts_from_a_fit_of_the_data_s_t_f(sma
 
 def test_cond_dropout_sets_the_share_of_unconditional_examples(small_store, tmp_path):
     """--cond-dropout P: about P of a step's examples see no condition and nothing inpainted
-    (the paper's unconditional model); P = 0 conditions them all; P outside [0, 1) is refused,
-    by the config and by the CLI (exit 2)."""
+    (the paper's unconditional model); P outside (0, 1) is refused, by the config and by the CLI
+    (exit 2): at 0 nothing would train the null condition guidance reads. The CLI's value
+    reaches the run's config."""
     cond = torch.ones(4000, 8)
-    for p in (0.0, 0.4):
+    for p in (0.05, 0.4):
         trainer = Trainer(_config(small_store, tmp_path / f"p{p}", cond_dropout=p))
         c, inpainted = trainer._dropped(cond, torch.Generator().manual_seed(0))
         unconditional = ~c.bool().any(dim=1)
         assert abs(float(unconditional.float().mean()) - p) < 0.03
         assert not inpainted[unconditional].any()
-    for bad in (1.0, -0.1, float("nan")):
+    for bad in (0.0, 1.0, -0.1, float("nan")):
         with pytest.raises(UserError, match="cond_dropout"):
             _config(small_store, tmp_path / "bad", cond_dropout=bad)
     assert main(["train", "--data", str(small_store.path), "--out", str(tmp_path / "cli"), "--cond-dropout", "1"]) == 2
+    assert main(["train", "--data", str(small_store.path), "--out", str(tmp_path / "cli"), "--cond-dropout", "0.3",
+                 "--steps", "1", "--batch", "4"]) == 0
+    assert json.loads((tmp_path / "cli" / "model.json").read_text())["train"]["config"]["cond_dropout"] == 0.3
 

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from trajdiffuser.cli import main
+from trajdiffuser.errors import UserError
 
 
 # ---------------------------------------------------------------------------------------
@@ -176,13 +177,14 @@ def test_report_degree_of_optimality(small_report):
                         "paper_distilled", "conditional_distilled"}
     feasible = _feasible_heldout(_small()["mse_n"])
     for key, run in opt.items():
-        statuses = dict(run["statuses"])
-        unsolved = statuses.pop("data_not_converged", 0)  # paper_data: problems the data has no solution of
-        if key == "paper_data":  # the seed's feasible problems, less those
-            assert run["n_samples"] + unsolved == _feasible_heldout(_small()["mse_n"], seed=0), key
+        statuses = run["statuses"]
+        if key == "paper_data":  # the samples: the seed's problems the optimizer solves
+            data = run["data"]["statuses"]
+            assert sum(data.values()) == run["data"]["n_problems"] == _small()["mse_n"], key
+            assert run["n_samples"] == data.get("converged", 0) <= _feasible_heldout(_small()["mse_n"], seed=0), key
         else:
             expected = feasible if key.startswith("conditional") else _small()["mse_n"]
-            assert run["n_samples"] == expected and not unsolved, key
+            assert run["n_samples"] == expected and run["data"] is None, key
         assert sum(statuses.values()) == run["n_samples"], key
         assert run["n_converged"] == run["statuses"].get("converged", 0) <= run["n_samples"], key
         assert list(run["table"]) == list(PAPER_MSE), key
@@ -389,32 +391,50 @@ def test_a_two_stage_draw_poses_the_problem_with_ddim_and_draws_the_trajectory_f
 
 
 def test_the_data_protocol_puts_the_optimizers_solutions_in_the_samples_place(monkeypatch):
-    """--protocol paper-data: each problem of the seed is solved as the dataset solves it, and
-    that solution is the 'sample' whose MSE to the widest-bound optimum counts. Known arrays:
-    the data flies T = (3, 4, 0), the widest-bound optimum (6, 8, 0), so Tz / Tx MSE 9 / 16."""
+    """--protocol paper-data: each problem of the seed is solved as `generate` solves it (the
+    seed's own problems, the dataset's settings), and each solution is the 'sample' whose MSE to
+    the widest-bound optimum counts. Known arrays: the data flies T = (3, 4, 0), the widest-bound
+    optimum (6, 8, 0), so Tz / Tx MSE 9 / 16. Seed 11's problem 2 is infeasible."""
     from types import SimpleNamespace
 
+    import trajdiffuser.optimizer as optimizer
+    from trajdiffuser.dataset import GenerateConfig
     from trajdiffuser.evaluate import paper
+    from trajdiffuser.problem import sample_problem
 
     z, optimum = _known_thrust_pair()
-    posed = []
+    seed, n = 11, 4
+    cold, warm = [], []
 
-    def fake_solve(problem, warm_start=None):
-        widest = problem.T_max == paper.WIDEST_BOUNDS["T_max"] and warm_start is not None
-        posed.append(widest)
-        if widest:
-            np.testing.assert_array_equal(warm_start.z, z)  # warm-started from the data's solution
-        return SimpleNamespace(status="converged", converged=True, t_f=2.0 if widest else 3.0,
-                               trajectory=SimpleNamespace(z=optimum if widest else z))
+    def fake_solve(problem, warm_start=None, settings=None):
+        if warm_start is None:  # the data's solve
+            cold.append((problem, settings))
+            ok = problem.infeasibility_reason() is None
+            return SimpleNamespace(status="converged" if ok else "infeasible", converged=ok, iterations=3,
+                                   t_f=3.0, trajectory=SimpleNamespace(z=z))
+        warm.append(problem)
+        np.testing.assert_array_equal(warm_start.z, z)  # warm-started from the data's solution
+        return SimpleNamespace(status="converged", converged=True, iterations=2, t_f=2.0,
+                               trajectory=SimpleNamespace(z=optimum))
 
     monkeypatch.setattr(paper, "solve", fake_solve)
-    r = paper.degree_of_optimality(None, n=3, seed=0, data=True)
-    assert "data itself" in r["protocol"] and r["sample_plan"] is None
-    assert r["n_samples"] == r["n_converged"] == sum(posed) == len(posed) - sum(posed)
+    monkeypatch.setattr(optimizer, "solve", fake_solve)  # the route the dataset's records take
+    r = paper.degree_of_optimality(None, n=n, seed=seed, data=True)
+    assert [p.to_dict() for p, _ in cold] == [sample_problem(seed, i).to_dict() for i in range(n)]
+    limit = GenerateConfig(n=1, seed=0, out="").time_limit_s
+    assert all(settings.time_limit_s == limit for _, settings in cold)
+    assert r["data"] == {"root_seed": seed, "n_problems": n, "statuses": {"converged": 3, "infeasible": 1}}
+    assert len(warm) == r["n_samples"] == r["n_converged"] == 3 and r["statuses"] == {"converged": 3}
+    assert all(p.T_max == paper.WIDEST_BOUNDS["T_max"] for p in warm)
+    assert "data itself" in r["protocol"] and r["sample_plan"] is None and r["sampler"] is None
     assert (r["table"]["Tz"]["mse"], r["table"]["Tx"]["mse"], r["table"]["Ty"]["mse"]) == (9.0, 16.0, 0.0)
     assert r["thrust_and_time"]["t_f_ratio_median"] == 1.5
-    with pytest.raises(ValueError):
-        paper.degree_of_optimality(None, n=3, data=True, vehicle=True)
+    for wrong in ({"vehicle": True}, {"steps": 5}, {"guidance_below": 100}, {"sampler": "distilled"},
+                  {"project": 2}):
+        with pytest.raises(UserError, match="paper"):
+            paper.degree_of_optimality(None, n=n, data=True, **wrong)
+    with pytest.raises(UserError, match="no model"):
+        paper.degree_of_optimality(object(), n=n, data=True)
 
 
 def test_evaluate_optimality_paper_data_cli(capsys):
@@ -422,5 +442,9 @@ def test_evaluate_optimality_paper_data_cli(capsys):
                  "--json"]) == 0
     r = json.loads(capsys.readouterr().out)
     assert "data itself" in r["protocol"] and 1 <= r["n_converged"] <= r["n_samples"] <= 2
-    assert main(["evaluate", "optimality", "--protocol", "paper-data", "--sampler", "distilled"]) == 2
-    assert "paper-data draws no samples" in capsys.readouterr().err
+    assert r["data"]["root_seed"] == 20261399 and sum(r["data"]["statuses"].values()) == 2
+    for wrong in (["--sampler", "distilled"], ["--steps", "5"], ["--guidance-below", "100"],
+                  ["--model", "src/trajdiffuser/models/default"]):
+        assert main(["evaluate", "optimality", "--protocol", "paper-data", *wrong]) == 2, wrong
+        err = capsys.readouterr().err
+        assert "paper-data" in err and len(err.strip().splitlines()) == 1, wrong

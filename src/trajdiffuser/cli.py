@@ -593,8 +593,9 @@ def _add_train(sub, fmt) -> None:
     p.add_argument("--t-f-weight", type=_nonneg_float, metavar="W",
                    help="weight of the t_f row in the denoising loss (default 1)")
     p.add_argument("--cond-dropout", type=_fraction, metavar="P",
-                   help="fraction of the examples trained without their condition: the paper's unconditional "
-                        "model, and classifier-free guidance's second term (default 0.1)")
+                   help="fraction in (0, 1) of the examples trained without their condition: the paper's "
+                        "unconditional model, and classifier-free guidance's second term (default 0.1; a model "
+                        "of part of the trajectory, e.g. drag3dof, has no condition and ignores it)")
     p.add_argument("--physics-t-f-detached", action="store_const", const=True,
                    help="with --physics-estimate-t-f: the physics terms move the thrust only, not the estimate's "
                         "t_f (learned from the denoising loss alone)")
@@ -830,8 +831,10 @@ def _add_evaluate(sub, fmt) -> None:
     o.add_argument("--model", type=_nonempty, metavar="MODEL_DIR", help="model directory (default: the shipped model)")
     o.add_argument("--protocol", choices=("paper", "paper-vehicle", "paper-data", "conditional"), default="paper",
                    help="default paper")
-    o.add_argument("--n", type=_positive_int, default=50, help="samples (default 50, the paper's)")
-    o.add_argument("--seed", type=_seed, default=0, help="sampling seed (default 0)")
+    o.add_argument("--n", type=_positive_int, default=50,
+                   help="samples (default 50, the paper's); paper-data: problems, of which those the optimizer "
+                        "solves are the samples")
+    o.add_argument("--seed", type=_seed, default=0, help="sampling seed (default 0); paper-data: the problems' root seed")
     o.add_argument("--heldout-seed", type=_seed, default=2, help="conditional: problems' root seed (default 2)")
     o.add_argument("--steps", type=_positive_int, help="DDIM steps (default: the sampler's)")
     o.add_argument("--sampler", choices=MODEL_SAMPLER_NAMES, default="ddim",
@@ -850,9 +853,8 @@ def cmd_evaluate_optimality(args: argparse.Namespace) -> int:
     conditional, data = args.protocol == "conditional", args.protocol == "paper-data"
     if args.project and not conditional:
         raise UserError("--project needs --protocol conditional (a projection needs the problem's boundary values)")
-    if data and (args.model or args.steps or args.sampler != "ddim" or args.guidance_below is not None):
-        raise UserError("--protocol paper-data draws no samples: --model, --steps, --sampler and --guidance-below "
-                        "do not apply")
+    if data and args.model:  # before loading one (the library refuses the other options)
+        raise UserError("--protocol paper-data draws no samples: --model does not apply")
     model = None if data else TrajDiffuser.load(args.model)
     r = degree_of_optimality(model, n=args.n, seed=args.seed, steps=args.steps,
                              conditional_seed=args.heldout_seed if conditional else None,
@@ -864,6 +866,8 @@ def cmd_evaluate_optimality(args: argparse.Namespace) -> int:
     rows = [(name, f"{v['mse']:.4f} +- {v['std']:.4f}  (paper {v['paper_mse']:g})  "
                    f"{'below' if v['below_paper'] else 'NOT below'}") if v["mse"] is not None else (name, "-")
             for name, v in r["table"].items()]
+    if r["data"] is not None:
+        rows.append(("data", f"{r['n_samples']} of {r['data']['n_problems']} problems solved {r['data']['statuses']}"))
     rows.append(("converged", f"{r['n_converged']} of {r['n_samples']} {r['statuses']}"))
     tt = r["thrust_and_time"]  # where the thrust rows' MSE comes from
     rows.append(("mean |T|, t_f", "-" if tt is None else

@@ -11,6 +11,7 @@ import dataclasses
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from collections.abc import Iterable
 from typing import Any, Callable
 
 from .. import __version__
@@ -124,12 +125,17 @@ def pending_tasks(store: TrajectoryStore, config: GenerateConfig) -> list[Task]:
     (their worker died: solved again, each overwriting its row; see store.done_indices), cold
     (a source of initial guesses adds them)."""
     done = set(store.done_indices().tolist())
+    return config_tasks(config, [i for i in range(config.n) if i not in done])
+
+
+def config_tasks(config: GenerateConfig, indices: Iterable[int]) -> list[Task]:
+    """The tasks of problems `indices` of config.seed, each solved as `generate` solves it (the
+    one place a record's problem and settings are made; records.solve_task runs one)."""
     identity = store_identity(config)
     settings = {**identity["settings"], "time_limit_s": config.time_limit_s}
     stc = identity["problem_template"]["stc_aoa"]
     drag = identity["settings"] if config.dynamics == "drag3dof" else None
-    return [Task(config.seed, i, identity["distribution"], settings, stc, config.K, drag)
-            for i in range(config.n) if i not in done]
+    return [Task(config.seed, i, identity["distribution"], settings, stc, config.K, drag) for i in indices]
 
 
 def generate(config: GenerateConfig, progress: ProgressFn | None = None, task_fn=None,

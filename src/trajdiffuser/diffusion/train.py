@@ -118,10 +118,13 @@ class TrainConfig(RunConfig):
         super().__post_init__()
         if not is_int(self.head_fit_steps, 0):
             raise UserError(f"head_fit_steps must be an integer >= 0, got {str(self.head_fit_steps)[:40]}")
-        for name in ("cond_dropout", "state_dropout"):
-            value = getattr(self, name)
-            if not (is_finite(value, 0) and value < 1):
-                raise UserError(f"{name} must be a fraction in [0, 1), got {str(value)[:40]}")
+        # unconditional examples > 0: classifier-free guidance (on by default) and unconditional
+        # draws read the network's null condition, which only they train
+        if not (is_finite(self.cond_dropout, 0) and 0 < self.cond_dropout < 1):
+            raise UserError(f"cond_dropout must be a fraction in (0, 1) (guidance and unconditional draws "
+                            f"need unconditional examples), got {str(self.cond_dropout)[:40]}")
+        if not (is_finite(self.state_dropout, 0) and self.state_dropout < 1):
+            raise UserError(f"state_dropout must be a fraction in [0, 1), got {str(self.state_dropout)[:40]}")
         if not is_finite(self.t_f_weight, 0):
             raise UserError(f"t_f_weight must be a finite number >= 0, got {str(self.t_f_weight)[:40]}")
         if self.t_f_held_below is not None and not is_int(self.t_f_held_below, 0, 1000):

@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from ..errors import UserError
 from ..layout import CONTROL, Trajectory
 from ..optimizer import solve
 from ..problem import Problem, sample_problem
@@ -68,11 +69,12 @@ def degree_of_optimality(model, n: int = 50, seed: int = 0, steps: int | None = 
     on the widest-bound vehicle the optimizer then uses, not drawn unconditionally; their
     initial states are drawn as in the paper (TrajDiffuser.sample(..., boundary=False)).
 
-    `data` (paper protocol only; `model` unused): the optimizer's own solutions of problems 0..n-1
-    of root seed `seed`, drawn from the paper's distribution as the dataset is, take the samples'
-    place. That is the score of a model that draws the data exactly: a ceiling for a faithful
-    model under this protocol, since the widest-bound optimum flies another vehicle than the
-    one the data drew (docs/journal.md, session 28).
+    `data` (paper protocol only; `model` None): the optimizer's own solutions of problems 0..n-1
+    of root seed `seed` (the paper's distribution), solved as `generate` solves a dataset's
+    records, take the samples' place; the result's "data" says how each problem was solved. That
+    is the expected score of a model that draws the data exactly (an estimate with sampling error
+    at this n), since the widest-bound optimum flies another vehicle than the one the data drew
+    (docs/journal.md, session 28).
 
     `sampler`: the sampler of the conditioned samples (conditional protocol). In the paper's
     protocols a sampler other than DDIM draws in two stages: the DDIM sample poses the problem
@@ -80,24 +82,19 @@ def degree_of_optimality(model, n: int = 50, seed: int = 0, steps: int | None = 
     `land` would draw it; the MSE is that trajectory's. `guidance_below`: the DDIM's guidance
     limit on conditioned draws (None: sampling_plan.GUIDANCE_BELOW)."""
     if (vehicle or data) and (conditional_seed is not None or project):
-        raise ValueError("vehicle / data are variants of the paper protocol: no conditional_seed, no projection")
-    if data and (vehicle or sampler != "ddim"):
-        raise ValueError("data=True draws no samples: no vehicle conditioning, no sampler")
+        raise UserError("the paper-vehicle and paper-data protocols are variants of the paper protocol: "
+                        "no held-out problems, no projection")
+    if data and (model is not None or vehicle or sampler != "ddim" or steps is not None
+                 or guidance_below is not None):
+        raise UserError("the paper-data protocol draws no samples: no model, vehicle, sampler, steps or "
+                        "guidance limit applies")
     per_var: dict[str, list[float]] = {k: [] for k in PAPER_ROWS}
     thrust_time: list[dict[str, float]] = []  # per converged case: _thrust_and_time's inputs
-    statuses: dict[str, int] = {}
+    statuses: dict[str, int] = {}  # of the warm-started re-solves, one per case
     first = None  # the first SampleResult, for the plan it ran
+    data_statuses: dict[str, int] | None = None  # data: how each problem of the seed was solved
     if data:
-        cases = []
-        for i in range(n):
-            problem = sample_problem(seed, i)
-            if problem.infeasibility_reason() is not None:
-                continue
-            optimum = solve(problem)
-            if optimum.converged:
-                cases.append((None, optimum.trajectory.z, optimum.t_f))
-            else:
-                statuses["data_not_converged"] = statuses.get("data_not_converged", 0) + 1
+        cases, data_statuses = _data_cases(n, seed)
     elif conditional_seed is None:
         sample = model.sample(widest_bound_vehicle() if vehicle else None, n=n, steps=steps, seed=seed,
                               boundary=not vehicle, guidance_below=guidance_below)
@@ -146,16 +143,36 @@ def degree_of_optimality(model, n: int = 50, seed: int = 0, steps: int | None = 
                 else "paper (unconditional, widest bounds)")
     if sampler != "ddim" and conditional_seed is None and not data:
         protocol += f"; trajectories redrawn by the {sampler} sampler for the problem each DDIM sample poses"
-    return {"protocol": protocol, "sampler": sampler,
+    return {"protocol": protocol, "sampler": None if data else sampler,
             # the plan of the first draw: in the paper protocols the DDIM draw whose samples pose
             # the problems (redrawn by `sampler` where it is another)
             "sample_plan": None if first is None else {"sampler": first.sampler, "steps": first.steps,
                                                 "spacing": first.spacing, "guidance": first.guidance,
                                                 "guidance_below": first.guidance_below},
             "n_samples": len(cases), "n_converged": n_used, "statuses": statuses, "table": table,
+            # data: the seed's problems, solved as `generate` solves them; the converged ones are the samples
+            "data": None if data_statuses is None else {"root_seed": seed, "n_problems": n,
+                                                        "statuses": data_statuses},
             "project_iterations": project,
             "thrust_and_time": _thrust_and_time(thrust_time),
             "all_below_paper": bool(n_used and all(r["below_paper"] for r in table.values()))}
+
+
+def _data_cases(n: int, seed: int) -> tuple[list, dict[str, int]]:
+    """(None, z, t_f) of the optimizer's solution of each of problems 0..n-1 of root seed `seed`
+    that converges, solved as `generate` solves a dataset's records (its distribution, settings
+    and time limit: dataset.generate.config_tasks), and the statuses of all n."""
+    from ..dataset.generate import GenerateConfig, config_tasks
+    from ..dataset.records import STATUS_NAMES, solve_task
+
+    cases, statuses = [], {}
+    for task in config_tasks(GenerateConfig(n=n, seed=seed, out=""), range(n)):
+        record = solve_task(task)
+        status = STATUS_NAMES[int(record["status"])]
+        statuses[status] = statuses.get(status, 0) + 1
+        if status == "converged":
+            cases.append((None, np.asarray(record["z"]), float(record["t_f"])))
+    return cases, statuses
 
 
 def _thrust_and_time(cases: list[dict[str, float]]) -> dict[str, Any] | None:

@@ -671,9 +671,9 @@ def _quality_section(r: dict[str, Any], out: Path) -> Section:
 
 OPTIMALITY_COLUMNS = {"paper": "paper protocol (unconditional)",
                       "paper_vehicle": "paper protocol, samples conditioned on the widest-bound vehicle",
-                      "paper_data": "paper protocol, the data itself: the optimizer's solutions of problems drawn "
-                                    "as the dataset's are, in the samples' place (a model that draws the data "
-                                    "exactly scores this)",
+                      "paper_data": "paper protocol, the data itself: the optimizer's solutions of problems of "
+                                    "the paper's distribution, solved as the dataset's are, in the samples' place "
+                                    "(what a model that draws the data exactly is expected to score)",
                       "conditional": "conditional (held-out problems)",
                       "conditional_projected": f"conditional, projected ({EVAL_PROJECT} steps)",
                       "paper_distilled": "paper protocol, each trajectory redrawn by the distilled sampler "
@@ -714,9 +714,14 @@ def _optimality_section(r: dict[str, Any]) -> Section:
                  *(pair(run, "thrust_norm_sample_mean", "thrust_norm_optimum_mean") for run in runs.values())])
     rows.append([_H("mean t<sub>f</sub>: samples / optima"), "",
                  *(pair(run, "t_f_sample_mean", "t_f_optimum_mean") for run in runs.values())])
-    protocols = "".join(f"<li><b>{letters[key]}</b>: {html.escape(OPTIMALITY_COLUMNS[key])}; {run['n_converged']} of "
-                        f"{run['n_samples']} samples re-converged ({_statuses(run['statuses'])}).</li>"
-                        for key, run in runs.items())
+    def solved(run: dict) -> str:  # the data protocol: how the seed's problems were solved
+        d = run.get("data")
+        return "" if d is None else (f"the optimizer solved {run['n_samples']} of the seed's {d['n_problems']} "
+                                     f"problems ({_statuses(d['statuses'])}); ")
+
+    protocols = "".join(f"<li><b>{letters[key]}</b>: {html.escape(OPTIMALITY_COLUMNS[key])}; {solved(run)}"
+                        f"{run['n_converged']} of {run['n_samples']} samples re-converged "
+                        f"({_statuses(run['statuses'])}).</li>" for key, run in runs.items())
     caption = (f"Degree of optimality, as in {_paper('tab: MSE')}: mean squared error over the K nodes between a "
                f"sample and the local optimum SCvx reaches warm-started from it, per variable (the paper's names), "
                f"averaged over the re-converged samples, for each protocol A–{letters[list(runs)[-1]]} below. "
@@ -724,8 +729,10 @@ def _optimality_section(r: dict[str, Any]) -> Section:
                f"bounds (T<sub>max</sub> {_num(WIDEST_BOUNDS['T_max'])}: a minimum-time landing near full thrust), "
                f"while an unconditional sample flies the vehicle it drew (T<sub>max</sub> uniform in "
                f"{_num(PAPER_DISTRIBUTION.T_max[0])}–{_num(PAPER_DISTRIBUTION.T_max[1])}); the last two rows show "
-               f"the gap, which conditioning on the widest-bound vehicle narrows but does not close. Where the data "
-               f"itself (its column) is not below the paper's value, no model faithful to the data is.")
+               f"the gap, which conditioning on the widest-bound vehicle narrows but does not close. The data "
+               f"itself (its column) is what a model that draws the data exactly is expected to score: where it is "
+               f"not below the paper's value, a faithful model is not expected to be either (an estimate over the "
+               f"re-converged cases, with their sampling error).")
     return Section(f"Degree of optimality ({_paper('tab: MSE')}): sample vs the optimum warm-started from it",
                    _table(["variable", "paper MSE", *(f"{letters[k]}" for k in runs)], rows, ident="mse",
                           caption=caption, short="Degree of optimality (MSE per variable)")
