@@ -116,7 +116,7 @@ $(STAMP): pyproject.toml constraints.txt src/trajdiffuser/optimizer/kernels.py
 	@touch $(STAMP)
 
 demo: install
-	$(VENV)/bin/trajdiffuser demo --out out/demo
+	$(VENV)/bin/trajdiffuser demo --out out/demo --overwrite
 
 test: install
 	$(PY) -m pytest -q

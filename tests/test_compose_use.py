@@ -389,7 +389,7 @@ def test_cli_sample_with_compose_and_mcmc(tmp_path, capsys):
     assert report["compose"] == "negation(1.3*model, 0.3*stc_aoa)" and report["sampler"] == "mala"
     assert 0 <= report["mcmc"]["mean_accept"] <= 1
     assert np.load(out)["z"].shape == (3, 17, 20)
-    assert main(["sample", "--n", "2", "--compose", "product:warp", "--out", str(out)]) == 2
+    assert main(["sample", "--n", "2", "--compose", "product:warp", "--out", str(tmp_path / "t.npz")]) == 2
     assert "term 'warp' is not known" in capsys.readouterr().err
 
 

@@ -283,3 +283,55 @@ def test_a_huge_unknown_key_is_not_echoed(tmp_path, problem_file, capsys):
     path = tmp_path / "p.json"
     path.write_text(json.dumps(doc))
     fails(capsys, ["solve", path], "not a known field", max_line=600)  # the allowed fields are listed
+
+
+# --- finished results -------------------------------------------------------------------
+
+def test_a_finished_result_is_not_replaced_without_overwrite(tmp_path, problem_file, capsys):
+    """Each command that writes a result refuses, before any work, one that exists (a file) or
+    a folder that holds anything; --overwrite replaces it."""
+    sol, samples, landing = tmp_path / "sol.npz", tmp_path / "s.npz", tmp_path / "land"
+    commands = [(["solve", problem_file, "--out", sol], sol),
+                (["sample", "--problem", problem_file, "--n", "1", "--out", samples], samples),
+                (["land", problem_file, "--out", landing], landing / "report.json")]
+    for argv, written in commands:
+        assert main([str(a) for a in argv]) == 0, argv
+        capsys.readouterr()
+        before = written.read_bytes()
+        fails(capsys, argv, "--overwrite")
+        assert written.read_bytes() == before, argv  # untouched
+        assert main([str(a) for a in argv + ["--overwrite"]]) == 0, argv
+        capsys.readouterr()
+    (tmp_path / "notes").mkdir()
+    (tmp_path / "notes" / "mine.txt").write_text("not this tool's")
+    for argv in (["demo", "--out", tmp_path / "notes"], ["report", "--out", tmp_path / "notes"],
+                 ["evaluate", "samples", "--data", tmp_path, "--out", tmp_path / "notes"],
+                 ["evaluate", "compose", "--out", tmp_path / "notes"]):
+        fails(capsys, argv, "holds earlier results")
+    assert (tmp_path / "notes" / "mine.txt").read_text() == "not this tool's"
+    (tmp_path / "empty").mkdir()  # an empty folder is no result: written into
+    assert main(["solve", str(problem_file), "--out", str(tmp_path / "empty" / "a.npz")]) == 0
+
+
+def test_duplicate_keys_in_a_problem_file_are_refused(tmp_path, problem_file, capsys):
+    text = problem_file.read_text()
+    dup = tmp_path / "dup.json"
+    dup.write_text(text.replace("{", '{"T_max": 3.0, ', 1))  # json would keep the later one silently
+    fails(capsys, ["solve", dup], "T_max", "twice")
+
+
+@pytest.mark.parametrize("field,value", [("K", 10**9), ("emb_dim", 10**8), ("dims", [10**7, 64, 128])])
+def test_a_model_json_asking_for_a_huge_network_is_refused_before_it_is_built(tmp_path, problem_file, capsys,
+                                                                          field, value):
+    import shutil
+
+    from trajdiffuser.diffusion.checkpoint import SHIPPED_MODEL
+
+    model = tmp_path / "model"
+    shutil.copytree(SHIPPED_MODEL, model)
+    doc = json.loads((model / "model.json").read_text())
+    doc["net"][field] = value
+    (model / "model.json").write_text(json.dumps(doc))
+    line = fails(capsys, ["sample", "--model", model, "--problem", problem_file, "--n", "1",
+                          "--out", tmp_path / "s.npz"], "net ")
+    assert "allocat" not in line

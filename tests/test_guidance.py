@@ -149,5 +149,5 @@ def test_land_cli_writes_everything(small_store, tmp_path, capsys):
     assert {p.name for p in out.iterdir()} >= {"solution.npz", "report.json", "problem.json", "trajectory.png"}
     assert json.loads((out / "report.json").read_text())["status"] == summary["status"]
     assert Problem.load(out / "problem.json") == Problem.load(problem_path)
-    assert main(["land", str(problem_path), "--model", str(tmp_path / "missing"), "--out", str(out)]) == 2
+    assert main(["land", str(problem_path), "--model", str(tmp_path / "missing"), "--out", str(tmp_path / "land2")]) == 2
     assert "no such model directory" in capsys.readouterr().err

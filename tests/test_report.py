@@ -448,3 +448,7 @@ def test_evaluate_optimality_paper_data_cli(capsys):
         assert main(["evaluate", "optimality", "--protocol", "paper-data", *wrong]) == 2, wrong
         err = capsys.readouterr().err
         assert "paper-data" in err and len(err.strip().splitlines()) == 1, wrong
+    # bounded as a draw is (no list of a billion tasks); held-out problems only where they are posed
+    for argv in (["--protocol", "paper-data", "--n", "100001"], ["--protocol", "paper", "--heldout-seed", "3"]):
+        assert main(["evaluate", "optimality", *argv]) == 2, argv
+        assert len(capsys.readouterr().err.strip().splitlines()) == 1

@@ -152,6 +152,7 @@ def _add_solve(sub, fmt) -> None:
     p.add_argument("--out", type=_nonempty, metavar="SOL.npz", help="write the solution (z, t_f, converged, iterations, status)")
     p.add_argument("--plot", type=_nonempty, metavar="FILE.png", help="write a figure of the trajectory")
     p.add_argument("--json", action="store_true", help="print one JSON object (the result summary) instead")
+    _add_overwrite_arg(p, "--out and --plot")
     p.set_defaults(func=cmd_solve)
 
 
@@ -163,6 +164,7 @@ def cmd_solve(args: argparse.Namespace) -> int:
     guess = Trajectory.load_npz(args.init) if args.init else None
     settings = Settings(solver=args.solver)
     _check_writable(args.plot, npz=(args.out,))
+    _check_new_outputs(args.overwrite, args.out, args.plot)
     result = solve(problem, guess, settings)
     written = _write_outputs(result, problem, args.out, args.plot)
     if args.json:
@@ -211,6 +213,23 @@ def _check_writable(*figures: str | None, npz: tuple[str | None, ...] = ()) -> N
     for p in npz:
         if p is not None and Path(p).suffix.lower() != ".npz":
             raise UserError(f"cannot write {p}: an .npz archive is written, so the name must end in .npz")
+
+
+def _add_overwrite_arg(p: argparse.ArgumentParser, what: str) -> None:
+    p.add_argument("--overwrite", action="store_true",
+                   help=f"replace {what} if it exists (default: refused, so that a finished result is never lost)")
+
+
+def _check_new_outputs(overwrite: bool, *files: str | None, folder: str | None = None) -> None:
+    """A finished output is not replaced unless --overwrite: refused before the work when a
+    file to write exists, or the output folder holds anything."""
+    if overwrite:
+        return
+    for p in files:
+        if p is not None and Path(p).exists() and not Path(p).is_dir():
+            raise UserError(f"{p} exists: give another name, or --overwrite to replace it")
+    if folder is not None and Path(folder).is_dir() and any(Path(folder).iterdir()):
+        raise UserError(f"{folder} holds earlier results: give another folder, or --overwrite to replace them")
 
 
 def _write_outputs(result, problem, out: str | None, plot: str | None) -> list[Path]:
@@ -278,6 +297,7 @@ def _add_land(sub, fmt) -> None:
     _add_compose_args(p, steps_default=f"{LAND_STEPS} DDIM steps; composed, {LAND_COMPOSED_STEPS} reverse steps",
                       land=True)
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    _add_overwrite_arg(p, "the results in DIR")
     p.set_defaults(func=cmd_land)
 
 
@@ -342,6 +362,7 @@ def cmd_land(args: argparse.Namespace) -> int:
     from .optimizer import Settings
 
     problem = _load_problem(args.problem)
+    _check_new_outputs(args.overwrite, folder=args.out)
     model = TrajDiffuser.load(args.model)
     Path(args.out).mkdir(parents=True, exist_ok=True)
     compose, sampling = _compose_from_args(args)
@@ -398,6 +419,7 @@ def _add_demo(sub, fmt) -> None:
                                    "DIR/solution.npz, DIR/trajectory.png, DIR/report.json.")
     p.add_argument("--out", type=_nonempty, metavar="DIR", default="out/demo", help="output folder (default out/demo)")
     p.add_argument("--solver", choices=SOLVER_CHOICES, default="clarabel", help="conic solver (default clarabel)")
+    _add_overwrite_arg(p, "the results in DIR")
     p.set_defaults(func=cmd_demo)
 
 
@@ -406,6 +428,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from .guidance import LandSettings
     from .optimizer import Settings
 
+    _check_new_outputs(args.overwrite, folder=args.out)
     outcome, paths = run_demo(args.out, LandSettings(solver=Settings(solver=args.solver)))
     print(format_land_summary(outcome.summary()))
     for path in paths:
@@ -513,6 +536,7 @@ def _add_data(sub, fmt) -> None:
     pl.add_argument("data", type=_nonempty, metavar="DATA", help="store directory")
     pl.add_argument("--out", type=_nonempty, metavar="FILE.png", required=True, help="PNG to write")
     pl.add_argument("--n", type=_positive_int, default=50, help="number of trajectories (default 50)")
+    _add_overwrite_arg(pl, "--out")
     pl.set_defaults(func=cmd_data_plot)
 
 
@@ -530,6 +554,7 @@ def cmd_data_plot(args: argparse.Namespace) -> int:
     from .plotting import Curves, plot_trajectories
 
     _check_writable(args.out)
+    _check_new_outputs(args.overwrite, args.out)
     store = TrajectoryStore.open(args.data)
     data = store.read("converged", fields=["z", "t_f"])
     if len(data["t_f"]) == 0:
@@ -592,7 +617,7 @@ def _add_train(sub, fmt) -> None:
                    help="the physics terms at the estimate's own t_f (default: the training example's)")
     p.add_argument("--t-f-weight", type=_nonneg_float, metavar="W",
                    help="weight of the t_f row in the denoising loss (default 1)")
-    p.add_argument("--cond-dropout", type=_fraction, metavar="P",
+    p.add_argument("--cond-dropout", type=_open_fraction, metavar="P",
                    help="fraction in (0, 1) of the examples trained without their condition: the paper's "
                         "unconditional model, and classifier-free guidance's second term (default 0.1; a model "
                         "of part of the trajectory, e.g. drag3dof, has no condition and ignores it)")
@@ -750,6 +775,7 @@ def _add_sample(sub, fmt) -> None:
     p.add_argument("--seed", type=_seed, default=0, help="sampling seed (default 0)")
     p.add_argument("--out", type=_nonempty, metavar="SAMPLES.npz", required=True, help="where to write the samples")
     p.add_argument("--json", action="store_true", help="print one JSON object (n, wall_s, ...)")
+    _add_overwrite_arg(p, "--out")
     p.set_defaults(func=cmd_sample)
 
 
@@ -757,6 +783,7 @@ def cmd_sample(args: argparse.Namespace) -> int:
     from .diffusion import TrajDiffuser
 
     _check_writable(npz=(args.out,))
+    _check_new_outputs(args.overwrite, args.out)
     problem = _load_problem(args.problem) if args.problem else None
     model = TrajDiffuser.load(args.model)
     from .compose import describe, draw
@@ -801,6 +828,7 @@ def _add_evaluate(sub, fmt) -> None:
     s.add_argument("--seed", type=_seed, default=0, help="sampling seed (default 0)")
     s.add_argument("--out", type=_nonempty, metavar="DIR", required=True, help="output folder")
     s.add_argument("--json", action="store_true", help="print the report as one JSON object")
+    _add_overwrite_arg(s, "the results in DIR")
     s.set_defaults(func=cmd_evaluate_samples)
     c = kinds.add_parser("compose", formatter_class=fmt, epilog=EXIT_CODES_EPILOG,
                          help="C-TrajDiffuser: STC violation, warm starts with the STC, error bound, drag",
@@ -817,6 +845,7 @@ def _add_evaluate(sub, fmt) -> None:
     c.add_argument("--seed", type=_seed, default=0, help="sampling seed (default 0)")
     c.add_argument("--out", type=_nonempty, metavar="DIR", default="out/compose", help="output folder (default out/compose)")
     c.add_argument("--json", action="store_true", help="print the report as one JSON object")
+    _add_overwrite_arg(c, "the results in DIR")
     c.set_defaults(func=cmd_evaluate_compose)
     o = kinds.add_parser("optimality", formatter_class=fmt, epilog=EXIT_CODES_EPILOG,
                          help="degree of optimality: the paper's Table 4, with its numbers",
@@ -835,7 +864,7 @@ def _add_evaluate(sub, fmt) -> None:
                    help="samples (default 50, the paper's); paper-data: problems, of which those the optimizer "
                         "solves are the samples")
     o.add_argument("--seed", type=_seed, default=0, help="sampling seed (default 0); paper-data: the problems' root seed")
-    o.add_argument("--heldout-seed", type=_seed, default=2, help="conditional: problems' root seed (default 2)")
+    o.add_argument("--heldout-seed", type=_seed, help="conditional: problems' root seed (default 2)")
     o.add_argument("--steps", type=_positive_int, help="DDIM steps (default: the sampler's)")
     o.add_argument("--sampler", choices=MODEL_SAMPLER_NAMES, default="ddim",
                    help="sampler of the conditioned samples (default ddim); in the paper protocols another "
@@ -853,11 +882,13 @@ def cmd_evaluate_optimality(args: argparse.Namespace) -> int:
     conditional, data = args.protocol == "conditional", args.protocol == "paper-data"
     if args.project and not conditional:
         raise UserError("--project needs --protocol conditional (a projection needs the problem's boundary values)")
+    if args.heldout_seed is not None and not conditional:
+        raise UserError("--heldout-seed needs --protocol conditional (the paper protocols pose no held-out problems)")
     if data and args.model:  # before loading one (the library refuses the other options)
         raise UserError("--protocol paper-data draws no samples: --model does not apply")
     model = None if data else TrajDiffuser.load(args.model)
     r = degree_of_optimality(model, n=args.n, seed=args.seed, steps=args.steps,
-                             conditional_seed=args.heldout_seed if conditional else None,
+                             conditional_seed=(2 if args.heldout_seed is None else args.heldout_seed) if conditional else None,
                              project=args.project or 0, vehicle=args.protocol == "paper-vehicle",
                              sampler=args.sampler, guidance_below=args.guidance_below, data=data)
     if args.json:
@@ -884,6 +915,7 @@ def cmd_evaluate_compose(args: argparse.Namespace) -> int:
     from .diffusion import TrajDiffuser
     from .evaluate.compose import evaluate_compose
 
+    _check_new_outputs(args.overwrite, folder=args.out)
     model = TrajDiffuser.load(args.model)
     drag = load_drag_model(args.drag_model, model)
     report = evaluate_compose(model, args.out, budget=args.budget, data=args.data, seed=args.seed, drag_model=drag,
@@ -922,6 +954,7 @@ def cmd_evaluate_samples(args: argparse.Namespace) -> int:
     from .diffusion import TrajDiffuser
     from .evaluate import evaluate_samples
 
+    _check_new_outputs(args.overwrite, folder=args.out)
     model = TrajDiffuser.load(args.model)
     compose, sampling = _compose_from_args(args)
     try:
@@ -947,6 +980,7 @@ def _add_report(sub, fmt) -> None:
     p.add_argument("--budget", choices=("small", "full"), default="small",
                    help="small: minutes (CI); full: the published one (default small)")
     p.add_argument("--model", type=_nonempty, metavar="MODEL_DIR", help="model directory (default: the shipped model)")
+    _add_overwrite_arg(p, "the report in DIR")
     p.set_defaults(func=cmd_report)
 
 
@@ -954,6 +988,7 @@ def cmd_report(args: argparse.Namespace) -> int:
     from .diffusion import TrajDiffuser
     from .evaluate.report import make_report
 
+    _check_new_outputs(args.overwrite, folder=args.out)
     model = TrajDiffuser.load(args.model)
 
     def progress(done: int, total: int, label: str) -> None:
@@ -1248,10 +1283,10 @@ def _positive_float(text: str) -> float:
     return value
 
 
-def _fraction(text: str) -> float:
+def _open_fraction(text: str) -> float:
     value = _nonneg_float(text)
-    if value >= 1.0:
-        raise argparse.ArgumentTypeError(f"expected a fraction in [0, 1), got {text!r}")
+    if not 0.0 < value < 1.0:
+        raise argparse.ArgumentTypeError(f"expected a fraction in (0, 1), got {text[:40]!r}")
     return value
 
 

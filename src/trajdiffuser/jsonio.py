@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from .errors import UserError
+from .errors import UserError, excerpt
 
 MAX_INPUT_BYTES = 1 << 20  # a problem, distribution or composition file is a few kB; 1 MiB is generous
 
@@ -38,10 +38,25 @@ def read_text_file(path: str | Path, what: str, max_bytes: int = MAX_INPUT_BYTES
         raise error(f"{path}: not UTF-8 text (byte {exc.start}); a {what} is a JSON text file") from None
 
 
+class _DuplicateKey(ValueError):
+    pass
+
+
+def _unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in pairs:
+        if key in out:
+            raise _DuplicateKey(key)
+        out[key] = value
+    return out
+
+
 def loads_user_json(text: str, where: str, error: type[UserError] = UserError) -> Any:
     """json.loads for a user's document, with its faults as one-line UserErrors."""
     try:
-        return json.loads(text)
+        return json.loads(text, object_pairs_hook=_unique_keys)
+    except _DuplicateKey as exc:  # json keeps the last silently: a typo'd edit would go unseen
+        raise error(f"{where}: key {excerpt(str(exc))} appears twice in one object") from None
     except json.JSONDecodeError as exc:
         raise error(f"{where}: not valid JSON ({exc.msg} at line {exc.lineno}, column {exc.colno})") from None
     except RecursionError:

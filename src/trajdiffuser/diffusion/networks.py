@@ -35,6 +35,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ..checks import is_int
+from ..problem import MAX_K
 from .representation import N_CHANNELS, N_COND, N_COND_STATE, TF_ROW
 from .schedule import NoiseSchedule, cosine_schedule
 
@@ -78,8 +80,23 @@ class NetConfig:
     @classmethod
     def from_dict(cls, d: dict) -> "NetConfig":
         rows = d.get("rows")
-        return cls(**{**d, "dims": tuple(d["dims"]), "rows": None if rows is None else tuple(rows)})
+        cfg = cls(**{**d, "dims": tuple(d["dims"]), "rows": None if rows is None else tuple(rows)})
+        cfg.check_sizes()
+        return cfg
 
+    def check_sizes(self) -> None:
+        """ValueError unless every size is an integer in its range: a damaged or hostile
+        model.json must not make the network allocate before its weights are compared."""
+        sizes = {"K": (self.K, MAX_K), "emb_dim": (self.emb_dim, MAX_WIDTH), "kernel": (self.kernel, 64),
+                 "blocks": (self.blocks, 64), **{f"dims[{i}]": (d, MAX_WIDTH) for i, d in enumerate(self.dims)}}
+        for name, (value, top) in sizes.items():
+            if not is_int(value, 1, top):
+                raise ValueError(f"net {name} = {str(value)[:20]} is not an integer in [1, {top}]")
+        if not 1 <= len(self.dims) <= 8:
+            raise ValueError(f"net dims has {len(self.dims)} levels, not 1 to 8")
+
+
+MAX_WIDTH = 4096  # channels or embedding width a model.json may ask for
 
 ARCH_DEFAULTS = {
     "unet1d": NetConfig("unet1d", dims=(32, 64, 128), emb_dim=64, kernel=5, cond_state=True),

@@ -81,6 +81,9 @@ def degree_of_optimality(model, n: int = 50, seed: int = 0, steps: int | None = 
     (its node-0 state), and the trajectory is then drawn by `sampler` for that problem, as
     `land` would draw it; the MSE is that trajectory's. `guidance_below`: the DDIM's guidance
     limit on conditioned draws (None: sampling_plan.GUIDANCE_BELOW)."""
+    from ..diffusion.model import check_sample_count
+
+    check_sample_count(n)  # samples, or the data's problems: bounded as a draw is
     if (vehicle or data) and (conditional_seed is not None or project):
         raise UserError("the paper-vehicle and paper-data protocols are variants of the paper protocol: "
                         "no held-out problems, no projection")
