@@ -288,8 +288,9 @@ def test_a_huge_unknown_key_is_not_echoed(tmp_path, problem_file, capsys):
 # --- finished results -------------------------------------------------------------------
 
 def test_a_finished_result_is_not_replaced_without_overwrite(tmp_path, problem_file, capsys):
-    """Each command that writes a result refuses, before any work, one that exists (a file) or
-    a folder that holds anything; --overwrite replaces it."""
+    """Each command that writes a result refuses, before any work, a file that exists, a folder
+    of its own that is not empty, or (land, demo) a folder that holds its earlier results;
+    --overwrite replaces them."""
     sol, samples, landing = tmp_path / "sol.npz", tmp_path / "s.npz", tmp_path / "land"
     commands = [(["solve", problem_file, "--out", sol], sol),
                 (["sample", "--problem", problem_file, "--n", "1", "--out", samples], samples),
@@ -304,13 +305,30 @@ def test_a_finished_result_is_not_replaced_without_overwrite(tmp_path, problem_f
         capsys.readouterr()
     (tmp_path / "notes").mkdir()
     (tmp_path / "notes" / "mine.txt").write_text("not this tool's")
-    for argv in (["demo", "--out", tmp_path / "notes"], ["report", "--out", tmp_path / "notes"],
-                 ["evaluate", "samples", "--data", tmp_path, "--out", tmp_path / "notes"],
-                 ["evaluate", "compose", "--out", tmp_path / "notes"]):
-        fails(capsys, argv, "holds earlier results")
+    for argv in (["report", "--out", tmp_path / "notes"], ["evaluate", "compose", "--out", tmp_path / "notes"],
+                 ["evaluate", "samples", "--data", tmp_path, "--out", tmp_path / "notes"]):
+        fails(capsys, argv, "not empty")  # folders all theirs: anything in them is refused
     assert (tmp_path / "notes" / "mine.txt").read_text() == "not this tool's"
+    # land / demo share a folder with other files: only their own earlier results are refused
+    assert main(["land", str(problem_file), "--out", str(tmp_path / "notes")]) == 0
+    capsys.readouterr()
+    fails(capsys, ["demo", "--out", tmp_path / "notes"], "report.json", "--overwrite")
+    # before any work: the output is refused before the model is looked for
+    fails(capsys, ["land", problem_file, "--out", landing, "--model", tmp_path / "missing"], "earlier run")
+    fails(capsys, ["land", problem_file, "--out", sol], "is a file")
+    # an --overwrite landing leaves no earlier run's figure behind
+    assert main(["land", str(problem_file), "--out", str(landing), "--plot", "--overwrite"]) == 0
+    assert (landing / "trajectory.png").exists()
+    assert main(["land", str(problem_file), "--out", str(landing), "--overwrite"]) == 0
+    assert not (landing / "trajectory.png").exists()
+    capsys.readouterr()
+    plot = tmp_path / "fig.png"
+    plot.write_bytes(b"mine")
+    fails(capsys, ["solve", problem_file, "--plot", plot], "exists")
+    fails(capsys, ["data", "plot", tmp_path, "--out", plot], "exists")
+    assert plot.read_bytes() == b"mine"
     (tmp_path / "empty").mkdir()  # an empty folder is no result: written into
-    assert main(["solve", str(problem_file), "--out", str(tmp_path / "empty" / "a.npz")]) == 0
+    assert main(["land", str(problem_file), "--out", str(tmp_path / "empty")]) == 0
 
 
 def test_duplicate_keys_in_a_problem_file_are_refused(tmp_path, problem_file, capsys):
@@ -320,9 +338,14 @@ def test_duplicate_keys_in_a_problem_file_are_refused(tmp_path, problem_file, ca
     fails(capsys, ["solve", dup], "T_max", "twice")
 
 
-@pytest.mark.parametrize("field,value", [("K", 10**9), ("emb_dim", 10**8), ("dims", [10**7, 64, 128])])
+@pytest.mark.parametrize("field,value,needle", [("K", 10**9, "net K"), ("emb_dim", 10**8, "net emb_dim"),
+                                               ("dims", [10**7, 64, 128], "net dims"),
+                                               ("rows", [0] * 10**6, "net rows"),
+                                               ("dims", [1024, 1024, 1024], "wrong shape")])
 def test_a_model_json_asking_for_a_huge_network_is_refused_before_it_is_built(tmp_path, problem_file, capsys,
-                                                                          field, value):
+                                                                          field, value, needle):
+    """Each size is bounded, and a network within the bounds is compared with the weights file on
+    the meta device first: a description larger than its weights allocates nothing."""
     import shutil
 
     from trajdiffuser.diffusion.checkpoint import SHIPPED_MODEL
@@ -333,5 +356,23 @@ def test_a_model_json_asking_for_a_huge_network_is_refused_before_it_is_built(tm
     doc["net"][field] = value
     (model / "model.json").write_text(json.dumps(doc))
     line = fails(capsys, ["sample", "--model", model, "--problem", problem_file, "--n", "1",
-                          "--out", tmp_path / "s.npz"], "net ")
+                          "--out", tmp_path / "s.npz"], needle)
     assert "allocat" not in line
+
+
+def test_bench_startup_lands_each_repeat_into_a_new_folder(monkeypatch):
+    """bench startup runs `land` several times: each run must be a user's first (a folder of
+    its own), not refused as a rerun. Run in-process here (the bench spawns processes)."""
+    from trajdiffuser import bench
+
+    calls = []
+
+    def in_process(argv):
+        calls.append(argv)
+        assert main(argv) in (0, 1), argv  # 1: did not converge, still a measurement
+        return 0.0
+
+    monkeypatch.setattr(bench, "_process_wall", in_process)
+    out = bench.bench_startup(repeats=2)
+    landings = [argv[argv.index("--out") + 1] for argv in calls if argv[0] == "land"]
+    assert len(landings) == 2 == len(set(landings)) and out["land"]["runs_s"] == [0.0, 0.0]

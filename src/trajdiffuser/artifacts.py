@@ -40,6 +40,9 @@ def write_problem(problem: Problem, path: str | Path) -> Path:
     return path
 
 
+LAND_OUTPUTS = ("problem.json", "solution.npz", "report.json", "trajectory.png")  # what write_land_outputs may write
+
+
 def write_land_outputs(outcome, problem: Problem, out_dir: str | Path, plot: bool = False) -> list[Path]:
     """What `land` writes: DIR/problem.json, solution.npz (when there is a trajectory),
     report.json (LandResult.summary()) and, with `plot`, trajectory.png. The figure is asked
@@ -62,5 +65,8 @@ def write_land_outputs(outcome, problem: Problem, out_dir: str | Path, plot: boo
     report = out / "report.json"
     report.write_text(dumps(outcome.summary(), indent=2) + "\n")
     paths.append(report)
+    for name in LAND_OUTPUTS:  # an earlier run's figure or solution must not pass for this run's
+        if out / name not in paths:
+            (out / name).unlink(missing_ok=True)
     return paths
 

@@ -397,7 +397,7 @@ def _process_wall(argv: list[str]) -> float:
     wall = time.perf_counter() - t0
     if done.returncode not in (0, 1):  # 1: a solve that did not converge is still a measurement
         tail = (done.stderr.strip().splitlines() or ["(no output)"])[-1][:200]
-        raise UserError(f"bench load: `trajdiffuser {argv[0]}` exited {done.returncode}: {tail}")
+        raise UserError(f"bench: `trajdiffuser {argv[0]}` exited {done.returncode}: {tail}")
     return wall
 
 
@@ -418,9 +418,9 @@ def bench_startup(seed: int = 20261216, repeats: int = 5) -> dict:
     with tempfile.TemporaryDirectory(prefix="trajdiffuser-startup-") as tmp:
         path = Path(tmp) / "problem.json"
         path.write_text(problem.to_json())
-        for _ in range(repeats):
+        for i in range(repeats):  # each landing into a new folder, as a user's first run writes
             times["solve"].append(_process_wall(["solve", str(path)]))
-            times["land"].append(_process_wall(["land", str(path), "--out", str(Path(tmp) / "land")]))
+            times["land"].append(_process_wall(["land", str(path), "--out", str(Path(tmp) / f"land{i}")]))
     out = {"seed": seed, "repeats": repeats, "version": __version__, "machine": machine_info(),
            "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
            "kernels": "ahead-of-time" if kernels.__name__.endswith("_kernels_aot") else "numba JIT"}

@@ -220,16 +220,27 @@ def _add_overwrite_arg(p: argparse.ArgumentParser, what: str) -> None:
                    help=f"replace {what} if it exists (default: refused, so that a finished result is never lost)")
 
 
-def _check_new_outputs(overwrite: bool, *files: str | None, folder: str | None = None) -> None:
+def _check_new_outputs(overwrite: bool, *files: str | None, folder: str | None = None,
+                       writes: tuple[str, ...] | None = None) -> None:
     """A finished output is not replaced unless --overwrite: refused before the work when a
-    file to write exists, or the output folder holds anything."""
+    file to write exists, or the output folder holds what the command writes (`writes`, its
+    file names; None: anything, for commands whose folder is all theirs)."""
+    if folder is not None and Path(folder).exists() and not Path(folder).is_dir():
+        raise UserError(f"--out {folder}: it is a file, not a folder")
     if overwrite:
         return
     for p in files:
         if p is not None and Path(p).exists() and not Path(p).is_dir():
             raise UserError(f"{p} exists: give another name, or --overwrite to replace it")
-    if folder is not None and Path(folder).is_dir() and any(Path(folder).iterdir()):
-        raise UserError(f"{folder} holds earlier results: give another folder, or --overwrite to replace them")
+    if folder is None or not Path(folder).is_dir():
+        return
+    if writes is not None:
+        earlier = [name for name in writes if (Path(folder) / name).exists()]
+        if earlier:
+            raise UserError(f"{folder} holds an earlier run's results ({', '.join(earlier)}): give another "
+                            f"--out DIR, or --overwrite to replace them")
+    elif any(Path(folder).iterdir()):
+        raise UserError(f"{folder} is not empty: give another --out DIR, or --overwrite to write into it")
 
 
 def _write_outputs(result, problem, out: str | None, plot: str | None) -> list[Path]:
@@ -357,12 +368,13 @@ def _compose_from_args(args: argparse.Namespace):
 
 
 def cmd_land(args: argparse.Namespace) -> int:
+    from .artifacts import LAND_OUTPUTS
     from .diffusion import TrajDiffuser
     from .guidance import LandSettings, land
     from .optimizer import Settings
 
     problem = _load_problem(args.problem)
-    _check_new_outputs(args.overwrite, folder=args.out)
+    _check_new_outputs(args.overwrite, folder=args.out, writes=LAND_OUTPUTS)
     model = TrajDiffuser.load(args.model)
     Path(args.out).mkdir(parents=True, exist_ok=True)
     compose, sampling = _compose_from_args(args)
@@ -424,11 +436,12 @@ def _add_demo(sub, fmt) -> None:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
+    from .artifacts import LAND_OUTPUTS
     from .demo import run_demo
     from .guidance import LandSettings
     from .optimizer import Settings
 
-    _check_new_outputs(args.overwrite, folder=args.out)
+    _check_new_outputs(args.overwrite, folder=args.out, writes=LAND_OUTPUTS)
     outcome, paths = run_demo(args.out, LandSettings(solver=Settings(solver=args.solver)))
     print(format_land_summary(outcome.summary()))
     for path in paths:

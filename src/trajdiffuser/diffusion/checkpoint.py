@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import torch
@@ -83,11 +83,9 @@ def load_model(model_dir: str | Path | None = None) -> TrajDiffuser:
     weights_sha = check_weights(model_dir / MODEL_WEIGHTS, doc)
     try:
         cfg = NetConfig.from_dict(doc["net"])
-        net = EnergyModel(cfg)
         scaler = TrajectoryScaler.from_tensors(tensors)
         state = {k[4:]: v for k, v in tensors.items() if k.startswith("net.")}
-        _check_keys(net, state)
-        net.load_state_dict(state, strict=True)
+        net = built_to_match(lambda: EnergyModel(cfg), state)
         T = int(doc["schedule"]["T"])
         if not 1 <= T <= MAX_SCHEDULE_T:  # a damaged or hostile file must not allocate T-sized tables
             raise ValueError(f"schedule T = {str(T)[:20]} is outside [1, {MAX_SCHEDULE_T}]")
@@ -102,7 +100,18 @@ def load_model(model_dir: str | Path | None = None) -> TrajDiffuser:
     return TrajDiffuser(net, scaler, schedule, doc, student=load_student(model_dir, scaler, weights_sha))
 
 
-def _check_keys(net: EnergyModel, state: dict[str, torch.Tensor]) -> None:
+def built_to_match(build: Callable[[], torch.nn.Module], state: dict[str, torch.Tensor]) -> torch.nn.Module:
+    """build(), its weights `state`, once the network it describes is known to have exactly
+    the tensors of `state`: compared first on the meta device (no memory), so a description
+    that asks for more than its weights file holds is refused before anything is allocated."""
+    with torch.device("meta"):
+        _check_keys(build(), state)
+    net = build()
+    net.load_state_dict(state, strict=True)
+    return net
+
+
+def _check_keys(net: torch.nn.Module, state: dict[str, torch.Tensor]) -> None:
     expected = net.state_dict()
     missing = [k for k in expected if k not in state]
     unexpected = [k for k in state if k not in expected]

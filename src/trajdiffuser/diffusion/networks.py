@@ -87,16 +87,19 @@ class NetConfig:
     def check_sizes(self) -> None:
         """ValueError unless every size is an integer in its range: a damaged or hostile
         model.json must not make the network allocate before its weights are compared."""
-        sizes = {"K": (self.K, MAX_K), "emb_dim": (self.emb_dim, MAX_WIDTH), "kernel": (self.kernel, 64),
-                 "blocks": (self.blocks, 64), **{f"dims[{i}]": (d, MAX_WIDTH) for i, d in enumerate(self.dims)}}
+        sizes = {"K": (self.K, MAX_K), "emb_dim": (self.emb_dim, MAX_CHANNELS), "kernel": (self.kernel, 64),
+                 "blocks": (self.blocks, 64), **{f"dims[{i}]": (d, MAX_CHANNELS) for i, d in enumerate(self.dims)}}
         for name, (value, top) in sizes.items():
             if not is_int(value, 1, top):
                 raise ValueError(f"net {name} = {str(value)[:20]} is not an integer in [1, {top}]")
         if not 1 <= len(self.dims) <= 8:
             raise ValueError(f"net dims has {len(self.dims)} levels, not 1 to 8")
+        if self.rows is not None and not (0 < len(self.rows) <= N_CHANNELS and len(set(self.rows)) == len(self.rows)
+                                          and all(is_int(r, 0, N_CHANNELS - 1) for r in self.rows)):
+            raise ValueError(f"net rows must be distinct image rows in [0, {N_CHANNELS - 1}]")
 
 
-MAX_WIDTH = 4096  # channels or embedding width a model.json may ask for
+MAX_CHANNELS = 1024  # per U-Net level, and the embedding's width; the shipped unet1d has 128
 
 ARCH_DEFAULTS = {
     "unet1d": NetConfig("unet1d", dims=(32, 64, 128), emb_dim=64, kernel=5, cond_state=True),

@@ -30,7 +30,7 @@ from torch import nn
 
 from .. import __version__
 from ..models import DISTILLED_DIR, MODEL_WEIGHTS, STUDENT_JSON, STUDENT_WEIGHTS, student_fits
-from .checkpoint import ModelError, check_weights, file_sha256, read_weights, write_json_atomic
+from .checkpoint import ModelError, built_to_match, check_weights, file_sha256, read_weights, write_json_atomic
 from .networks import BACKBONES, NetConfig, cpu_kernels_for
 from .representation import TrajectoryScaler
 
@@ -123,8 +123,7 @@ def load_student(model_dir: Path, scaler=None, weights_sha: str | None = None) -
         raise ModelError(f"{out}: its scaler is not the one {STUDENT_JSON} names")
     try:
         cfg = NetConfig.from_dict(doc["net"])
-        net = build_student(cfg)
-        net.load_state_dict(weights, strict=True)
+        net = built_to_match(lambda: build_student(cfg), weights)
     except (KeyError, TypeError, ValueError, RuntimeError) as exc:
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise ModelError(f"{out}: the weights do not match the distilled sampler's description ({first})") from None

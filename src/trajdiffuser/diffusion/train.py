@@ -40,7 +40,6 @@ from .networks import ARCH_DEFAULTS, EnergyModel, NetConfig
 from .representation import LIMIT_FIELDS, N_COND, TF_ROW, TrajectoryScaler, boundary_mask, rate_map_of
 from .schedule import cosine_schedule
 
-MAX_CHANNELS = 1024  # per U-Net level; the shipped unet1d has 128
 HEAD_FIT_STEPS = 8000  # Adam steps of a new t_f head's regression (Trainer._fit_t_f_head; ~2 min here)
 
 TRAIN_OUTPUTS = (MODEL_JSON, MODEL_WEIGHTS, TRAIN_JSON, TRAIN_WEIGHTS, LOSS_PLOT)  # what save() writes
@@ -154,11 +153,9 @@ class TrainConfig(RunConfig):
             # a partial model has no problem condition (train.loss_on), so no initial state in it
             cfg = NetConfig.from_dict({**base, **self.net, "K": K, "rows": rows,
                                        **({"cond_state": False} if rows is not None else {})})
-            n_parameters = EnergyModel(cfg).n_parameters() if max(cfg.dims) <= MAX_CHANNELS else None
+            EnergyModel(cfg)  # sizes bounded by NetConfig.check_sizes; built here to fail before the run
         except (ValueError, TypeError) as exc:
             raise UserError(f"network: {str(exc)[:160]}") from None
-        if n_parameters is None:
-            raise UserError(f"network: at most {MAX_CHANNELS} channels per level, got {max(cfg.dims)}")
         return cfg
 
 
@@ -277,8 +274,11 @@ class Trainer(TrainingRun):
                     raise UserError(f"--omega-from-torque: {exc}") from None
             if config.states_from_thrust and self.scaler.vehicle is None:
                 self.scaler = self._simulated_space(config, train)
-        self.net_cfg = (NetConfig.from_dict(state["json"]["net"]) if state is not None
-                        else initial.config if initial is not None else config.net_config(K, self.rows))
+        try:
+            self.net_cfg = (NetConfig.from_dict(state["json"]["net"]) if state is not None
+                            else initial.config if initial is not None else config.net_config(K, self.rows))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise UserError(f"{config.out}: the saved run's network cannot be read ({str(exc)[:120]})") from None
         if self.rows is not None and config.t_f_held_below:
             raise UserError("--t-f-held-below: a partial model draws no t_f")
         if state is None and config.t_f_held_below is not None:
